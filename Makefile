@@ -1,0 +1,47 @@
+# The README's two commands: `make train` (install + train on the embedded default) and `make test`.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PIP := $(VENV)/bin/pip
+PYTHON ?= python3
+CONFIG ?= configs/point-insertion.yaml
+PYTEST_ARGS ?=
+
+.PHONY: install train test test-unit test-integration test-system test-multihost lint bench clean
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	# torch first and pinned: the CPU build on this machine's disk, never a multi-GB CUDA download.
+	$(PIP) install --quiet torch==2.13.0
+	$(PIP) install --quiet -e '.[dev]'
+	touch $@
+
+install: $(VENV)/.installed
+
+train: install
+	$(VENV)/bin/der run $(CONFIG)
+
+lint: install
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
+# Every group but multihost (which needs root and network namespaces: `make test-multihost`).
+test: install lint
+	$(PY) -m pytest -m "unit or integration or system" -q $(PYTEST_ARGS)
+
+test-unit: install
+	$(PY) -m pytest -m unit -q $(PYTEST_ARGS)
+
+test-integration: install
+	$(PY) -m pytest -m integration -q $(PYTEST_ARGS)
+
+test-system: install
+	$(PY) -m pytest -m system -q $(PYTEST_ARGS)
+
+test-multihost: install
+	$(PY) -m pytest -m multihost -q $(PYTEST_ARGS)
+
+bench: install
+	$(PY) bench/run_all.py
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache .ruff_cache

@@ -1,0 +1,53 @@
+# der as containers: `docker compose up` trains point-insertion with the four roles.
+# Every container is its own host on the compose network. The pool listens on the well-known Zenoh
+# endpoint pool:7447; every other service connects to it and, through Zenoh gossip, to each other.
+# Multi-host operation (routers, TLS, several actor hosts) is completed in its own issue.
+x-service: &service
+  image: der:latest
+  build: .
+  restart: on-failure
+  stop_grace_period: 10s
+  environment:
+    DER_RUN_ID: compose
+  volumes:
+    - ./runs:/app/runs
+
+services:
+  pool:
+    <<: *service
+    command: >-
+      der-pool configs/point-insertion.yaml --run-id compose --set bus.hub=null
+      --listen tcp/0.0.0.0:7447
+    healthcheck:
+      test: ["CMD", "der", "status", "--run-id", "compose", "--hub", "tcp/127.0.0.1:7447"]
+      interval: 10s
+      timeout: 5s
+      retries: 5
+
+  replay-0:
+    <<: *service
+    command: >-
+      der-replay configs/point-insertion.yaml --run-id compose --shard-id 0 --set bus.hub=null
+      --listen tcp/0.0.0.0:0 --connect tcp/pool:7447
+    depends_on: [pool]
+
+  replay-1:
+    <<: *service
+    command: >-
+      der-replay configs/point-insertion.yaml --run-id compose --shard-id 1 --set bus.hub=null
+      --listen tcp/0.0.0.0:0 --connect tcp/pool:7447
+    depends_on: [pool]
+
+  learner:
+    <<: *service
+    command: >-
+      der-learner configs/point-insertion.yaml --run-id compose --set bus.hub=null
+      --listen tcp/0.0.0.0:0 --connect tcp/pool:7447
+    depends_on: [pool]
+
+  actor:
+    <<: *service
+    command: >-
+      der-actor configs/point-insertion.yaml --run-id compose --workers 2 --set bus.hub=null
+      --listen tcp/0.0.0.0:0 --connect tcp/pool:7447
+    depends_on: [pool, replay-0, replay-1, learner]

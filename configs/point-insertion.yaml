@@ -1,0 +1,27 @@
+# point-insertion: the fast analytic stand-in for peg-in-hole, sized to train on 2 cores in minutes.
+env:
+  id: point-insertion
+  kwargs:
+    # The paper's R = 1000 swamps the dense -d term (about 0.05 a step) and destabilises the critic of
+    # this short-episode stand-in; R = 10 keeps success dominant and learns reliably (see docs/experiments.md).
+    success_reward: 10.0
+replay:
+  num_shards: 2
+  capacity_total: 200000
+  structure: one_shot_all
+der:
+  enabled: true
+  refresh_interval: 1000
+actor:
+  workers: 2
+  noise_scale: 1.0
+  exploration_steps: 1000
+  max_steps_per_s: 150
+learner:
+  train_batch_size: 256
+  learning_starts: 2000
+  target_update_samples: 20000
+  min_iter_time_s: 10
+stop:
+  success_rate: 0.9
+  time_s: 600

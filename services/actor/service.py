@@ -1,0 +1,89 @@
+"""Actor service: supervises N env workers (spawned processes, or threads in-process), restarts
+workers that die, holds the actor's liveliness token and answers stats."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import threading
+import time
+from typing import Any
+
+from services.actor.worker import ActorWorker, worker_process_main
+from shared.config import RunConfig
+from shared.messages import RunSpec
+from shared.service import Service
+
+RESTART_BACKOFF_S = 1.0
+
+
+class ActorService(Service):
+    role = "actor"
+
+    def __init__(self, cfg: RunConfig, spec: RunSpec, actor_id: str = "0", use_threads: bool = False,
+                 log_level: str = "INFO"):  # fmt: skip
+        super().__init__(cfg, actor_id, spec)
+        self.use_threads = use_threads
+        self.log_level = log_level
+        self._ctx = mp.get_context("spawn")  # ZENOH.md: never fork once a session exists
+        self._stop_workers: Any = threading.Event() if use_threads else self._ctx.Event()
+        self._workers: dict[int, Any] = {}
+        self._started_at: dict[int, float] = {}
+        self.restarts = 0
+        self._last_check = 0.0
+
+    def _start_worker(self, i: int) -> None:
+        if self.use_threads:
+            w = threading.Thread(
+                target=ActorWorker(self.cfg, self.instance, i).run, args=(self._stop_workers,),
+                name=f"actor-{self.instance}-w{i}", daemon=True,
+            )  # fmt: skip
+        else:
+            w = self._ctx.Process(
+                target=worker_process_main,
+                args=(self.cfg.model_dump_json(), self.instance, i, self._stop_workers, self.log_level),
+                name=f"der-actor-{self.instance}-w{i}",
+            )
+        w.start()
+        self._workers[i] = w
+        self._started_at[i] = time.monotonic()
+
+    def setup(self) -> None:
+        for i in range(self.cfg.actor.workers):
+            self._start_worker(i)
+
+    def tick(self) -> bool:
+        now = time.monotonic()
+        if now - self._last_check < 0.5:
+            return False
+        self._last_check = now
+        for i, w in list(self._workers.items()):
+            if not w.is_alive() and now - self._started_at[i] >= RESTART_BACKOFF_S:
+                code = getattr(w, "exitcode", None)
+                self.log.warning("worker %d died (exit code %s); restarting", i, code)
+                self.restarts += 1
+                self._start_worker(i)
+        return False
+
+    def close(self) -> None:
+        # Workers are stopped here, not in finish(), so an error in the loop cannot leak processes.
+        self._stop_workers_and_join()
+        super().close()
+
+    def _stop_workers_and_join(self) -> None:
+        self._stop_workers.set()
+        deadline = time.monotonic() + 4.0
+        for w in self._workers.values():
+            w.join(timeout=max(0.1, deadline - time.monotonic()))
+        for i, w in self._workers.items():
+            if w.is_alive() and not self.use_threads:
+                self.log.warning("worker %d did not stop in time; terminating", i)
+                w.terminate()
+                w.join(timeout=1.0)
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            **super().stats(),
+            "workers": len(self._workers),
+            "workers_alive": sum(w.is_alive() for w in self._workers.values()),
+            "restarts": self.restarts,
+        }

@@ -1,0 +1,265 @@
+"""One actor worker: its own env, seed, Zenoh session, policy copy and acknowledged sender.
+
+Runs in a spawned process (or a thread for in-process tests). Fragments of `sample_batch_size`
+n-step transitions go to a random live shard; whole successful episodes go to the pool; weights
+and normaliser are pulled by version at most every `weight_sync_steps` steps.
+"""
+
+from __future__ import annotations
+
+import logging
+import random
+import threading
+import time
+import zlib
+from typing import Any
+
+import numpy as np
+import torch
+
+from services.actor.rollout import FragmentBuffer, NStepAccumulator, OUNoise, per_worker_noise_scale
+from shared.bus import AckedSender, LiveSet, blocking_publisher, open_session, payload_bytes
+from shared.config import RunConfig
+from shared.envs import make_env
+from shared.envs.success import SuccessRule
+from shared.keys import Keys
+from shared.messages import (
+    EpisodeMetrics,
+    EpisodeRecord,
+    ErrorReply,
+    ExperienceFragment,
+    NotModified,
+    Weights,
+    WeightsRequest,
+    decode_message,
+)
+from shared.nets import Actor, load_actor_arrays
+from shared.normalize import ObsStatsAccumulator, RunningMeanStd
+from shared.spec import run_spec
+
+
+def worker_seed(cfg: RunConfig, actor_id: str, worker_index: int) -> int:
+    return (cfg.seed * 1_000_003 + zlib.crc32(actor_id.encode()) * 1009 + worker_index) % (2**31 - 1)
+
+
+class Pacer:
+    """Keeps a loop at or below `rate` iterations per second (None: no limit)."""
+
+    def __init__(self, rate: float | None):
+        self.period = 1.0 / rate if rate else 0.0
+        self.next_t = time.monotonic()
+
+    def wait(self, stop: threading.Event) -> None:
+        if not self.period:
+            return
+        now = time.monotonic()
+        ahead = self.next_t - now
+        if ahead > 0.002:
+            stop.wait(ahead)
+        # Never bank more than a second of credit after a stall.
+        self.next_t = max(self.next_t, now - 1.0) + self.period
+
+
+class ActorWorker:
+    """The env loop of one worker; `run(stop)` until stopped, then flush and close."""
+
+    def __init__(self, cfg: RunConfig, actor_id: str, worker_index: int):
+        self.cfg = cfg
+        self.actor_id = actor_id
+        self.worker_index = worker_index
+        self.sender_id = f"{actor_id}.w{worker_index}"
+        self.log = logging.getLogger(f"der.actor.{self.sender_id}")
+        self.keys = Keys(cfg.run_id)
+        self.spec = run_spec(cfg)
+        self.seed = worker_seed(cfg, actor_id, worker_index)
+        self.rng = random.Random(self.seed)
+        self.np_rng = np.random.default_rng(self.seed)
+        a = cfg.actor
+        self.noise = OUNoise(
+            self.spec.act_dim,
+            theta=a.ou_theta,
+            sigma=a.ou_sigma,
+            scale=per_worker_noise_scale(a.noise_scale, worker_index, a.workers),
+            rng=self.np_rng,
+        )
+        self.policy = Actor(self.spec.obs_dim, self.spec.act_dim, tuple(cfg.learner.hidden))
+        self.norm = RunningMeanStd(self.spec.obs_dim, clip=cfg.learner.obs_clip)
+        self.version = -1
+        self.steps = 0
+        self.episodes = 0
+        self.successes = 0
+        self._last_sync_step = -(10**9)
+
+    # ---- transport helpers -------------------------------------------------------------------------
+    def _pick_shard(self) -> str | None:
+        live = self.shards.members()
+        return self.keys.shard_insert(int(self.rng.choice(live))) if live else None
+
+    def _sync_weights(self) -> None:
+        self._last_sync_step = self.steps
+        replies = self.session.get(
+            self.keys.weights, payload=WeightsRequest(have_version=self.version).encode(), timeout=2.0
+        )
+        for reply in replies:
+            if reply.ok is None:
+                continue
+            try:
+                msg = decode_message(
+                    payload_bytes(reply.ok),
+                    (Weights, NotModified, ErrorReply),
+                    None,
+                    self.cfg.bus.max_payload_bytes,
+                )
+                if isinstance(msg, Weights) and msg.version > self.version:
+                    load_actor_arrays(self.policy, dict(msg.arrays))
+                    self.norm = RunningMeanStd.from_dict(
+                        {"dim": self.spec.obs_dim, "clip": msg.obs_clip, "count": msg.obs_count,
+                         "mean": msg.obs_mean, "m2": msg.obs_m2}
+                    )  # fmt: skip
+                    self.version = msg.version
+            except ValueError as e:
+                self.log.warning("ignored a bad weights reply: %s", e)
+
+    def _act(self, obs: np.ndarray) -> np.ndarray:
+        if self.steps < self.cfg.actor.exploration_steps or self.version < 0:
+            return self.np_rng.uniform(-1.0, 1.0, self.spec.act_dim).astype(np.float32)
+        with torch.no_grad():
+            a = self.policy(torch.from_numpy(self.norm.normalize(obs)[None]))[0].numpy()
+        return np.clip(a + self.noise.sample(), -1.0, 1.0).astype(np.float32)
+
+    def _send_fragment(self, cols: dict[str, np.ndarray], stop: threading.Event) -> None:
+        self.sender.wait_capacity(stop)
+        key = self._pick_shard()
+        while key is None and not stop.is_set():
+            stop.wait(0.05)
+            key = self._pick_shard()
+        if key is None:
+            return
+        seq = self.sender.next_seq()
+        msg = ExperienceFragment(
+            sender=self.sender_id,
+            seq=seq,
+            worker=self.worker_index,
+            policy_version=self.version,
+            columns=cols,
+        )
+        self.sender.send(seq, msg.encode(), key, rekey=self._pick_shard)
+
+    def _end_episode(self, ep: dict[str, list], terminated: bool, truncated: bool, success: bool,
+                     obs_stats: ObsStatsAccumulator, ep_seed: int) -> None:  # fmt: skip
+        self.episodes += 1
+        ret = float(np.sum(ep["reward"]))
+        count, mean, m2 = obs_stats.take()
+        self.metrics_pub.put(
+            EpisodeMetrics(
+                actor_id=self.actor_id, worker=self.worker_index, episode_id=self.episodes,
+                episode_return=ret,
+                length=len(ep["reward"]), success=success, policy_version=self.version, obs_count=count,
+                obs_mean=np.asarray(mean, np.float64), obs_m2=np.asarray(m2, np.float64),
+            ).encode()
+        )  # fmt: skip
+        if success:
+            self.successes += 1
+            seq = self.sender.next_seq()
+            rec = EpisodeRecord(
+                sender=self.sender_id, seq=seq, actor_id=self.actor_id, worker=self.worker_index,
+                episode_id=self.episodes, policy_version=self.version, seed=ep_seed,
+                obs=np.asarray(ep["obs"], np.float32), action=np.asarray(ep["action"], np.float32),
+                reward=np.asarray(ep["reward"], np.float32), terminated=terminated, truncated=truncated,
+                success=True,
+            )  # fmt: skip
+            self.sender.send(seq, rec.encode(), self.keys.pool_episodes)
+
+    # ---- the loop ----------------------------------------------------------------------------------
+    def run(self, stop: threading.Event) -> None:
+        torch.set_num_threads(1)
+        env = make_env(self.cfg.env.id, **self.cfg.env.kwargs)
+        self.session = open_session(self.cfg.bus)
+        a = self.cfg.actor
+        self.sender = AckedSender(
+            self.session,
+            self.sender_id,
+            self.keys.ack(self.sender_id),
+            a.ack_timeout_s,
+            a.max_unacked,
+            a.max_attempts,
+        )
+        self.shards = LiveSet(self.session, self.keys, "replay")
+        self.metrics_pub = blocking_publisher(self.session, self.keys.episode_metrics)
+        token = self.session.liveliness().declare_token(self.keys.alive("worker", self.sender_id))
+        nstep = NStepAccumulator(a.n_step, a.gamma, self.spec.obs_dim, self.spec.act_dim)
+        frags = FragmentBuffer(a.sample_batch_size)
+        rule = SuccessRule(self.cfg.env.success, self.cfg.env.return_threshold)
+        obs_stats = ObsStatsAccumulator(self.spec.obs_dim)
+        self.log.info(
+            "worker %d started (seed %d, noise scale %.4g)", self.worker_index, self.seed, self.noise.scale
+        )
+        try:
+            while not stop.is_set() and not self.shards.members():
+                stop.wait(0.05)
+            ep_seed = self.seed * 7919 + self.episodes
+            obs, _ = env.reset(seed=ep_seed)
+            ep: dict[str, list] = {"obs": [obs], "action": [], "reward": []}
+            rule.reset()
+            self.noise.reset()
+            pace = Pacer(a.max_steps_per_s)
+            while not stop.is_set():
+                pace.wait(stop)
+                if self.steps - self._last_sync_step >= a.weight_sync_steps:
+                    self._sync_weights()
+                action = self._act(np.asarray(obs, np.float32))
+                next_obs, reward, terminated, truncated, info = env.step(action)
+                self.steps += 1
+                rule.update(reward, terminated, truncated, info)
+                ep["obs"].append(next_obs)
+                ep["action"].append(action)
+                ep["reward"].append(reward)
+                for frag in frags.add(nstep.push(obs, action, reward, next_obs, terminated, truncated)):
+                    self._send_fragment(frag, stop)
+                obs = next_obs
+                if terminated or truncated:
+                    obs_stats.add(np.asarray(ep["obs"], np.float64))
+                    self._end_episode(
+                        ep, bool(terminated), bool(truncated), rule.success(), obs_stats, ep_seed
+                    )
+                    ep_seed = self.seed * 7919 + self.episodes
+                    obs, _ = env.reset(seed=ep_seed)
+                    ep = {"obs": [obs], "action": [], "reward": []}
+                    rule.reset()
+                    self.noise.reset()
+                self.sender.poll()
+            rest = frags.flush()
+            live_key = self._pick_shard()
+            # At shutdown never wait for capacity: the shards may be stopping too.
+            if rest is not None and live_key is not None and self.sender.in_flight < a.max_unacked:
+                seq = self.sender.next_seq()
+                msg = ExperienceFragment(sender=self.sender_id, seq=seq, worker=self.worker_index,
+                                         policy_version=self.version, columns=rest)  # fmt: skip
+                self.sender.send(seq, msg.encode(), live_key)
+            if not self.sender.flush(timeout_s=1.5):
+                self.log.warning("%d messages unacknowledged at shutdown", self.sender.in_flight)
+            self.log.info("worker %d stopped: %d steps, %d episodes, %s", self.worker_index, self.steps,
+                          self.episodes, self.sender.counts)  # fmt: skip
+        finally:
+            token.undeclare()
+            self.metrics_pub.undeclare()
+            self.shards.close()
+            self.sender.close()
+            self.session.close()
+            env.close()
+
+
+def worker_process_main(cfg_json: str, actor_id: str, worker_index: int, stop: Any, log_level: str) -> None:
+    """Entry point of a spawned worker process."""
+    import signal
+
+    from shared.service import setup_logging
+
+    setup_logging(log_level)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides; it sets `stop`
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    cfg = RunConfig.model_validate_json(cfg_json)
+    ActorWorker(cfg, actor_id, worker_index).run(stop)
+
+
+__all__ = ["ActorWorker", "worker_process_main"]

@@ -1,0 +1,343 @@
+"""One prioritized replay shard with a demonstration zone (DER paper, Sec. III); pure numpy, no transport.
+
+Slot layout: the demonstration zone is slots [0, zone_capacity), the agent ring is the rest.
+- DER off: the zone is exactly the preloaded human demos, kept for good; the agent ring gets the rest.
+- DER on: the zone has a fixed capacity (demo_capacity) and is a FIFO over transitions. Human demos enter
+  first; pool episodes (add_demo_episode) then evict the oldest zone transitions. With
+  protect_human_demos the human demos are pinned at the front of the zone and the FIFO runs over the
+  remaining slots; without it they are simply the oldest and go first (the paper's behaviour).
+Every written slot gets the current max priority (the authors' code left stale priorities on refreshed
+demo slots, see FACTS.md) and a fresh uid, so a priority update for an overwritten slot is ignored.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from services.replay.sumtree import SumTree
+from shared.transitions import (
+    COLUMNS,
+    SOURCE_AGENT,
+    SOURCE_HUMAN,
+    SOURCE_NAMES,
+    SOURCE_POOL,
+    column_shapes,
+    concat_columns,
+)
+
+EMPTY_UID = -1
+SOURCES = (SOURCE_AGENT, SOURCE_HUMAN, SOURCE_POOL)
+
+
+class ReplayShard:
+    """Proportional prioritized replay (Schaul et al. 2016) over agent data plus a demonstration zone."""
+
+    def __init__(
+        self,
+        *,
+        capacity: int,
+        obs_dim: int,
+        act_dim: int,
+        demo_capacity: int,
+        der_enabled: bool,
+        alpha: float = 0.5,
+        beta: float = 0.4,
+        eps: float = 1e-6,
+        protect_human_demos: bool = False,
+        seed: int | None = None,
+    ) -> None:
+        _check_int("capacity", capacity, low=2)
+        _check_int("obs_dim", obs_dim, low=1)
+        _check_int("act_dim", act_dim, low=1)
+        # demo_capacity is the DER zone size; without DER it is unused (the zone is sized by the demos).
+        if der_enabled:
+            _check_int("demo_capacity", demo_capacity, low=1, high=capacity // 2)
+        else:
+            _check_int("demo_capacity", demo_capacity, low=0)
+        if not (np.isfinite(alpha) and alpha >= 0):
+            raise ValueError(f"alpha must be finite and >= 0, got {alpha!r}")
+        if not (np.isfinite(eps) and eps > 0):
+            raise ValueError(f"eps must be finite and > 0 (keeps every stored row sampleable), got {eps!r}")
+        self.capacity = int(capacity)
+        self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
+        self.der_enabled = bool(der_enabled)
+        # Without DER the demos are permanent anyway, so protection only matters (and is only kept) with DER.
+        self.protect_human_demos = bool(protect_human_demos) and self.der_enabled
+        self.alpha, self.eps = float(alpha), float(eps)
+        self.set_beta(beta)
+        self.rng = np.random.default_rng(seed)
+        self.max_priority = 1.0
+
+        self._shapes = column_shapes(self.obs_dim, self.act_dim)
+        self._data = {k: np.zeros((self.capacity, *s), dtype=np.float32) for k, s in self._shapes.items()}
+        self.source = np.full(self.capacity, SOURCE_AGENT, dtype=np.uint8)
+        self.uid = np.full(self.capacity, EMPTY_UID, dtype=np.int64)
+        self._tree = SumTree(self.capacity)
+        self._next_uid = 0
+        self._size = 0
+
+        # DER off: the zone is sized by load_human_demos (0 until then); DER on: fixed at demo_capacity.
+        self._zone_capacity = int(demo_capacity) if self.der_enabled else 0
+        self._zone_pinned = 0
+        self._zone_ptr = 0
+        self._agent_ptr = 0
+        self._demos_loaded = False
+        self.human_episodes_dropped = 0
+        self.refreshes = 0
+        self.inserted = {name: 0 for name in SOURCE_NAMES.values()}
+
+    # ----------------------------------------------------------------------------------------- writing
+    def load_human_demos(self, episodes: list[dict[str, np.ndarray]]) -> None:
+        """Preload human demonstration episodes (already n-step) into the zone; once, before any add.
+
+        DER on without protection: if the episodes exceed the zone, the newest whole episodes that fit
+        are kept (the oldest are dropped, as the FIFO would have evicted them first) and the number
+        dropped is reported in stats(); the newest episode alone not fitting raises.
+        """
+        if self._demos_loaded or self._size:
+            raise ValueError("load_human_demos must be called once, before any other data is added")
+        checked = [self._check_columns(ep, f"human demo episode {i}") for i, ep in enumerate(episodes)]
+        for i, (_, n) in enumerate(checked):
+            if n == 0:
+                raise ValueError(f"human demo episode {i} has no transitions")
+        lengths = [n for _, n in checked]
+        total = sum(lengths)
+        if not self.der_enabled:
+            if total > self.capacity // 2:
+                raise ValueError(
+                    f"human demos hold {total} transitions, more than capacity // 2 = {self.capacity // 2}"
+                )
+            self._zone_capacity = total
+        elif self.protect_human_demos:
+            room = self._zone_capacity - total
+            if checked and room < max(lengths):
+                raise ValueError(
+                    f"protected human demos hold {total} transitions; the zone of {self._zone_capacity} "
+                    f"must keep room for one more episode of {max(lengths)} (the longest demo)"
+                )
+        else:
+            keep, used = 0, 0
+            for n in reversed(lengths):
+                if used + n > self._zone_capacity:
+                    break
+                keep, used = keep + 1, used + n
+            if checked and keep == 0:
+                raise ValueError(
+                    f"newest human demo episode has {lengths[-1]} transitions, "
+                    f"more than the zone capacity {self._zone_capacity}"
+                )
+            self.human_episodes_dropped = len(checked) - keep
+            checked = checked[len(checked) - keep :]
+        self._demos_loaded = True
+        if not checked:
+            return
+        columns = concat_columns([c for c, _ in checked])
+        n = sum(n for _, n in checked)
+        slots = np.arange(n, dtype=np.int64)
+        self._write(slots, columns, SOURCE_HUMAN)
+        if self.der_enabled and self.protect_human_demos:
+            self._zone_pinned = n
+        elif self.der_enabled:
+            self._zone_ptr = n % self._zone_capacity
+
+    def add(self, columns: dict[str, np.ndarray]) -> None:
+        """Agent transitions into the agent ring, overwriting the oldest; new rows get max priority."""
+        columns, n = self._check_columns(columns, "add")
+        self._demos_loaded = True  # the zone size is fixed from now on
+        ring = self.agent_capacity
+        if n > ring:  # earlier rows would be overwritten by later ones within this very call
+            columns = {k: v[n - ring :] for k, v in columns.items()}
+            self.inserted["agent"] += n - ring
+            n = ring
+        slots = self._zone_capacity + (self._agent_ptr + np.arange(n, dtype=np.int64)) % ring
+        self._agent_ptr = (self._agent_ptr + n) % ring
+        self._write(slots, columns, SOURCE_AGENT)
+
+    def add_demo_episode(self, columns: dict[str, np.ndarray], source: int = SOURCE_POOL) -> None:
+        """One whole demo episode (DER refresh) into the zone FIFO, evicting its oldest unpinned rows."""
+        if not self.der_enabled:
+            raise ValueError("add_demo_episode needs der_enabled=True (without DER the zone is fixed)")
+        if source not in SOURCE_NAMES:
+            raise ValueError(f"source must be one of {sorted(SOURCE_NAMES)}, got {source!r}")
+        columns, n = self._check_columns(columns, "add_demo_episode")
+        writable = self._zone_capacity - self._zone_pinned
+        if n == 0:
+            raise ValueError("add_demo_episode: the episode has no transitions")
+        if n > writable:
+            raise ValueError(
+                f"demo episode has {n} transitions, more than the {writable} writable zone slots "
+                f"(zone {self._zone_capacity}, pinned {self._zone_pinned})"
+            )
+        self._demos_loaded = True
+        slots = self._zone_pinned + (self._zone_ptr + np.arange(n, dtype=np.int64)) % writable
+        self._zone_ptr = (self._zone_ptr + n) % writable
+        self._write(slots, columns, int(source))
+        self.refreshes += 1
+
+    def _write(self, slots: np.ndarray, columns: dict[str, np.ndarray], source: int) -> None:
+        for k in COLUMNS:
+            self._data[k][slots] = columns[k]
+        self._size += int(np.count_nonzero(self.uid[slots] == EMPTY_UID))
+        self.source[slots] = source
+        self.uid[slots] = np.arange(self._next_uid, self._next_uid + slots.size, dtype=np.int64)
+        self._next_uid += slots.size
+        self._tree.update(slots, np.full(slots.size, self.max_priority**self.alpha))
+        self.inserted[SOURCE_NAMES[source]] += slots.size
+
+    def _check_columns(self, columns: dict[str, np.ndarray], what: str) -> tuple[dict[str, np.ndarray], int]:
+        missing = [k for k in COLUMNS if k not in columns]
+        if missing:
+            raise ValueError(f"{what}: missing columns {missing}")
+        n = int(np.shape(columns["reward"])[0]) if np.ndim(columns["reward"]) else -1
+        out = {}
+        for k in COLUMNS:
+            v = np.asarray(columns[k], dtype=np.float32)
+            expected = (n, *self._shapes[k])
+            if v.shape != expected:
+                raise ValueError(f"{what}: column {k!r} has shape {v.shape}, expected {expected}")
+            if not np.isfinite(v).all():
+                raise ValueError(f"{what}: column {k!r} holds NaN or inf")
+            out[k] = v
+        return out, n
+
+    # ---------------------------------------------------------------------------------------- sampling
+    def sample(self, batch_size: int, rng: np.random.Generator | None = None) -> dict[str, np.ndarray]:
+        """Proportional stratified sample: one uniform draw in each of batch_size equal segments of the total.
+
+        weights are the IS weights (N * P(i))**-beta divided by the largest weight any stored transition
+        could get (that of the minimum priority), so all weights are <= 1.
+        """
+        _check_int("batch_size", batch_size, low=1)
+        if self._size == 0:
+            raise ValueError("cannot sample from an empty replay shard")
+        rng = self.rng if rng is None else rng
+        total = self._tree.total()
+        segment = total / batch_size
+        prefix = (np.arange(batch_size) + rng.random(batch_size)) * segment
+        idx = self._tree.find_prefixsum(prefix)
+        leaf = self._tree.values(idx)
+        probabilities = leaf / total
+        # (N P(i))^-b / (N P_min)^-b = (leaf_i / leaf_min)^-b
+        weights = (leaf / self._tree.min()) ** (-self.beta)
+        batch = {k: self._data[k][idx] for k in COLUMNS}
+        batch.update(
+            indices=idx,
+            uids=self.uid[idx],
+            weights=weights.astype(np.float32),
+            source=self.source[idx],
+            probabilities=probabilities,
+        )
+        return batch
+
+    def update_priorities(self, indices: np.ndarray, uids: np.ndarray, priorities: np.ndarray) -> int:
+        """Set priorities (|TD error|) where the slot still holds the sampled transition; returns count."""
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        uid = np.asarray(uids, dtype=np.int64).reshape(-1)
+        prio = np.asarray(priorities, dtype=np.float64).reshape(-1)
+        if not (idx.size == uid.size == prio.size):
+            raise ValueError(
+                f"update_priorities: {idx.size} indices, {uid.size} uids, {prio.size} priorities"
+            )
+        if idx.size == 0:
+            return 0
+        if idx.min() < 0 or idx.max() >= self.capacity:
+            raise ValueError(f"update_priorities: indices must lie in [0, {self.capacity})")
+        if not np.isfinite(prio).all():
+            raise ValueError("update_priorities: priorities hold NaN or inf")
+        if prio.min() < 0:
+            raise ValueError(f"update_priorities: priorities must be >= 0, got {prio.min()}")
+        live = (self.uid[idx] == uid) & (uid != EMPTY_UID)
+        applied = int(np.count_nonzero(live))
+        if applied:
+            p = prio[live] + self.eps
+            self._tree.update(idx[live], p**self.alpha)
+            self.max_priority = max(self.max_priority, float(p.max()))
+        return applied
+
+    def set_beta(self, beta: float) -> None:
+        """Set the IS exponent (for annealing towards 1)."""
+        if not (np.isfinite(beta) and 0 <= beta <= 1):
+            raise ValueError(f"beta must lie in [0, 1], got {beta!r}")
+        self.beta = float(beta)
+
+    # ------------------------------------------------------------------------------------------- state
+    @property
+    def size(self) -> int:
+        """Occupied slots."""
+        return self._size
+
+    @property
+    def agent_capacity(self) -> int:
+        """Slots of the agent ring."""
+        return self.capacity - self._zone_capacity
+
+    def stats(self) -> dict:
+        """Sizes, zone occupancy by source, insert totals, refreshes and max priority."""
+        zone_uid = self.uid[: self._zone_capacity]
+        zone_src = self.source[: self._zone_capacity][zone_uid != EMPTY_UID]
+        counts = np.bincount(zone_src, minlength=3)
+        zone_size = int(zone_src.size)
+        return {
+            "size": self._size,
+            "capacity": self.capacity,
+            "agent_size": self._size - zone_size,
+            "agent_capacity": self.agent_capacity,
+            "zone_size": zone_size,
+            "zone_capacity": self._zone_capacity,
+            "zone_pinned": self._zone_pinned,
+            "zone_by_source": {SOURCE_NAMES[s]: int(counts[s]) for s in SOURCES},
+            "inserted": dict(self.inserted),
+            "inserted_total": sum(self.inserted.values()),
+            "human_episodes_dropped": self.human_episodes_dropped,
+            "refreshes": self.refreshes,
+            "max_priority": self.max_priority,
+        }
+
+
+class RefreshSchedule:
+    """When a shard should pull a pool episode: every interval_transitions inserted and/or interval_s seconds.
+
+    Due as soon as either set interval has elapsed since the last mark (or since start_inserted/start_s);
+    pass start_s=time.monotonic() at start, else the time interval counts from 0.
+    """
+
+    def __init__(
+        self,
+        interval_transitions: int | None = None,
+        interval_s: float | None = None,
+        *,
+        start_inserted: int = 0,
+        start_s: float = 0.0,
+    ) -> None:
+        if interval_transitions is None and interval_s is None:
+            raise ValueError("RefreshSchedule needs interval_transitions or interval_s (or both)")
+        if interval_transitions is not None:
+            _check_int("interval_transitions", interval_transitions, low=1)
+        if interval_s is not None and not (np.isfinite(interval_s) and interval_s > 0):
+            raise ValueError(f"interval_s must be finite and > 0, got {interval_s!r}")
+        self.interval_transitions = interval_transitions
+        self.interval_s = interval_s
+        self.last_inserted = int(start_inserted)
+        self.last_s = float(start_s)
+
+    def due(self, inserted_total: int, now_s: float) -> bool:
+        """True when a refresh should happen now."""
+        by_count = (
+            self.interval_transitions is not None
+            and inserted_total - self.last_inserted >= self.interval_transitions
+        )
+        by_time = self.interval_s is not None and now_s - self.last_s >= self.interval_s
+        return by_count or by_time
+
+    def mark(self, inserted_total: int, now_s: float) -> None:
+        """Record that a refresh happened (or was attempted) at this point."""
+        self.last_inserted = int(inserted_total)
+        self.last_s = float(now_s)
+
+
+def _check_int(name: str, value: object, *, low: int, high: int | None = None) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"{name} must be an integer, got {value!r}")
+    if value < low or (high is not None and value > high):
+        limit = f">= {low}" if high is None else f"in [{low}, {high}]"
+        raise ValueError(f"{name} must be {limit}, got {value}")

@@ -1,0 +1,190 @@
+"""Replay shard service: acknowledged inserts, prioritized sampling, priority updates, DER refresh."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import zenoh
+
+from services.actor.rollout import nstep_episode
+from services.replay.buffer import RefreshSchedule, ReplayShard
+from services.replay.structures import demos_for_shard
+from shared.bus import Dedup, blocking_publisher, payload_bytes
+from shared.config import RunConfig
+from shared.messages import (
+    Ack,
+    Empty,
+    EpisodeRecord,
+    EpisodeRequest,
+    ErrorReply,
+    ExperienceFragment,
+    Message,
+    PriorityUpdate,
+    RunSpec,
+    SampleBatch,
+    SampleRequest,
+    decode_message,
+    peek_sender,
+)
+from shared.service import Service
+from shared.spec import demo_capacity, human_demos
+from shared.transitions import SOURCE_POOL
+from shared.wire import WireError
+
+
+class ReplayService(Service):
+    role = "replay"
+
+    def __init__(self, cfg: RunConfig, spec: RunSpec, shard_id: int):
+        super().__init__(cfg, str(shard_id), spec)
+        if not 0 <= shard_id < cfg.replay.num_shards:
+            raise ValueError(f"shard id {shard_id} not in 0..{cfg.replay.num_shards - 1} (replay.num_shards)")
+        self.shard_id = shard_id
+        self.shard = ReplayShard(
+            capacity=cfg.replay.shard_capacity,
+            obs_dim=spec.obs_dim,
+            act_dim=spec.act_dim,
+            demo_capacity=demo_capacity(cfg),
+            der_enabled=cfg.der.enabled,
+            alpha=cfg.replay.alpha,
+            beta=cfg.replay.beta,
+            eps=cfg.replay.eps,
+            protect_human_demos=cfg.replay.protect_human_demos,
+            seed=cfg.seed * 1000 + 17 + shard_id,
+        )
+        self.dedup = Dedup()
+        self._ack_pubs: dict[str, Any] = {}
+        self._priority_sub_key = self.keys.shard_priorities(shard_id)
+        self.schedule = (
+            RefreshSchedule(cfg.der.refresh_interval, cfg.der.refresh_interval_s, start_s=time.monotonic())
+            if cfg.der.enabled
+            else None
+        )
+        self._refresh_in_flight = False
+        self.demo_ids = self._preload_demos()
+
+    def _preload_demos(self) -> list[int]:
+        r = self.cfg.replay
+        if r.structure == "none":
+            return []
+        episodes = human_demos(self.cfg)
+        ids = demos_for_shard(r.structure, self.shard_id, r.num_shards, len(episodes))
+        a = self.cfg.actor
+        cols = [
+            nstep_episode(e["obs"], e["action"], e["reward"], e["terminated"], a.n_step, a.gamma)
+            for e in (episodes[i] for i in ids)
+        ]
+        self.shard.load_human_demos(cols)
+        self.log.info("preloaded human demos %s (%s)", ids, r.structure)
+        return ids
+
+    def setup(self) -> None:
+        self.subscribe(self.keys.shard_insert(self.shard_id), "insert")
+        self.subscribe(self._priority_sub_key, "priorities")
+        self.queryable(self.keys.shard_sample(self.shard_id), "sample")
+
+    # ---- inserts (acknowledged) --------------------------------------------------------------------
+    def _ack(self, sender: str, accepted: list[int], rejected: list[tuple[int, str]]) -> None:
+        pub = self._ack_pubs.get(sender)
+        if pub is None:
+            pub = self._ack_pubs[sender] = self.declare(
+                blocking_publisher(self.session, self.keys.ack(sender))
+            )
+        pub.put(Ack(receiver=f"replay/{self.shard_id}", accepted=accepted, rejected=rejected).encode())
+
+    def on_insert(self, payload: bytes) -> None:
+        try:
+            frag = self.decode(payload, ExperienceFragment)
+        except WireError as e:
+            sender, seq = peek_sender(payload)
+            if sender is not None:
+                self._ack(sender, [], [(seq, str(e))])
+            raise
+        if self.dedup.seen(frag.sender, frag.seq):
+            self.counters["duplicates"] += 1
+        else:
+            self.shard.add(frag.columns)
+            self.counters["fragments_inserted"] += 1
+        self._ack(frag.sender, [frag.seq], [])
+
+    # ---- sampling and priorities -------------------------------------------------------------------
+    def on_sample(self, payload: bytes, query: zenoh.Query) -> Message:
+        req = self.decode(payload, SampleRequest)
+        if self.shard.size == 0:
+            return Empty(reason="shard is empty")
+        s = self.shard.sample(req.batch_size)
+        self.counters["batches_sampled"] += 1
+        return SampleBatch(
+            shard_id=self.shard_id,
+            indices=s["indices"],
+            uids=s["uids"],
+            weights=s["weights"],
+            source=s["source"],
+            columns={k: s[k] for k in ("obs", "action", "reward", "next_obs", "done", "discount")},
+        )
+
+    def on_priorities(self, payload: bytes) -> None:
+        upd = self.decode(payload, PriorityUpdate)
+        if upd.shard_id != self.shard_id:
+            raise WireError("priority_update.shard_id", f"{upd.shard_id} sent to shard {self.shard_id}")
+        try:
+            applied = self.shard.update_priorities(upd.indices, upd.uids, upd.priorities)
+        except ValueError as e:
+            raise WireError("priority_update", str(e)) from None
+        self.counters["priorities_applied"] += applied
+        self.counters["priorities_stale"] += len(upd.indices) - applied
+
+    # ---- DER refresh from the pool -----------------------------------------------------------------
+    def tick(self) -> bool:
+        if self.schedule is None or self._refresh_in_flight:
+            return False
+        inserted = self.shard.inserted["agent"]
+        now = time.monotonic()
+        if not self.schedule.due(inserted, now):
+            return False
+        self.schedule.mark(inserted, now)
+        self._refresh_in_flight = True
+        inbox = self.inbox
+        self.session.get(
+            self.keys.pool_sample,
+            handler=zenoh.handlers.Callback(
+                lambda r: inbox.put("pool_reply", r), lambda: inbox.put("pool_done", None)
+            ),
+            payload=EpisodeRequest().encode(),
+            timeout=5.0,
+        )
+        self.counters["refresh_requests"] += 1
+        return True
+
+    def on_pool_done(self, _: Any) -> None:
+        self._refresh_in_flight = False
+
+    def on_pool_reply(self, reply: Any) -> None:
+        if reply.ok is None:
+            self.counters["refresh_errors"] += 1
+            self.log.debug("pool query failed: %s", payload_bytes(reply.err))
+            return
+        msg = decode_message(
+            payload_bytes(reply.ok),
+            (EpisodeRecord, Empty, ErrorReply),
+            self.spec,
+            self.cfg.bus.max_payload_bytes,
+        )
+        if isinstance(msg, Empty):
+            self.counters["refresh_pool_empty"] += 1
+            return
+        if isinstance(msg, ErrorReply):
+            self.counters["refresh_errors"] += 1
+            self.log.warning("pool refused an episode request: %s: %s", msg.field, msg.reason)
+            return
+        a = self.cfg.actor
+        cols = nstep_episode(msg.obs, msg.action, msg.reward, msg.terminated, a.n_step, a.gamma)
+        self.shard.add_demo_episode(cols, source=SOURCE_POOL)
+        self.counters["refreshes"] += 1
+
+    def stats(self) -> dict[str, Any]:
+        data = super().stats()
+        data["shard"] = self.shard.stats()
+        data["human_demo_ids"] = self.demo_ids
+        return data

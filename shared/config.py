@@ -1,0 +1,255 @@
+"""Run configuration: YAML files in configs/, validated by pydantic; every field has a one-line doc."""
+
+from __future__ import annotations
+
+import secrets
+import time
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+STRUCTURES = ("none", "one_shot_all", "all_shots_all", "one_shot_each")
+
+
+class Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class EnvConfig(Section):
+    id: str = Field("point-insertion", description="gymnasium env id or alias (point-insertion)")
+    kwargs: dict[str, Any] = Field(default_factory=dict, description="keyword arguments for gymnasium.make")
+    success: Literal["auto", "info", "terminated", "return_threshold"] = Field(
+        "auto",
+        description="success rule: info['is_success'] (auto when set), terminated-not-truncated, or return",
+    )
+    return_threshold: float | None = Field(
+        None, description="episode return counted as success (return_threshold)"
+    )
+
+    @model_validator(mode="after")
+    def _threshold(self) -> EnvConfig:
+        if self.success == "return_threshold" and self.return_threshold is None:
+            raise ValueError("env.return_threshold must be set when env.success is 'return_threshold'")
+        return self
+
+
+class ReplayConfig(Section):
+    num_shards: int = Field(2, ge=1, le=256, description="number of replay shards (paper: 6)")
+    capacity_total: int = Field(
+        2_000_000, ge=100, description="transitions over all shards (paper: 2,000,000)"
+    )
+    alpha: float = Field(0.5, ge=0.0, le=1.0, description="PER priority exponent")
+    beta: float = Field(0.4, ge=0.0, le=1.0, description="PER importance-sampling exponent")
+    eps: float = Field(1e-6, gt=0.0, description="added to |TD error| so no priority is zero")
+    demo_fraction: float = Field(0.01, gt=0.0, lt=0.5, description="demo zone size as a fraction of a shard")
+    structure: Literal["none", "one_shot_all", "all_shots_all", "one_shot_each"] = Field(
+        "none", description="how human demos are preloaded into the shards (paper Sec. 3.2)"
+    )
+    protect_human_demos: bool = Field(False, description="DER on: never evict human demos from the zone")
+
+    @property
+    def shard_capacity(self) -> int:
+        return self.capacity_total // self.num_shards
+
+
+class DemosConfig(Section):
+    source: Literal["scripted"] = Field("scripted", description="where human demos come from")
+    count: int = Field(6, ge=1, le=1000, description="number of human demos (paper: 6)")
+    seed: int = Field(12345, description="seed of the demo episodes")
+
+
+class DERConfig(Section):
+    enabled: bool = Field(
+        True, description="Dynamic Experience Replay on: refresh the demo zones from the pool"
+    )
+    refresh_interval: int | None = Field(
+        5000, ge=1, description="inserted transitions per shard between two zone refreshes"
+    )
+    refresh_interval_s: float | None = Field(None, gt=0, description="or: seconds between two zone refreshes")
+
+    @model_validator(mode="after")
+    def _some_interval(self) -> DERConfig:
+        if self.enabled and self.refresh_interval is None and self.refresh_interval_s is None:
+            raise ValueError("der.refresh_interval or der.refresh_interval_s must be set when der.enabled")
+        return self
+
+
+class PoolConfig(Section):
+    capacity_episodes: int = Field(1000, ge=1, description="successful episodes held (oldest dropped first)")
+    capacity_transitions: int = Field(1_000_000, ge=1, description="transitions held over all episodes")
+
+
+class ActorConfig(Section):
+    workers: int = Field(2, ge=1, le=512, description="env worker processes per actor service")
+    sample_batch_size: int = Field(
+        50, ge=1, le=10_000, description="transitions per fragment sent to a shard"
+    )
+    n_step: int = Field(3, ge=1, le=100, description="n of the n-step returns (computed on the worker)")
+    gamma: float = Field(0.99, gt=0.0, le=1.0, description="discount factor")
+    weight_sync_steps: int = Field(
+        400, ge=1, description="a worker pulls new weights at most every N of its steps"
+    )
+    noise_scale: float = Field(
+        0.1, ge=0.0, description="OU noise scale before the per-worker 0.4^(1+7i/(N-1))"
+    )
+    ou_theta: float = Field(0.15, ge=0.0, description="OU mean reversion")
+    ou_sigma: float = Field(0.2, ge=0.0, description="OU diffusion")
+    exploration_steps: int = Field(
+        1000, ge=0, description="uniform random actions for a worker's first steps"
+    )
+    max_steps_per_s: float | None = Field(
+        None, gt=0.0, description="cap on each worker's env steps per second (leave CPU to the learner)"
+    )
+    ack_timeout_s: float = Field(2.0, gt=0.0, description="resend an unacknowledged message after this long")
+    max_unacked: int = Field(64, ge=1, description="messages in flight before the worker waits for acks")
+    max_attempts: int = Field(5, ge=1, description="sends of one message before it is counted dropped")
+
+
+class LearnerConfig(Section):
+    hidden: list[int] = Field(default_factory=lambda: [64, 64], description="hidden layer sizes of both nets")
+    actor_lr: float = Field(1e-3, gt=0.0, description="Adam learning rate of the actor")
+    critic_lr: float = Field(1e-3, gt=0.0, description="Adam learning rate of the critic")
+    actor_loss_coeff: float = Field(0.1, gt=0.0, description="actor loss coefficient (paper appendix)")
+    critic_loss_coeff: float = Field(1.0, gt=0.0, description="critic loss coefficient")
+    huber_delta: float = Field(1.0, gt=0.0, description="Huber loss threshold of the critic")
+    target_update_samples: int = Field(50_000, ge=1, description="hard target update every N trained samples")
+    l2_reg: float = Field(1e-6, ge=0.0, description="l2 regularisation of both nets")
+    train_batch_size: int = Field(512, ge=1, le=65_536, description="transitions per learner update")
+    learning_starts: int = Field(50_000, ge=1, description="transitions in replay before training starts")
+    requests_in_flight: int = Field(2, ge=1, le=64, description="sample queries kept outstanding")
+    max_replay_ratio: float | None = Field(
+        None, gt=0.0, description="cap on trained samples per env step (None: train as fast as possible)"
+    )
+    min_iter_time_s: float = Field(20.0, gt=0.0, description="an iteration closes after at least this long")
+    publish_every_updates: int = Field(20, ge=1, description="new weight version every N updates")
+    checkpoint_every_iters: int = Field(
+        10, ge=1, description="checkpoint every K iterations (and at the end)"
+    )
+    obs_clip: float = Field(5.0, gt=0.0, description="normalised observations are clipped to +-this")
+    torch_threads: int = Field(1, ge=1, description="torch threads of the learner")
+
+
+class StopConfig(Section):
+    success_rate: float | None = Field(0.9, ge=0.0, le=1.0, description="stop when an iteration reaches this")
+    min_episodes: int = Field(
+        10, ge=1, description="episodes an iteration needs before its success rate counts"
+    )
+    iterations: int | None = Field(None, ge=1, description="stop after this many iterations")
+    time_s: float | None = Field(None, gt=0.0, description="stop after this many seconds of training")
+
+
+class BusConfig(Section):
+    mode: Literal["peer", "client"] = Field("peer", description="Zenoh session mode")
+    hub: str | None = Field(
+        "tcp/127.0.0.1:7447",
+        description="well-known endpoint: the first service to start listens on it, every service connects",
+    )
+    listen: list[str] = Field(default_factory=list, description="extra Zenoh listen endpoints")
+    connect: list[str] = Field(default_factory=list, description="extra Zenoh connect endpoints")
+    multicast: bool = Field(False, description="Zenoh multicast scouting (off: explicit endpoints only)")
+    lease_ms: int = Field(3000, ge=500, description="Zenoh link lease; a silent peer is dropped after it")
+    max_payload_bytes: int = Field(64 * 1024 * 1024, ge=1024, description="largest message a service accepts")
+
+
+class RunConfig(Section):
+    run_id: str = Field("", description="run name; keys live under der/<run_id>/ (empty: generated)")
+    seed: int = Field(0, description="base seed of the run")
+    out_dir: str = Field("runs", description="parent folder of the run directory")
+    env: EnvConfig = Field(default_factory=EnvConfig)
+    replay: ReplayConfig = Field(default_factory=ReplayConfig)
+    demos: DemosConfig = Field(default_factory=DemosConfig)
+    der: DERConfig = Field(default_factory=DERConfig)
+    pool: PoolConfig = Field(default_factory=PoolConfig)
+    actor: ActorConfig = Field(default_factory=ActorConfig)
+    learner: LearnerConfig = Field(default_factory=LearnerConfig)
+    stop: StopConfig = Field(default_factory=StopConfig)
+    bus: BusConfig = Field(default_factory=BusConfig)
+
+    @property
+    def run_dir(self) -> Path:
+        return Path(self.out_dir) / self.run_id
+
+
+class ConfigError(ValueError):
+    """A config that does not validate; the message names every bad key."""
+
+
+def _format_errors(e: ValidationError) -> str:
+    lines = []
+    for err in e.errors():
+        key = ".".join(str(x) for x in err["loc"]) or "(root)"
+        lines.append(f"  {key}: {err['msg']} (got {err.get('input')!r})")
+    return "invalid config:\n" + "\n".join(lines)
+
+
+def parse_override(item: str) -> tuple[list[str], Any]:
+    """'a.b=value' -> (['a', 'b'], YAML-parsed value)."""
+    if "=" not in item:
+        raise ConfigError(f"--set {item!r}: expected key=value")
+    key, raw = item.split("=", 1)
+    parts = [p for p in key.strip().split(".") if p]
+    if not parts:
+        raise ConfigError(f"--set {item!r}: empty key")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError as err:
+        raise ConfigError(f"--set {key}: value {raw!r} is not valid YAML ({err})") from None
+    return parts, value
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """Apply dotted key=value overrides to a nested dict (new dict)."""
+    out = yaml.safe_load(yaml.safe_dump(data)) or {}
+    for item in overrides:
+        parts, value = parse_override(item)
+        node = out
+        for p in parts[:-1]:
+            nxt = node.setdefault(p, {})
+            if not isinstance(nxt, dict):
+                raise ConfigError(f"--set {'.'.join(parts)}: {p} is not a section")
+            node = nxt
+        node[parts[-1]] = value
+    return out
+
+
+def new_run_id() -> str:
+    return time.strftime("%Y%m%d-%H%M%S") + "-" + secrets.token_hex(2)
+
+
+def load_config(
+    path: str | Path | None, overrides: list[str] | None = None, generate_run_id: bool = True
+) -> RunConfig:
+    """Load a YAML config, apply --set overrides, validate; fills run_id when empty."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"config file {str(p)!r} does not exist")
+        try:
+            data = yaml.safe_load(p.read_text()) or {}
+        except yaml.YAMLError as err:
+            raise ConfigError(f"{p}: not valid YAML ({err})") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"{p}: top level must be a mapping, got {type(data).__name__}")
+    data = apply_overrides(data, overrides or [])
+    try:
+        cfg = RunConfig.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(_format_errors(e)) from None
+    if not cfg.run_id and generate_run_id:
+        cfg.run_id = new_run_id()
+    if not cfg.run_id:
+        return cfg
+    from shared.keys import check_token
+
+    try:
+        check_token(cfg.run_id, "run_id")
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+    return cfg
+
+
+def config_to_yaml(cfg: RunConfig) -> str:
+    return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)

@@ -1,0 +1,60 @@
+"""Environments for der: registration of point-insertion and a validating ``make_env``.
+
+Importing this package registers ``der/PointInsertion-v0`` with gymnasium (once).
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+from gymnasium import spaces
+
+POINT_INSERTION_ID = "der/PointInsertion-v0"
+
+# Short names accepted by make_env (and so by configs) for registered gymnasium ids.
+ALIASES: dict[str, str] = {
+    "point-insertion": POINT_INSERTION_ID,
+    "point_insertion": POINT_INSERTION_ID,
+}
+
+
+def _register() -> None:
+    if POINT_INSERTION_ID not in gym.envs.registry:
+        gym.register(
+            id=POINT_INSERTION_ID,
+            entry_point="shared.envs.point_insertion:PointInsertionEnv",
+            # The env truncates itself at its max_episode_steps kwarg, so no TimeLimit wrapper here.
+            max_episode_steps=None,
+        )
+
+
+_register()
+
+
+def resolve_env_id(env_id: str) -> str:
+    """Map a short alias to its gymnasium id; registered ids pass through unchanged."""
+    return ALIASES.get(env_id, env_id)
+
+
+def make_env(env_id: str, **kwargs) -> gym.Env:
+    """Make an env by alias or gymnasium id; its observation and action spaces must be 1-D Boxes.
+
+    Raises ValueError for an unknown id or for spaces der cannot handle (DDPG needs continuous 1-D actions).
+    """
+    gym_id = resolve_env_id(env_id)
+    if gym_id not in gym.envs.registry:
+        raise ValueError(
+            f"unknown environment {env_id!r}: not an alias ({', '.join(sorted(ALIASES))}) "
+            "nor a registered gymnasium id"
+        )
+    env = gym.make(gym_id, **kwargs)
+    for what, space in (("observation", env.observation_space), ("action", env.action_space)):
+        if not isinstance(space, spaces.Box) or len(space.shape) != 1:
+            env.close()
+            raise ValueError(
+                f"environment {gym_id!r} has {what} space {space}; der needs a 1-D gymnasium.spaces.Box "
+                f"{what} space (continuous control)"
+            )
+    return env
+
+
+__all__ = ["ALIASES", "POINT_INSERTION_ID", "make_env", "resolve_env_id"]

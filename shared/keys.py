@@ -1,0 +1,95 @@
+"""Every Zenoh key expression der uses; nothing else in the code spells "der/...".
+
+All keys live under der/<run_id>/ so several runs can share one Zenoh network.
+"""
+
+from __future__ import annotations
+
+import re
+
+ROOT = "der"
+_SAFE = re.compile(r"^[A-Za-z0-9_.\-]+$")
+ROLES = ("actor", "replay", "pool", "learner", "launcher")
+
+
+def check_token(value: str, what: str) -> str:
+    """Key chunks must not contain key-expression syntax (/, *, $, #, ?)."""
+    if not _SAFE.match(value):
+        raise ValueError(f"{what} {value!r} may only contain letters, digits, '_', '-', '.'")
+    return value
+
+
+class Keys:
+    """Key expressions of one run."""
+
+    def __init__(self, run_id: str):
+        self.run_id = check_token(run_id, "run_id")
+        self.base = f"{ROOT}/{run_id}"
+
+    # replay shards
+    def shard_insert(self, shard_id: int) -> str:
+        return f"{self.base}/replay/{shard_id}/insert"
+
+    def shard_priorities(self, shard_id: int) -> str:
+        return f"{self.base}/replay/{shard_id}/priorities"
+
+    def shard_sample(self, shard_id: int) -> str:
+        return f"{self.base}/replay/{shard_id}/sample"
+
+    # success pool
+    @property
+    def pool_episodes(self) -> str:
+        return f"{self.base}/pool/episodes"
+
+    @property
+    def pool_sample(self) -> str:
+        return f"{self.base}/pool/sample"
+
+    # learner
+    @property
+    def weights(self) -> str:
+        return f"{self.base}/learner/weights"
+
+    @property
+    def progress(self) -> str:
+        return f"{self.base}/learner/progress"
+
+    @property
+    def done(self) -> str:
+        return f"{self.base}/learner/done"
+
+    # actors
+    @property
+    def episode_metrics(self) -> str:
+        return f"{self.base}/actor/metrics"
+
+    def ack(self, sender: str) -> str:
+        return f"{self.base}/ack/{check_token(sender, 'sender')}"
+
+    def stats(self, role: str, instance: str) -> str:
+        """Stats queryable of one service instance."""
+        return f"{self.base}/{role}/{check_token(instance, 'instance')}/stats"
+
+    # membership (liveliness tokens)
+    def alive(self, role: str, instance: str) -> str:
+        return f"{self.base}/alive/{role}/{check_token(instance, 'instance')}"
+
+    def alive_role(self, role: str) -> str:
+        return f"{self.base}/alive/{role}/*"
+
+    @property
+    def alive_all(self) -> str:
+        return f"{self.base}/alive/**"
+
+    def parse_alive(self, key: str) -> tuple[str, str] | None:
+        """(role, instance) of a liveliness key of this run, or None."""
+        prefix = f"{self.base}/alive/"
+        if not key.startswith(prefix):
+            return None
+        parts = key[len(prefix) :].split("/")
+        return (parts[0], parts[1]) if len(parts) == 2 else None
+
+
+def alive_any_run() -> str:
+    """Liveliness keys of every run (for `der status` without a run id)."""
+    return f"{ROOT}/*/alive/**"

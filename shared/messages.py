@@ -1,0 +1,360 @@
+"""Every message der sends, one class each: frozen, extra fields forbidden, versioned by the envelope.
+
+`decode_message` turns bytes into a message (size, version, kind, schema); each message's
+`check(spec)` then validates what depends on the run (obs/action dims, finite values, limits).
+docs/protocol.md lists which key carries which message.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from typing import Annotated, Any, ClassVar
+
+import numpy as np
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, ValidationInfo
+
+from shared.transitions import COLUMNS, column_shapes
+from shared.wire import (
+    DEFAULT_MAX_PAYLOAD_BYTES,
+    WireError,
+    decode_array,
+    decode_envelope,
+    encode,
+    encode_array,
+)
+
+
+def _to_array(v: Any, info: ValidationInfo) -> np.ndarray:
+    if isinstance(v, np.ndarray):
+        return v
+    return decode_array(v, info.field_name or "array")
+
+
+def _to_columns(v: Any, info: ValidationInfo) -> dict[str, np.ndarray]:
+    if not isinstance(v, dict):
+        raise WireError(info.field_name or "columns", "expected a map of arrays")
+    return {str(k): a if isinstance(a, np.ndarray) else decode_array(a, f"columns.{k}") for k, a in v.items()}
+
+
+Array = Annotated[Any, BeforeValidator(_to_array)]
+Columns = Annotated[dict[str, Any], BeforeValidator(_to_columns)]
+_SENDER = re.compile(r"^[A-Za-z0-9_.\-]{1,200}$")
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """What a receiver checks messages against: the run's shapes and limits."""
+
+    obs_dim: int
+    act_dim: int
+    max_fragment_rows: int = 10_000
+    max_episode_steps: int = 100_000
+    max_sample_batch: int = 65_536
+
+
+def _check_shape(a: np.ndarray, field: str, shape: tuple[int, ...], dtype: str) -> None:
+    if a.dtype.name != dtype:
+        raise WireError(field, f"dtype {a.dtype.name} != expected {dtype}")
+    if tuple(a.shape) != shape:
+        raise WireError(field, f"shape {tuple(a.shape)} != expected {shape}")
+
+
+def _check_finite(a: np.ndarray, field: str) -> None:
+    if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+        bad = int(np.size(a) - np.count_nonzero(np.isfinite(a)))
+        raise WireError(field, f"{bad} non-finite values (NaN or inf)")
+
+
+def check_columns(columns: dict[str, np.ndarray], spec: RunSpec, field: str = "columns") -> int:
+    """Validate transition columns against the spec; returns the row count."""
+    if set(columns) != set(COLUMNS):
+        raise WireError(field, f"keys {sorted(columns)} != expected {sorted(COLUMNS)}")
+    rows = columns["reward"].shape[0] if columns["reward"].ndim == 1 else -1
+    if not 1 <= rows <= spec.max_fragment_rows:
+        raise WireError(f"{field}.reward", f"{rows} rows, allowed 1..{spec.max_fragment_rows}")
+    for name, tail in column_shapes(spec.obs_dim, spec.act_dim).items():
+        _check_shape(columns[name], f"{field}.{name}", (rows, *tail), "float32")
+        _check_finite(columns[name], f"{field}.{name}")
+    return rows
+
+
+class Message(BaseModel):
+    """Base of every wire message."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", arbitrary_types_allowed=True)
+    KIND: ClassVar[str] = ""
+    registry: ClassVar[dict[str, type[Message]]] = {}
+
+    def __init_subclass__(cls, **kw: Any) -> None:
+        super().__init_subclass__(**kw)
+        if cls.KIND:
+            Message.registry[cls.KIND] = cls
+
+    def check(self, spec: RunSpec) -> None:
+        """Run-dependent validation; raises WireError."""
+
+    def encode(self) -> bytes:
+        body = {}
+        for name in type(self).model_fields:
+            v = getattr(self, name)
+            if isinstance(v, np.ndarray):
+                v = encode_array(v)
+            elif isinstance(v, dict) and v and all(isinstance(x, np.ndarray) for x in v.values()):
+                v = {k: encode_array(x) for k, x in v.items()}
+            body[name] = v
+        return encode(self.KIND, body)
+
+
+def decode_message(
+    payload: bytes,
+    expect: tuple[type[Message], ...],
+    spec: RunSpec | None = None,
+    max_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES,
+) -> Message:
+    """Decode and validate one message of one of the expected types; raises WireError."""
+    kind, body = decode_envelope(payload, max_bytes)
+    cls = Message.registry.get(kind)
+    if cls is None:
+        raise WireError("envelope.k", f"unknown kind {kind!r}")
+    if cls not in expect:
+        raise WireError(
+            "envelope.k", f"kind {kind!r} not accepted here (expected {[c.KIND for c in expect]})"
+        )
+    try:
+        msg = cls.model_validate(body)
+    except ValidationError as e:
+        err = e.errors()[0]
+        loc = ".".join(str(x) for x in err["loc"]) or kind
+        raise WireError(f"{kind}.{loc}", err["msg"]) from None
+    except WireError as e:
+        raise WireError(f"{kind}.{e.field}", e.reason) from None
+    if spec is not None:
+        msg.check(spec)
+    return msg
+
+
+def peek_sender(payload: bytes) -> tuple[str | None, int]:
+    """Best-effort (sender, seq) of an acknowledged message that failed validation, to reject it."""
+    try:
+        _, body = decode_envelope(payload)
+    except WireError:
+        return None, -1
+    sender, seq = body.get("sender"), body.get("seq")
+    if isinstance(sender, str) and isinstance(seq, int) and _SENDER.match(sender):
+        return sender, seq
+    return None, -1
+
+
+# ---- experience: actor -> replay shard, acknowledged -------------------------------------------------
+class ExperienceFragment(Message):
+    """A fragment of n-step transitions from one actor worker (raw, unnormalised observations)."""
+
+    KIND: ClassVar[str] = "experience"
+    sender: str = Field(pattern=r"^[A-Za-z0-9_.\-]{1,200}$")
+    seq: int = Field(ge=0)
+    worker: int = Field(ge=0)
+    policy_version: int = Field(ge=-1)
+    columns: Columns
+
+    def check(self, spec: RunSpec) -> None:
+        check_columns(self.columns, spec)
+
+
+class Ack(Message):
+    """Receipt for acknowledged messages: accepted sequence numbers and rejected ones with a reason."""
+
+    KIND: ClassVar[str] = "ack"
+    receiver: str
+    accepted: list[int]
+    rejected: list[tuple[int, str]] = []
+
+
+# ---- episodes: actor -> pool, and pool -> shard -----------------------------------------------------
+class EpisodeRecord(Message):
+    """One whole episode with provenance; raw observations, actions in env units."""
+
+    KIND: ClassVar[str] = "episode"
+    sender: str = Field(pattern=r"^[A-Za-z0-9_.\-]{1,200}$")
+    seq: int = Field(ge=0)
+    actor_id: str
+    worker: int = Field(ge=-1)
+    episode_id: int
+    policy_version: int
+    seed: int
+    source: str = "agent"
+    obs: Array
+    action: Array
+    reward: Array
+    terminated: bool
+    truncated: bool
+    success: bool
+
+    def check(self, spec: RunSpec) -> None:
+        steps = self.reward.shape[0] if self.reward.ndim == 1 else -1
+        if not 1 <= steps <= spec.max_episode_steps:
+            raise WireError("episode.reward", f"{steps} steps, allowed 1..{spec.max_episode_steps}")
+        _check_shape(self.obs, "episode.obs", (steps + 1, spec.obs_dim), "float32")
+        _check_shape(self.action, "episode.action", (steps, spec.act_dim), "float32")
+        _check_shape(self.reward, "episode.reward", (steps,), "float32")
+        for name in ("obs", "action", "reward"):
+            _check_finite(getattr(self, name), f"episode.{name}")
+
+
+class EpisodeRequest(Message):
+    """Query to the pool: one episode chosen uniformly at random."""
+
+    KIND: ClassVar[str] = "episode_request"
+
+
+class Empty(Message):
+    """Reply meaning: nothing to give yet (empty pool, weights not published)."""
+
+    KIND: ClassVar[str] = "empty"
+    reason: str = ""
+
+
+# ---- metrics: actor -> learner ----------------------------------------------------------------------
+class EpisodeMetrics(Message):
+    """Per-episode metrics plus the worker's observation-statistics delta (for the normaliser)."""
+
+    KIND: ClassVar[str] = "episode_metrics"
+    actor_id: str
+    worker: int
+    episode_id: int
+    episode_return: float
+    length: int = Field(ge=0)
+    success: bool
+    policy_version: int
+    obs_count: int = Field(ge=0)
+    obs_mean: Array
+    obs_m2: Array
+
+    def check(self, spec: RunSpec) -> None:
+        _check_shape(self.obs_mean, "episode_metrics.obs_mean", (spec.obs_dim,), "float64")
+        _check_shape(self.obs_m2, "episode_metrics.obs_m2", (spec.obs_dim,), "float64")
+        _check_finite(self.obs_mean, "episode_metrics.obs_mean")
+        _check_finite(self.obs_m2, "episode_metrics.obs_m2")
+        if not np.isfinite(self.episode_return):
+            raise WireError("episode_metrics.episode_return", "not finite")
+
+
+# ---- sampling: learner <-> shard ---------------------------------------------------------------------
+class SampleRequest(Message):
+    """Query to a shard: a prioritized batch of `batch_size` transitions."""
+
+    KIND: ClassVar[str] = "sample_request"
+    batch_size: int
+
+    def check(self, spec: RunSpec) -> None:
+        if not 1 <= self.batch_size <= spec.max_sample_batch:
+            raise WireError(
+                "sample_request.batch_size", f"{self.batch_size} not in 1..{spec.max_sample_batch}"
+            )
+
+
+class SampleBatch(Message):
+    """A shard's reply: transitions with their slots, uids, IS weights and sources."""
+
+    KIND: ClassVar[str] = "sample_batch"
+    shard_id: int
+    indices: Array
+    uids: Array
+    weights: Array
+    source: Array
+    columns: Columns
+
+    def check(self, spec: RunSpec) -> None:
+        rows = check_columns(self.columns, RunSpec(spec.obs_dim, spec.act_dim, spec.max_sample_batch))
+        _check_shape(self.indices, "sample_batch.indices", (rows,), "int64")
+        _check_shape(self.uids, "sample_batch.uids", (rows,), "int64")
+        _check_shape(self.weights, "sample_batch.weights", (rows,), "float32")
+        _check_shape(self.source, "sample_batch.source", (rows,), "uint8")
+        _check_finite(self.weights, "sample_batch.weights")
+
+
+class PriorityUpdate(Message):
+    """New priorities (|TD error|) for sampled slots; ignored for slots rewritten since (uid mismatch)."""
+
+    KIND: ClassVar[str] = "priority_update"
+    shard_id: int
+    indices: Array
+    uids: Array
+    priorities: Array
+
+    def check(self, spec: RunSpec) -> None:
+        n = self.indices.shape[0] if self.indices.ndim == 1 else -1
+        if not 1 <= n <= spec.max_sample_batch:
+            raise WireError("priority_update.indices", f"{n} entries, allowed 1..{spec.max_sample_batch}")
+        _check_shape(self.indices, "priority_update.indices", (n,), "int64")
+        _check_shape(self.uids, "priority_update.uids", (n,), "int64")
+        _check_shape(self.priorities, "priority_update.priorities", (n,), "float32")
+        _check_finite(self.priorities, "priority_update.priorities")
+        if np.any(self.priorities < 0):
+            raise WireError("priority_update.priorities", "negative priorities")
+
+
+# ---- weights: learner -> actors ----------------------------------------------------------------------
+class WeightsRequest(Message):
+    """Query to the learner: weights newer than `have_version` (-1 = none yet)."""
+
+    KIND: ClassVar[str] = "weights_request"
+    have_version: int = -1
+
+
+class Weights(Message):
+    """Actor weights and the observation normaliser, with a version number."""
+
+    KIND: ClassVar[str] = "weights"
+    version: int
+    arrays: Columns
+    obs_count: int = Field(ge=0)
+    obs_mean: Array
+    obs_m2: Array
+    obs_clip: float = Field(gt=0)
+
+
+class NotModified(Message):
+    """Reply to a WeightsRequest when the caller already has the latest version."""
+
+    KIND: ClassVar[str] = "not_modified"
+    version: int
+
+
+# ---- stats, progress, control -----------------------------------------------------------------------
+class StatsRequest(Message):
+    """Query to any service: its counters and state summary."""
+
+    KIND: ClassVar[str] = "stats_request"
+
+
+class Stats(Message):
+    """A service's counters and state summary."""
+
+    KIND: ClassVar[str] = "stats"
+    role: str
+    instance: str
+    data: dict[str, Any]
+
+
+class Progress(Message):
+    """One closed learner iteration (the same fields as a progress.csv row)."""
+
+    KIND: ClassVar[str] = "progress"
+    row: dict[str, Any]
+
+
+class Done(Message):
+    """The learner finished the run (stop rule met); services may stop."""
+
+    KIND: ClassVar[str] = "done"
+    reason: str
+    run_dir: str
+
+
+class ErrorReply(Message):
+    """Reply to a query that was rejected: which field and why."""
+
+    KIND: ClassVar[str] = "error"
+    field: str
+    reason: str

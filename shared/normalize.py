@@ -1,0 +1,158 @@
+"""Running observation mean/std (MeanStdFilter-style) that workers can update by sending deltas."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+
+def _as_batch(name: str, x: np.ndarray, dim: int) -> np.ndarray:
+    """x as a float64 [n, dim] array; a single [dim] row is accepted. Rejects bad shapes and non-finite."""
+    arr = np.asarray(x, dtype=np.float64)
+    if arr.ndim == 1:
+        arr = arr[None, :]
+    if arr.ndim != 2 or arr.shape[1] != dim:
+        raise ValueError(f"{name}: expected shape [n, {dim}] or [{dim}], got {tuple(np.shape(x))}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: contains non-finite values")
+    return arr
+
+
+def _vector(name: str, x: Any, dim: int) -> np.ndarray:
+    arr = np.asarray(x, dtype=np.float64)
+    if arr.shape != (dim,):
+        raise ValueError(f"{name}: expected shape ({dim},), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: contains non-finite values")
+    return arr
+
+
+def _count(name: str, x: Any) -> int:
+    try:
+        value = int(x)
+    except (TypeError, ValueError, OverflowError):
+        raise ValueError(f"{name}: expected a non-negative integer, got {x!r}") from None
+    if value != x or value < 0:
+        raise ValueError(f"{name}: expected a non-negative integer, got {x!r}")
+    return value
+
+
+def batch_moments(batch: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
+    """(count, mean, m2) of a [n, dim] float64 batch; m2 is the sum of squared deviations."""
+    n = batch.shape[0]
+    if n == 0:
+        return 0, np.zeros(batch.shape[1]), np.zeros(batch.shape[1])
+    mean = batch.mean(axis=0)
+    return n, mean, ((batch - mean) ** 2).sum(axis=0)
+
+
+def merge_moments(
+    a: tuple[int, np.ndarray, np.ndarray], b: tuple[int, np.ndarray, np.ndarray]
+) -> tuple[int, np.ndarray, np.ndarray]:
+    """Chan et al. (1979) parallel combination of two (count, mean, m2) summaries."""
+    na, mean_a, m2_a = a
+    nb, mean_b, m2_b = b
+    if nb == 0:
+        return na, mean_a.copy(), m2_a.copy()
+    if na == 0:
+        return nb, mean_b.copy(), m2_b.copy()
+    n = na + nb
+    delta = mean_b - mean_a
+    mean = mean_a + delta * (nb / n)
+    m2 = m2_a + m2_b + delta**2 * (na * nb / n)
+    return n, mean, m2
+
+
+class RunningMeanStd:
+    """Per-dimension running mean and (population) variance; normalize() clips to +-clip."""
+
+    def __init__(self, dim: int, clip: float = 5.0, eps: float = 1e-8) -> None:
+        if dim < 1:
+            raise ValueError(f"dim: expected >= 1, got {dim}")
+        if not (np.isfinite(clip) and clip > 0):
+            raise ValueError(f"clip: expected a finite value > 0, got {clip}")
+        if not (np.isfinite(eps) and eps >= 0):
+            raise ValueError(f"eps: expected a finite value >= 0, got {eps}")
+        self.dim, self.clip, self.eps = int(dim), float(clip), float(eps)
+        self.count = 0
+        self.mean = np.zeros(self.dim)
+        self.m2 = np.zeros(self.dim)
+
+    @property
+    def var(self) -> np.ndarray:
+        """Population variance; 1 before any data so normalize() is the identity (up to clipping)."""
+        return self.m2 / self.count if self.count > 0 else np.ones(self.dim)
+
+    @property
+    def std(self) -> np.ndarray:
+        return np.sqrt(self.var + self.eps)
+
+    def update(self, batch: np.ndarray) -> None:
+        """Fold a [n, dim] batch (or one [dim] row) into the statistics."""
+        self._fold(batch_moments(_as_batch("batch", batch, self.dim)))
+
+    def merge(self, count: int, mean: np.ndarray, m2: np.ndarray) -> None:
+        """Fold in a summary from elsewhere (e.g. a worker's ObsStatsAccumulator.take())."""
+        count = _count("count", count)
+        mean, m2 = _vector("mean", mean, self.dim), _vector("m2", m2, self.dim)
+        if np.any(m2 < 0):
+            raise ValueError("m2: sums of squared deviations must be >= 0")
+        self._fold((count, mean, m2))
+
+    def _fold(self, other: tuple[int, np.ndarray, np.ndarray]) -> None:
+        self.count, self.mean, self.m2 = merge_moments((self.count, self.mean, self.m2), other)
+
+    def normalize(self, x: np.ndarray) -> np.ndarray:
+        """(x - mean) / sqrt(var + eps), clipped to +-clip, as float32; any leading shape [..., dim]."""
+        arr = np.asarray(x, dtype=np.float64)
+        if arr.shape[-1:] != (self.dim,):
+            raise ValueError(f"x: expected last axis of size {self.dim}, got shape {arr.shape}")
+        return np.clip((arr - self.mean) / self.std, -self.clip, self.clip).astype(np.float32)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-python snapshot (lists and numbers), e.g. for checkpoints or a weights message."""
+        return {
+            "dim": self.dim,
+            "clip": self.clip,
+            "eps": self.eps,
+            "count": self.count,
+            "mean": self.mean.tolist(),
+            "m2": self.m2.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RunningMeanStd:
+        """Inverse of to_dict; lists or numpy arrays are accepted for mean and m2."""
+        for key in ("dim", "count", "mean", "m2"):
+            if key not in data:
+                raise ValueError(f"{key}: missing from running mean/std state")
+        rms = cls(int(data["dim"]), clip=float(data.get("clip", 5.0)), eps=float(data.get("eps", 1e-8)))
+        rms.merge(data["count"], data["mean"], data["m2"])
+        return rms
+
+
+class ObsStatsAccumulator:
+    """Worker-side statistics since the last take(); the learner merges them into its RunningMeanStd."""
+
+    def __init__(self, dim: int) -> None:
+        if dim < 1:
+            raise ValueError(f"dim: expected >= 1, got {dim}")
+        self.dim = int(dim)
+        self._reset()
+
+    def _reset(self) -> None:
+        self.count, self._mean, self._m2 = 0, np.zeros(self.dim), np.zeros(self.dim)
+
+    def add(self, obs: np.ndarray) -> None:
+        """Add one observation [dim] or a batch [n, dim]."""
+        batch = _as_batch("obs", obs, self.dim)
+        self.count, self._mean, self._m2 = merge_moments(
+            (self.count, self._mean, self._m2), batch_moments(batch)
+        )
+
+    def take(self) -> tuple[int, np.ndarray, np.ndarray]:
+        """(count, mean, m2) accumulated since the last take, then reset."""
+        out = (self.count, self._mean, self._m2)
+        self._reset()
+        return out

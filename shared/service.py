@@ -1,0 +1,225 @@
+"""Service base: session, liveliness token, inbox, dispatch loop with error accounting, clean close.
+
+A service declares subscriptions and queryables whose callbacks only enqueue into its Inbox; its own
+thread (`run`) drains the inbox and calls `on_<tag>` handlers, then `tick()` for periodic work.
+A handler that raises WireError is counted as a rejected message and, for a query, answered with an
+ErrorReply; any other exception is logged with its traceback and counted; the service keeps serving.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import time
+from collections import Counter
+from typing import Any
+
+import zenoh
+
+from shared.bus import Inbox, open_session, payload_bytes
+from shared.config import ConfigError, RunConfig, load_config
+from shared.keys import Keys
+from shared.messages import ErrorReply, Message, RunSpec, Stats, StatsRequest, decode_message
+from shared.wire import WireError
+
+
+class Service:
+    """Base of the four services; subclasses set `role`, implement `setup`, handlers and `tick`."""
+
+    role = "service"
+
+    def __init__(self, cfg: RunConfig, instance: str, spec: RunSpec):
+        self.cfg = cfg
+        self.instance = instance
+        self.spec = spec
+        self.keys = Keys(cfg.run_id)
+        self.log = logging.getLogger(f"der.{self.role}.{instance}")
+        self.counters: Counter[str] = Counter()
+        self.inbox = Inbox()
+        self.session: zenoh.Session | None = None
+        self._declared: list[Any] = []
+        self._token: Any = None
+        self.started_at = time.monotonic()
+
+    # ---- lifecycle ---------------------------------------------------------------------------------
+    def open(self) -> None:
+        self.session = open_session(self.cfg.bus)
+        self.setup()
+        self.queryable(self.keys.stats(self.role, self.instance), "stats")
+        self._token = self.session.liveliness().declare_token(self.keys.alive(self.role, self.instance))
+        self.log.info("started (run %s)", self.cfg.run_id)
+
+    def setup(self) -> None:
+        """Declare subscriptions and queryables."""
+
+    def tick(self) -> bool:
+        """Periodic work between inbox items; returns True when it did something."""
+        return False
+
+    def finish(self) -> None:
+        """Last work before the session closes (flush, checkpoint)."""
+
+    def should_stop(self) -> bool:
+        """A service may end its own run (the learner, when a stop rule is met)."""
+        return False
+
+    def run(self, stop: threading.Event) -> None:
+        """Serve until `stop` is set; always closes every declaration and the session."""
+        try:
+            if self.session is None:
+                self.open()
+            while not stop.is_set() and not self.should_stop():
+                worked = self.tick()
+                item = self.inbox.get(0.0 if worked else 0.005)
+                if item is not None:
+                    self.dispatch(*item)
+            self.finish()
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+        for d in reversed(self._declared):
+            try:
+                d.undeclare()
+            except Exception as e:  # a failed undeclare must not keep the session open
+                self.log.debug("undeclare failed: %s", e)
+        self._declared.clear()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+            self.log.info("stopped")
+
+    # ---- declarations ------------------------------------------------------------------------------
+    def subscribe(self, key: str, tag: str) -> None:
+        inbox = self.inbox
+        self._declared.append(
+            self.session.declare_subscriber(key, lambda s: inbox.put(tag, payload_bytes(s)))
+        )
+
+    def queryable(self, key: str, tag: str) -> None:
+        inbox = self.inbox
+        self._declared.append(self.session.declare_queryable(key, lambda q: inbox.put(tag, q)))
+
+    def declare(self, entity: Any) -> Any:
+        """Track a publisher or other declaration so close() undeclares it."""
+        self._declared.append(entity)
+        return entity
+
+    # ---- dispatch ----------------------------------------------------------------------------------
+    def dispatch(self, tag: str, item: Any) -> None:
+        handler = getattr(self, f"on_{tag}")
+        is_query = isinstance(item, zenoh.Query)
+        try:
+            if is_query:
+                reply = handler(payload_bytes(item), item)
+                if reply is not None:
+                    self.reply(item, reply)
+            else:
+                handler(item)
+        except WireError as e:
+            self.reject(tag, e)
+            if is_query:
+                self.reply(item, ErrorReply(field=e.field, reason=e.reason))
+        except Exception as e:  # keep serving; the traceback goes to the log
+            self.counters[f"errors.{tag}"] += 1
+            self.log.exception("handler %s failed", tag)
+            if is_query:
+                self.reply(item, ErrorReply(field=tag, reason=f"internal error: {type(e).__name__}: {e}"))
+        finally:
+            if is_query:
+                item.drop()
+
+    def reject(self, tag: str, err: WireError) -> None:
+        self.counters[f"rejected.{tag}"] += 1
+        self.counters["rejected"] += 1
+        if self.counters["rejected"] <= 20 or self.counters["rejected"] % 1000 == 0:
+            self.log.warning("rejected %s message: %s", tag, err)
+
+    def reply(self, query: zenoh.Query, msg: Message | bytes) -> None:
+        query.reply(query.key_expr, msg if isinstance(msg, bytes) else msg.encode())
+
+    def decode(self, payload: bytes, *expect: type[Message]) -> Message:
+        return decode_message(payload, expect, self.spec, self.cfg.bus.max_payload_bytes)
+
+    # ---- stats -------------------------------------------------------------------------------------
+    def on_stats(self, payload: bytes, query: zenoh.Query) -> Message:
+        self.decode(payload, StatsRequest)
+        return Stats(role=self.role, instance=self.instance, data=self.stats())
+
+    def stats(self) -> dict[str, Any]:
+        data: dict[str, Any] = dict(self.counters)
+        data["inbox_dropped"] = self.inbox.dropped
+        data["uptime_s"] = round(time.monotonic() - self.started_at, 3)
+        return data
+
+
+# ---- CLI support ---------------------------------------------------------------------------------
+def base_parser(prog: str, description: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=description)
+    p.add_argument("config", nargs="?", help="run config YAML (configs/*.yaml); defaults apply when omitted")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
+    p.add_argument("--run-id", help="run id (must match the other services of the run)")
+    p.add_argument(
+        "--connect", action="append", default=[], metavar="ENDPOINT", help="Zenoh endpoint to connect"
+    )
+    p.add_argument(
+        "--listen", action="append", default=[], metavar="ENDPOINT", help="Zenoh endpoint to listen"
+    )
+    p.add_argument("--log-level", default="INFO", help="logging level (DEBUG, INFO, WARNING)")
+    p.add_argument("--check", action="store_true", help="validate the command line and config, then exit")
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> RunConfig:
+    overrides = list(args.set)
+    if args.run_id:
+        overrides.append(f"run_id={args.run_id}")
+    cfg = load_config(args.config, overrides, generate_run_id=False)
+    if args.connect:
+        cfg.bus.connect = [*cfg.bus.connect, *args.connect]
+    if args.listen:
+        cfg.bus.listen = [*cfg.bus.listen, *args.listen]
+    return cfg
+
+
+def setup_logging(level: str) -> None:
+    logging.basicConfig(
+        level=getattr(logging, level.upper(), logging.INFO),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+
+
+def serve_until_signal(service: Service, check_only: bool = False) -> int:
+    """Run a service in the main thread until SIGTERM/SIGINT; returns the exit code."""
+    if check_only:
+        print(f"ok: {service.role} {service.instance} of run {service.cfg.run_id} (config valid)")
+        return 0
+    stop = threading.Event()
+
+    def _on_signal(signum: int, _frame: Any) -> None:
+        service.log.info("received %s, stopping", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, _on_signal)
+    signal.signal(signal.SIGINT, _on_signal)
+    service.run(stop)
+    return 0
+
+
+def cli_config_or_exit(args: argparse.Namespace) -> RunConfig:
+    try:
+        cfg = config_from_args(args)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    if not cfg.run_id:
+        print("error: a run id is required (--run-id NAME or run_id in the config)", file=sys.stderr)
+        raise SystemExit(2)
+    return cfg

@@ -1,0 +1,79 @@
+"""Wire codec: a versioned msgpack envelope {v, k, b}; arrays travel as {dtype, shape, data}.
+
+Every receiver calls `decode`, which checks the size limit, the version, the kind and the body's
+schema before anything is used; semantic checks against the run's spec (obs/action dims, finite
+values) live on the message classes in shared/messages.py.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import msgpack
+import numpy as np
+
+WIRE_VERSION = 1
+DEFAULT_MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
+ALLOWED_DTYPES = ("float32", "float64", "int64", "int32", "uint8", "bool")
+
+
+class WireError(ValueError):
+    """A message that cannot be accepted; `field` names what was wrong."""
+
+    def __init__(self, field: str, reason: str):
+        super().__init__(f"{field}: {reason}")
+        self.field = field
+        self.reason = reason
+
+
+def encode_array(a: np.ndarray) -> dict[str, Any]:
+    """Column codec: dtype name, shape and the raw C-order bytes."""
+    a = np.ascontiguousarray(a)
+    if a.dtype.name not in ALLOWED_DTYPES:
+        raise WireError("array.dtype", f"{a.dtype.name} not in {ALLOWED_DTYPES}")
+    return {"dtype": a.dtype.name, "shape": list(a.shape), "data": a.tobytes()}
+
+
+def decode_array(obj: Any, field: str) -> np.ndarray:
+    """Inverse of encode_array, validating dtype, shape and byte length."""
+    if not isinstance(obj, dict) or set(obj) != {"dtype", "shape", "data"}:
+        raise WireError(field, "expected an array {dtype, shape, data}")
+    dtype, shape, data = obj["dtype"], obj["shape"], obj["data"]
+    if dtype not in ALLOWED_DTYPES:
+        raise WireError(f"{field}.dtype", f"{dtype!r} not in {ALLOWED_DTYPES}")
+    if not isinstance(shape, list) or not all(isinstance(s, int) and 0 <= s < 2**31 for s in shape):
+        raise WireError(f"{field}.shape", f"{shape!r} is not a list of non-negative ints")
+    if not isinstance(data, bytes):
+        raise WireError(f"{field}.data", "expected bytes")
+    dt = np.dtype(dtype)
+    expected = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+    if expected != len(data):
+        raise WireError(f"{field}.data", f"{len(data)} bytes, shape {shape} of {dtype} needs {expected}")
+    # Copy so the array owns writable memory independent of the payload buffer.
+    return np.frombuffer(data, dtype=dt).reshape(shape).copy()
+
+
+def encode(kind: str, body: dict[str, Any]) -> bytes:
+    """Pack one message into its envelope."""
+    return msgpack.packb({"v": WIRE_VERSION, "k": kind, "b": body}, use_bin_type=True)
+
+
+def decode_envelope(payload: bytes, max_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES) -> tuple[str, dict]:
+    """Size, msgpack, version and envelope checks; returns (kind, body)."""
+    if len(payload) > max_bytes:
+        raise WireError("payload", f"{len(payload)} bytes exceeds the limit of {max_bytes} bytes")
+    try:
+        env = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as e:  # msgpack raises several unrelated types for bad input
+        raise WireError("payload", f"not valid msgpack ({type(e).__name__}: {e})") from None
+    if not isinstance(env, dict) or not {"v", "k", "b"} <= set(env):
+        raise WireError("envelope", "expected a map with keys v, k, b")
+    if env["v"] != WIRE_VERSION:
+        raise WireError(
+            "envelope.v", f"version {env['v']!r} is not supported (this build speaks {WIRE_VERSION})"
+        )
+    if not isinstance(env["k"], str):
+        raise WireError("envelope.k", "kind must be a string")
+    if not isinstance(env["b"], dict):
+        raise WireError("envelope.b", "body must be a map")
+    return env["k"], env["b"]

@@ -1,0 +1,74 @@
+"""All four services in one process, each with its own Zenoh session on loopback, train point-insertion
+with DER; the pool's episodes must reach every shard's demo zone (issue 2)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import socket
+import threading
+
+import pytest
+
+from services.actor.service import ActorService
+from services.learner.service import LearnerService
+from services.pool.service import PoolService
+from services.replay.service import ReplayService
+from shared.config import load_config
+from shared.spec import run_spec
+
+pytestmark = pytest.mark.integration
+
+BUDGET_S = 280.0
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_inprocess_training_reaches_success_with_der(tmp_path):
+    cfg = load_config(
+        "configs/point-insertion.yaml",
+        [
+            f"bus.hub=tcp/127.0.0.1:{_free_port()}",
+            f"out_dir={tmp_path}",
+            "run_id=inproc",
+            "stop.success_rate=0.5",
+            f"stop.time_s={BUDGET_S}",
+        ],
+    )
+    spec = run_spec(cfg)
+    services = [
+        PoolService(cfg, spec),
+        *(ReplayService(cfg, spec, k) for k in range(cfg.replay.num_shards)),
+        LearnerService(cfg, spec),
+        ActorService(cfg, spec, "0", use_threads=True),
+    ]
+    stop = threading.Event()
+    threads = [threading.Thread(target=s.run, args=(stop,), name=s.role) for s in services]
+    learner_thread = threads[-2]
+    for t in threads:
+        t.start()
+    try:
+        learner_thread.join(timeout=BUDGET_S + 60)
+        assert not learner_thread.is_alive(), "the learner did not stop within its time budget"
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(timeout=10)
+    assert not any(t.is_alive() for t in threads), "a service did not stop within 10 s"
+
+    summary = json.loads((cfg.run_dir / "summary.json").read_text())
+    rows = list(csv.DictReader((cfg.run_dir / "progress.csv").read_text().splitlines()))
+    assert rows, "no iteration was closed"
+    assert summary["best_success_rate"] >= 0.5, summary
+    assert summary["reason"].startswith("success_rate"), summary["reason"]
+    # DER: episodes from the pool reached every shard's demo zone.
+    shards = [s for s in services if isinstance(s, ReplayService)]
+    for shard in shards:
+        assert shard.counters["refreshes"] > 0, f"shard {shard.shard_id} never refreshed from the pool"
+        assert shard.shard.inserted["pool_demo"] > 0
+    assert max(int(r["zone_pool_total"]) for r in rows) > 0
+    assert (cfg.run_dir / "checkpoints" / "final.pt").is_file()

@@ -1,0 +1,265 @@
+"""Transport over real Zenoh: acknowledged delivery, de-duplication, resend and drop, membership,
+stale priority updates and prompt shutdown."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+
+from services.learner.service import LearnerService
+from services.pool.service import PoolService
+from services.replay.service import ReplayService
+from shared.bus import AckedSender, LiveSet, blocking_publisher, payload_bytes
+from shared.config import RunConfig
+from shared.keys import Keys
+from shared.messages import Ack, PriorityUpdate, RunSpec, SampleBatch, SampleRequest, decode_message
+from shared.spec import run_spec
+from tests.integration.conftest import (
+    alive,
+    client_session,
+    make_episode,
+    make_fragment,
+    query_one,
+    running,
+    stats,
+    wait_for,
+    wait_stat,
+)
+
+pytestmark = pytest.mark.integration
+
+
+@dataclass
+class Bus:
+    cfg: RunConfig
+    spec: RunSpec
+    keys: Keys
+    session: zenoh.Session
+
+
+@pytest.fixture
+def bus(make_cfg: Callable[..., RunConfig]) -> Iterator[Bus]:
+    cfg = make_cfg()
+    with client_session(cfg) as session:
+        yield Bus(cfg, run_spec(cfg), Keys(cfg.run_id), session)
+
+
+def _sender(b: Bus, name: str, **kw: Any) -> AckedSender:
+    args = {"timeout_s": 1.0, "max_unacked": 16, "max_attempts": 5, **kw}
+    return AckedSender(b.session, name, b.keys.ack(name), **args)
+
+
+def test_acked_sender_delivers_every_fragment(bus: Bus) -> None:
+    n, rows = 60, 10
+    with running(bus.session, bus.cfg, [ReplayService(bus.cfg, bus.spec, 0)]):
+        sender = _sender(bus, "actor-a")
+        stop = threading.Event()
+        try:
+            for _ in range(n):
+                sender.wait_capacity(stop)
+                seq = sender.next_seq()
+                sender.send(
+                    seq, make_fragment(sender.sender_id, seq, rows=rows).encode(), bus.keys.shard_insert(0)
+                )
+                sender.poll()
+            assert sender.flush(20.0), f"still in flight: {sender.in_flight}, counts {sender.counts}"
+        finally:
+            sender.close()
+        c = sender.counts
+        assert c["sent"] == n and c["acked"] == n, c
+        assert c["dropped"] == 0 and c["rejected"] == 0 and c["bad_acks"] == 0, c
+        data = wait_stat(
+            bus.session,
+            bus.keys,
+            "replay",
+            "0",
+            lambda d: d["shard"]["size"] == n * rows,
+            what="all rows stored",
+        )
+        # A resend (lost ack) shows up as a duplicate, never as a second copy.
+        assert data["fragments_inserted"] == n
+        assert data["fragments_inserted"] + data.get("duplicates", 0) == n + c["resent"]
+
+
+def test_duplicate_is_stored_once_and_acked(bus: Bus) -> None:
+    acks: list[Ack] = []
+    lock = threading.Lock()
+
+    def on_ack(sample: Any) -> None:
+        with lock:
+            acks.append(decode_message(payload_bytes(sample), (Ack,)))
+
+    sub = bus.session.declare_subscriber(bus.keys.ack("dup"), on_ack)
+    pub = blocking_publisher(bus.session, bus.keys.shard_insert(0))
+    try:
+        with running(bus.session, bus.cfg, [ReplayService(bus.cfg, bus.spec, 0)]):
+            payload = make_fragment("dup", 7, rows=12).encode()
+
+            def n_acked() -> int:
+                with lock:
+                    return sum(a.accepted.count(7) for a in acks)
+
+            pub.put(payload)
+            wait_for(lambda: n_acked() >= 1, 10.0, what="first ack")
+            pub.put(payload)  # the same sender and seq again, as after a lost ack
+            wait_for(lambda: n_acked() >= 2, 10.0, what="ack of the duplicate")
+            data = stats(bus.session, bus.keys, "replay", "0")
+            assert data["duplicates"] == 1
+            assert data["fragments_inserted"] == 1
+            assert data["shard"]["size"] == 12
+            with lock:
+                assert all(not a.rejected for a in acks)
+                assert all(a.receiver == "replay/0" for a in acks)
+    finally:
+        pub.undeclare()
+        sub.undeclare()
+
+
+def test_unserved_key_is_resent_then_dropped(bus: Bus) -> None:
+    sender = _sender(bus, "lonely", timeout_s=0.1, max_attempts=3)
+    try:
+        seq = sender.next_seq()
+        sender.send(
+            seq, make_fragment("lonely", seq).encode(), bus.keys.shard_insert(1)
+        )  # nobody serves shard 1
+        wait_for(lambda: (sender.poll(), sender.counts["dropped"] == 1)[1], 5.0, what="message dropped")
+        c = sender.counts
+        assert c == {"sent": 1, "acked": 0, "rejected": 0, "resent": 2, "dropped": 1, "bad_acks": 0}, c
+        assert sender.in_flight == 0
+    finally:
+        sender.close()
+
+
+def test_resend_goes_to_the_rekeyed_live_shard(bus: Bus) -> None:
+    with running(bus.session, bus.cfg, [ReplayService(bus.cfg, bus.spec, 0)]):
+        sender = _sender(bus, "rekeyed", timeout_s=0.2, max_attempts=5)
+        try:
+            seq = sender.next_seq()
+            sender.send(
+                seq,
+                make_fragment("rekeyed", seq, rows=5).encode(),
+                bus.keys.shard_insert(1),  # a shard that is not running
+                rekey=lambda: bus.keys.shard_insert(0),
+            )
+            assert sender.flush(10.0), sender.counts
+        finally:
+            sender.close()
+        assert sender.counts["acked"] == 1 and sender.counts["resent"] >= 1 and sender.counts["dropped"] == 0
+        wait_stat(
+            bus.session, bus.keys, "replay", "0", lambda d: d["shard"]["size"] == 5, what="rekeyed rows"
+        )
+
+
+def test_liveset_sees_a_shard_join_and_leave(bus: Bus) -> None:
+    live = LiveSet(bus.session, bus.keys, "replay")
+    try:
+        assert live.members() == []
+        shard0, shard1 = ReplayService(bus.cfg, bus.spec, 0), ReplayService(bus.cfg, bus.spec, 1)
+        with running(bus.session, bus.cfg, [shard0]) as cluster:
+            wait_for(lambda: live.members() == ["0"], 10.0, what="shard 0 joins")
+            cluster.start(shard1)
+            wait_for(lambda: live.members() == ["0", "1"], 10.0, what="shard 1 joins")
+            cluster.stop(shard1)  # undeclares its token: a DELETE
+            wait_for(lambda: live.members() == ["0"], 10.0, what="shard 1 leaves")
+            assert not alive(bus.session, bus.keys, "replay", "1")
+        wait_for(lambda: live.members() == [], 10.0, what="shard 0 leaves")
+    finally:
+        live.close()
+
+
+def test_stale_priority_updates_are_ignored(bus: Bus) -> None:
+    pub_ins = blocking_publisher(bus.session, bus.keys.shard_insert(0))
+    pub_prio = blocking_publisher(bus.session, bus.keys.shard_priorities(0))
+    try:
+        with running(bus.session, bus.cfg, [ReplayService(bus.cfg, bus.spec, 0)]):
+            pub_ins.put(make_fragment("prio", 1, rows=40).encode())
+            wait_stat(bus.session, bus.keys, "replay", "0", lambda d: d["shard"]["size"] == 40, what="rows")
+            batch = query_one(bus.session, bus.keys.shard_sample(0), SampleRequest(batch_size=16))
+            assert isinstance(batch, SampleBatch), batch
+            n = len(batch.indices)
+            # Unique slots, so "applied" counts are exact.
+            idx, first = np.unique(batch.indices, return_index=True)
+            uids = batch.uids[first]
+            k = len(idx)
+            stale = PriorityUpdate(
+                shard_id=0, indices=idx, uids=uids + 1_000_000, priorities=np.full(k, 50.0, dtype=np.float32)
+            )
+            pub_prio.put(stale.encode())
+            data = wait_stat(
+                bus.session,
+                bus.keys,
+                "replay",
+                "0",
+                lambda d: d.get("priorities_stale", 0) == k,
+                what="stale",
+            )
+            assert data.get("priorities_applied", 0) == 0
+            assert data["shard"]["max_priority"] < 50.0, "a stale update changed priorities"
+            fresh = PriorityUpdate(
+                shard_id=0, indices=idx, uids=uids, priorities=np.full(k, 2.0, dtype=np.float32)
+            )
+            pub_prio.put(fresh.encode())
+            data = wait_stat(
+                bus.session,
+                bus.keys,
+                "replay",
+                "0",
+                lambda d: d.get("priorities_applied", 0) == k,
+                what="applied",
+            )
+            assert data["priorities_stale"] == k
+            assert data.get("rejected", 0) == 0
+            assert n >= k >= 1
+    finally:
+        pub_prio.undeclare()
+        pub_ins.undeclare()
+
+
+def test_episode_beyond_pool_capacity_is_refused_on_every_resend(make_cfg: Callable[..., RunConfig]) -> None:
+    """An episode the pool cannot hold is rejected (not an internal error) and a resend is refused too."""
+    cfg = make_cfg("pool.capacity_transitions=8")
+    spec, keys = run_spec(cfg), Keys(cfg.run_id)
+    with client_session(cfg) as session:
+        sender = AckedSender(
+            session, "big-ep", keys.ack("big-ep"), timeout_s=0.3, max_unacked=4, max_attempts=3
+        )
+        try:
+            with running(session, cfg, [PoolService(cfg, spec)]):
+                for steps in (20, 20, 5):  # the second is the same episode under a new seq
+                    seq = sender.next_seq()
+                    sender.send(seq, make_episode("big-ep", seq, steps=steps).encode(), keys.pool_episodes)
+                assert sender.flush(10.0), sender.counts
+                data = stats(session, keys, "pool", "0")
+        finally:
+            sender.close()
+    assert sender.counts["rejected"] == 2 and sender.counts["acked"] == 1, sender.counts
+    assert sender.counts["dropped"] == 0
+    assert data["rejected.episode"] == 2 and not any(k.startswith("errors.") for k in data), data
+    assert data["episodes"] == 1 and data["transitions"] == 5
+
+
+def test_services_stop_within_5s(bus: Bus) -> None:
+    services = [
+        ReplayService(bus.cfg, bus.spec, 0),
+        PoolService(bus.cfg, bus.spec),
+        LearnerService(bus.cfg, bus.spec),
+    ]
+    with running(bus.session, bus.cfg, services) as cluster:
+        for svc in services:
+            t0 = time.monotonic()
+            dt = cluster.stop(svc, timeout=5.0)
+            assert dt < 5.0 and time.monotonic() - t0 < 5.0
+            assert svc.session is None
+            wait_for(
+                lambda svc=svc: not alive(bus.session, bus.keys, svc.role, svc.instance),
+                5.0,
+                what=f"{svc.role} token gone",
+            )
+    assert (bus.cfg.run_dir / "summary.json").is_file()

@@ -1,0 +1,67 @@
+"""`der run`, the embedded default: short runs end with a summary; Ctrl-C stops every service cleanly
+and leaves a checkpoint (issue 2)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import signal
+import subprocess
+
+import pytest
+
+from tests.system.conftest import REPO, free_port, script, start, wait_for
+
+pytestmark = pytest.mark.system
+
+
+def _args(tmp_path, *extra: str) -> list[str]:
+    return [
+        script("der"), "run", str(REPO / "configs" / "point-insertion.yaml"),
+        "--out", str(tmp_path), "--set", f"bus.hub=tcp/127.0.0.1:{free_port()}",
+        "--set", "learner.min_iter_time_s=3", "--set", "learner.learning_starts=500", *extra,
+    ]  # fmt: skip
+
+
+def _run_dir(tmp_path):
+    dirs = [d for d in tmp_path.iterdir() if d.is_dir()]
+    return dirs[0] if len(dirs) == 1 else None
+
+
+def test_der_run_stops_on_iteration_count(tmp_path):
+    out = subprocess.run(
+        _args(tmp_path, "--set", "stop.iterations=2", "--set", "stop.success_rate=null"),
+        cwd=REPO, capture_output=True, text=True, timeout=180, stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    assert "reached 2 iterations" in out.stdout
+    run_dir = _run_dir(tmp_path)
+    assert str(run_dir) in out.stdout
+    rows = list(csv.DictReader((run_dir / "progress.csv").read_text().splitlines()))
+    assert [int(r["iteration"]) for r in rows] == [1, 2]
+    assert int(rows[-1]["env_steps"]) > 0
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["iterations"] == 2
+    assert (run_dir / "checkpoints" / "final.pt").is_file()
+    assert (run_dir / "config.yaml").is_file()
+
+
+def test_der_run_ctrl_c_stops_cleanly_with_checkpoint(tmp_path):
+    p = start(_args(tmp_path, "--set", "stop.time_s=300"), tmp_path.parent / f"{tmp_path.name}-der.log")
+    try:
+        wait_for(lambda: _run_dir(tmp_path) is not None and (_run_dir(tmp_path) / "progress.csv").exists()
+                 and len((_run_dir(tmp_path) / "progress.csv").read_text().splitlines()) >= 2, 120,
+                 "a first iteration")  # fmt: skip
+        p.send_signal(signal.SIGINT)
+        code = p.wait(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    log = (tmp_path.parent / f"{tmp_path.name}-der.log").read_text()
+    assert code == 130, log[-3000:]
+    assert "interrupted" in log
+    run_dir = _run_dir(tmp_path)
+    assert (run_dir / "checkpoints" / "final.pt").is_file()
+    assert json.loads((run_dir / "summary.json").read_text())["reason"] == "stopped"
+    for name in ("pool", "replay-0", "replay-1", "learner", "actor-0"):
+        assert "stopped" in (run_dir / "logs" / f"{name}.log").read_text(), name
