@@ -1,5 +1,9 @@
 """All four services in one process, each with its own Zenoh session on loopback, train point-insertion
-with DER; the pool's episodes must reach every shard's demo zone (issue 2)."""
+with DER; the pool's episodes must reach every shard's demo zone (issue 2).
+
+The actor service runs in this process too; its env workers are spawned processes as always (issue 2:
+"N worker processes"), so the learner is not starved by the GIL of env threads.
+"""
 
 from __future__ import annotations
 
@@ -44,7 +48,7 @@ def test_inprocess_training_reaches_success_with_der(tmp_path):
         PoolService(cfg, spec),
         *(ReplayService(cfg, spec, k) for k in range(cfg.replay.num_shards)),
         LearnerService(cfg, spec),
-        ActorService(cfg, spec, "0", use_threads=True),
+        ActorService(cfg, spec, "0"),
     ]
     stop = threading.Event()
     threads = [threading.Thread(target=s.run, args=(stop,), name=s.role) for s in services]
