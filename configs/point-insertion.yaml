@@ -8,13 +8,17 @@ env:
 replay:
   num_shards: 2
   capacity_total: 200000
-  structure: one_shot_all
+  # All six scripted demos in every shard: with only one, about one run in two found no success in
+  # 80k steps on 2 cores (docs/experiments.md).
+  structure: all_shots_all
 der:
   enabled: true
   refresh_interval: 1000
 actor:
   workers: 2
-  noise_scale: 1.0
+  # Ape-X gives worker i of N the scale 0.4^(1+7i/(N-1)): with 2 workers, worker 0 gets 0.8 here (OU std
+  # about 0.3) and explores; worker 1 gets about 0.001 and acts almost greedily.
+  noise_scale: 2.0
   exploration_steps: 1000
   max_steps_per_s: 150
 learner:

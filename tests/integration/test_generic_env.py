@@ -1,0 +1,40 @@
+"""Any registered gymnasium env with Box spaces runs through the whole pipeline (issue 2, item 7):
+Pendulum-v1 with the return-threshold success rule, all services in-process over real Zenoh."""
+
+from __future__ import annotations
+
+import pytest
+
+from services.actor.service import ActorService
+from services.learner.service import LearnerService
+from services.pool.service import PoolService
+from services.replay.service import ReplayService
+from shared.spec import run_spec
+from tests.integration.conftest import client_session, running, wait_for
+
+pytestmark = pytest.mark.integration
+
+
+def test_pendulum_trains_end_to_end(make_cfg):
+    cfg = make_cfg(
+        "env.id=Pendulum-v1",
+        "env.success=return_threshold",
+        "env.return_threshold=-400",
+        "replay.structure=none",
+        "replay.num_shards=2",
+        "learner.learning_starts=400",
+        "learner.train_batch_size=64",
+        "actor.workers=1",
+        "actor.exploration_steps=200",
+    )
+    spec = run_spec(cfg)
+    assert (spec.obs_dim, spec.act_dim, spec.max_episode_steps) == (3, 1, 200)
+    learner = LearnerService(cfg, spec)
+    services = [PoolService(cfg, spec), ReplayService(cfg, spec, 0), ReplayService(cfg, spec, 1), learner,
+                ActorService(cfg, spec, "0", use_threads=True)]  # fmt: skip
+    with client_session(cfg) as session, running(session, cfg, services):
+        wait_for(lambda: learner.episodes >= 3 and learner.ddpg.updates >= 20, timeout=90, what="training")
+    assert learner.env_steps >= 600  # three whole 200-step episodes
+    assert learner.counters["rejected"] == 0
+    assert all(s.counters["rejected"] == 0 for s in services[:3])
+    assert learner.version > 1
