@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from typing import Annotated, Any, ClassVar
 
 import numpy as np
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, ValidationInfo
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictInt, ValidationError, ValidationInfo
 
 from shared.transitions import COLUMNS, column_shapes
 from shared.wire import (
@@ -152,7 +152,7 @@ class ExperienceFragment(Message):
 
     KIND: ClassVar[str] = "experience"
     sender: str = Field(pattern=r"^[A-Za-z0-9_.\-]{1,200}$")
-    seq: int = Field(ge=0)
+    seq: StrictInt = Field(ge=0)
     worker: int = Field(ge=0)
     policy_version: int = Field(ge=-1)
     columns: Columns
@@ -176,7 +176,7 @@ class EpisodeRecord(Message):
 
     KIND: ClassVar[str] = "episode"
     sender: str = Field(pattern=r"^[A-Za-z0-9_.\-]{1,200}$")
-    seq: int = Field(ge=0)
+    seq: StrictInt = Field(ge=0)
     actor_id: str
     worker: int = Field(ge=-1)
     episode_id: int
@@ -244,7 +244,7 @@ class SampleRequest(Message):
     """Query to a shard: a prioritized batch of `batch_size` transitions."""
 
     KIND: ClassVar[str] = "sample_request"
-    batch_size: int
+    batch_size: StrictInt
 
     def check(self, spec: RunSpec) -> None:
         if not 1 <= self.batch_size <= spec.max_sample_batch:
@@ -299,7 +299,7 @@ class WeightsRequest(Message):
     """Query to the learner: weights newer than `have_version` (-1 = none yet)."""
 
     KIND: ClassVar[str] = "weights_request"
-    have_version: int = -1
+    have_version: StrictInt = -1
 
 
 class Weights(Message):

@@ -19,10 +19,19 @@ from typing import Any
 
 import zenoh
 
-from shared.bus import Inbox, open_session, payload_bytes
+from shared.bus import Inbox, blocking_publisher, open_session, payload_bytes
 from shared.config import ConfigError, RunConfig, load_config
 from shared.keys import Keys
-from shared.messages import ErrorReply, Message, RunSpec, Stats, StatsRequest, decode_message
+from shared.messages import (
+    Ack,
+    ErrorReply,
+    Message,
+    RunSpec,
+    Stats,
+    StatsRequest,
+    decode_message,
+    peek_sender,
+)
 from shared.wire import WireError
 
 
@@ -42,6 +51,7 @@ class Service:
         self.session: zenoh.Session | None = None
         self._declared: list[Any] = []
         self._token: Any = None
+        self._ack_pubs: dict[str, Any] = {}
         self.started_at = time.monotonic()
 
     # ---- lifecycle ---------------------------------------------------------------------------------
@@ -90,6 +100,9 @@ class Service:
             except Exception as e:  # a failed undeclare must not keep the session open
                 self.log.debug("undeclare failed: %s", e)
         self._declared.clear()
+        for pub in self._ack_pubs.values():
+            pub.undeclare()
+        self._ack_pubs.clear()
         if self.session is not None:
             self.session.close()
             self.session = None
@@ -146,6 +159,30 @@ class Service:
 
     def decode(self, payload: bytes, *expect: type[Message]) -> Message:
         return decode_message(payload, expect, self.spec, self.cfg.bus.max_payload_bytes)
+
+    # ---- acknowledgements (shared by the shard and the pool) ---------------------------------------
+    MAX_ACK_PUBLISHERS = 1024
+
+    def ack(self, sender: str, accepted: list[int], rejected: list[tuple[int, str]]) -> None:
+        """Answer an acknowledged sender on its ack key (publishers kept for the most recent senders)."""
+        pubs = self._ack_pubs
+        pub = pubs.pop(sender, None)
+        if pub is None:
+            if len(pubs) >= self.MAX_ACK_PUBLISHERS:
+                pubs.pop(next(iter(pubs))).undeclare()  # least recently used
+            pub = blocking_publisher(self.session, self.keys.ack(sender))
+        pubs[sender] = pub  # re-insert: dicts keep insertion order, so this marks it most recent
+        pub.put(Ack(receiver=f"{self.role}/{self.instance}", accepted=accepted, rejected=rejected).encode())
+
+    def decode_acked(self, payload: bytes, cls: type[Message]) -> Message:
+        """Decode an acknowledged message; on failure tell its sender (if readable) so it stops resending."""
+        try:
+            return self.decode(payload, cls)
+        except WireError as e:
+            sender, seq = peek_sender(payload)
+            if sender is not None:
+                self.ack(sender, [], [(seq, str(e))])
+            raise
 
     # ---- stats -------------------------------------------------------------------------------------
     def on_stats(self, payload: bytes, query: zenoh.Query) -> Message:

@@ -68,7 +68,7 @@ def decode_envelope(payload: bytes, max_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES) 
         raise WireError("payload", f"not valid msgpack ({type(e).__name__}: {e})") from None
     if not isinstance(env, dict) or not {"v", "k", "b"} <= set(env):
         raise WireError("envelope", "expected a map with keys v, k, b")
-    if env["v"] != WIRE_VERSION:
+    if type(env["v"]) is not int or env["v"] != WIRE_VERSION:  # True and 1.0 are not version 1
         raise WireError(
             "envelope.v", f"version {env['v']!r} is not supported (this build speaks {WIRE_VERSION})"
         )

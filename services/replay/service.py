@@ -10,10 +10,9 @@ import zenoh
 from services.actor.rollout import nstep_episode
 from services.replay.buffer import RefreshSchedule, ReplayShard
 from services.replay.structures import demos_for_shard
-from shared.bus import Dedup, blocking_publisher, payload_bytes
+from shared.bus import Dedup, payload_bytes
 from shared.config import RunConfig
 from shared.messages import (
-    Ack,
     Empty,
     EpisodeRecord,
     EpisodeRequest,
@@ -25,7 +24,6 @@ from shared.messages import (
     SampleBatch,
     SampleRequest,
     decode_message,
-    peek_sender,
 )
 from shared.service import Service
 from shared.spec import demo_capacity, human_demos
@@ -54,7 +52,6 @@ class ReplayService(Service):
             seed=cfg.seed * 1000 + 17 + shard_id,
         )
         self.dedup = Dedup()
-        self._ack_pubs: dict[str, Any] = {}
         self._priority_sub_key = self.keys.shard_priorities(shard_id)
         self.schedule = (
             RefreshSchedule(cfg.der.refresh_interval, cfg.der.refresh_interval_s, start_s=time.monotonic())
@@ -85,28 +82,14 @@ class ReplayService(Service):
         self.queryable(self.keys.shard_sample(self.shard_id), "sample")
 
     # ---- inserts (acknowledged) --------------------------------------------------------------------
-    def _ack(self, sender: str, accepted: list[int], rejected: list[tuple[int, str]]) -> None:
-        pub = self._ack_pubs.get(sender)
-        if pub is None:
-            pub = self._ack_pubs[sender] = self.declare(
-                blocking_publisher(self.session, self.keys.ack(sender))
-            )
-        pub.put(Ack(receiver=f"replay/{self.shard_id}", accepted=accepted, rejected=rejected).encode())
-
     def on_insert(self, payload: bytes) -> None:
-        try:
-            frag = self.decode(payload, ExperienceFragment)
-        except WireError as e:
-            sender, seq = peek_sender(payload)
-            if sender is not None:
-                self._ack(sender, [], [(seq, str(e))])
-            raise
+        frag = self.decode_acked(payload, ExperienceFragment)
         if self.dedup.seen(frag.sender, frag.seq):
             self.counters["duplicates"] += 1
         else:
             self.shard.add(frag.columns)
             self.counters["fragments_inserted"] += 1
-        self._ack(frag.sender, [frag.seq], [])
+        self.ack(frag.sender, [frag.seq], [])
 
     # ---- sampling and priorities -------------------------------------------------------------------
     def on_sample(self, payload: bytes, query: zenoh.Query) -> Message:
