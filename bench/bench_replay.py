@@ -60,13 +60,14 @@ def main() -> None:
           f"ratio={ours_rate / base_rate:.2f} unit=iterations/s")  # fmt: skip
 
     frag = empty_columns(OBS, ACT, 50)
-    ring = np.zeros((CAPACITY, OBS), np.float32)
+    ring = empty_columns(OBS, ACT, CAPACITY)
     pos = [0]
 
     def naive_insert() -> None:
-        # Baseline: a plain numpy ring write of the obs column only (no priorities, no other columns).
+        # Baseline: storage only, a plain numpy ring of the six columns (no priorities, uids, sources).
         i = pos[0]
-        ring[i : i + 50] = frag["obs"]
+        for k, v in frag.items():
+            ring[k][i : i + 50] = v
         pos[0] = (i + 50) % (CAPACITY - 50)
 
     ours_ins = _median_rate(lambda: shard.add(frag), 2000) * 50
