@@ -7,10 +7,8 @@ on a 333,333-slot shard (the paper's 2M / 6), and insert throughput in fragments
 
 from __future__ import annotations
 
-import statistics
-import time
-
 import numpy as np
+from timing import median_rate
 
 from services.replay.buffer import ReplayShard
 from shared.transitions import empty_columns
@@ -24,16 +22,6 @@ def _fill(shard: ReplayShard, rng: np.random.Generator) -> None:
         cols[k][:] = rng.standard_normal(cols[k].shape)
     while shard.size < CAPACITY - shard.stats()["zone_capacity"]:
         shard.add(cols)
-
-
-def _median_rate(fn, reps: int, rounds: int = 5) -> float:
-    rates = []
-    for _ in range(rounds):
-        t0 = time.perf_counter()
-        for _ in range(reps):
-            fn()
-        rates.append(reps / (time.perf_counter() - t0))
-    return statistics.median(rates)
 
 
 def main() -> None:
@@ -54,8 +42,8 @@ def main() -> None:
         idx = rng.choice(CAPACITY, size=BATCH, p=p / p.sum())
         prio[idx] = rng.random(BATCH)
 
-    ours_rate = _median_rate(ours, 200)
-    base_rate = _median_rate(naive, 20)
+    ours_rate = median_rate(ours, 200)
+    base_rate = median_rate(naive, 20)
     print(f"bench replay_sample_update: ours={ours_rate:.0f} baseline={base_rate:.0f} "
           f"ratio={ours_rate / base_rate:.2f} unit=iterations/s")  # fmt: skip
 
@@ -70,8 +58,8 @@ def main() -> None:
             ring[k][i : i + 50] = v
         pos[0] = (i + 50) % (CAPACITY - 50)
 
-    ours_ins = _median_rate(lambda: shard.add(frag), 2000) * 50
-    base_ins = _median_rate(naive_insert, 2000) * 50
+    ours_ins = median_rate(lambda: shard.add(frag), 2000) * 50
+    base_ins = median_rate(naive_insert, 2000) * 50
     print(f"bench replay_insert: ours={ours_ins:.0f} baseline={base_ins:.0f} "
           f"ratio={ours_ins / base_ins:.3f} unit=transitions/s")  # fmt: skip
 

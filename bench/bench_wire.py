@@ -3,26 +3,14 @@
 
 from __future__ import annotations
 
-import statistics
-import time
-
 import msgpack
 import numpy as np
+from timing import median_rate
 
 from shared.messages import ExperienceFragment, RunSpec, decode_message
 from shared.transitions import empty_columns
 
 ROWS = 512
-
-
-def _median_rate(fn, reps: int, rounds: int = 5) -> float:
-    rates = []
-    for _ in range(rounds):
-        t0 = time.perf_counter()
-        for _ in range(reps):
-            fn()
-        rates.append(reps / (time.perf_counter() - t0))
-    return statistics.median(rates)
 
 
 def main() -> None:
@@ -42,7 +30,7 @@ def main() -> None:
         out = msgpack.unpackb(msgpack.packb(rows))
         {k: np.asarray([r[k] for r in out], np.float32) for k in cols}
 
-    a, b = _median_rate(ours, 200), _median_rate(per_transition, 20)
+    a, b = median_rate(ours, 200), median_rate(per_transition, 20)
     print(f"bench wire_batch512_roundtrip: ours={a:.0f} baseline={b:.0f} ratio={a / b:.1f} unit=batches/s")
 
 

@@ -24,6 +24,7 @@ from shared.config import ConfigError, RunConfig, load_config
 from shared.keys import Keys
 from shared.messages import (
     Ack,
+    Empty,
     ErrorReply,
     Message,
     RunSpec,
@@ -156,6 +157,24 @@ class Service:
 
     def reply(self, query: zenoh.Query, msg: Message | bytes) -> None:
         query.reply(query.key_expr, msg if isinstance(msg, bytes) else msg.encode())
+
+    def reply_message(self, reply: Any, expect: type[Message], what: str) -> Message | None:
+        """The `expect` message of a query reply, or None after counting `<what>_empty` / `<what>_errors`."""
+        if reply.ok is None:
+            self.counters[f"{what}_errors"] += 1
+            self.log.debug("%s query failed: %s", what, payload_bytes(reply.err))
+            return None
+        msg = decode_message(
+            payload_bytes(reply.ok), (expect, Empty, ErrorReply), self.spec, self.cfg.bus.max_payload_bytes
+        )
+        if isinstance(msg, Empty):
+            self.counters[f"{what}_empty"] += 1
+            return None
+        if isinstance(msg, ErrorReply):
+            self.counters[f"{what}_errors"] += 1
+            self.log.warning("%s refused: %s: %s", what, msg.field, msg.reason)
+            return None
+        return msg
 
     def decode(self, payload: bytes, *expect: type[Message]) -> Message:
         return decode_message(payload, expect, self.spec, self.cfg.bus.max_payload_bytes)

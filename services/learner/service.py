@@ -19,9 +19,7 @@ from shared.bus import LiveSet, blocking_publisher, payload_bytes
 from shared.config import RunConfig, config_to_yaml
 from shared.messages import (
     Done,
-    Empty,
     EpisodeMetrics,
-    ErrorReply,
     Message,
     NotModified,
     PriorityUpdate,
@@ -184,21 +182,8 @@ class LearnerService(Service):
         self.in_flight -= 1
 
     def on_batch(self, reply: Any) -> None:
-        if reply.ok is None:
-            self.counters["sample_errors"] += 1
-            return
-        msg = decode_message(
-            payload_bytes(reply.ok),
-            (SampleBatch, Empty, ErrorReply),
-            self.spec,
-            self.cfg.bus.max_payload_bytes,
-        )
-        if isinstance(msg, Empty):
-            self.counters["sample_empty"] += 1
-            return
-        if isinstance(msg, ErrorReply):
-            self.counters["sample_errors"] += 1
-            self.log.warning("shard refused a sample: %s: %s", msg.field, msg.reason)
+        msg = self.reply_message(reply, SampleBatch, "sample")
+        if msg is None:
             return
         cols = dict(msg.columns)
         cols["obs"] = self.norm.normalize(cols["obs"])

@@ -10,20 +10,18 @@ import zenoh
 from services.actor.rollout import nstep_episode
 from services.replay.buffer import RefreshSchedule, ReplayShard
 from services.replay.structures import demos_for_shard
-from shared.bus import Dedup, payload_bytes
+from shared.bus import Dedup
 from shared.config import RunConfig
 from shared.messages import (
     Empty,
     EpisodeRecord,
     EpisodeRequest,
-    ErrorReply,
     ExperienceFragment,
     Message,
     PriorityUpdate,
     RunSpec,
     SampleBatch,
     SampleRequest,
-    decode_message,
 )
 from shared.service import Service
 from shared.spec import demo_capacity, human_demos
@@ -144,22 +142,8 @@ class ReplayService(Service):
         self._refresh_in_flight = False
 
     def on_pool_reply(self, reply: Any) -> None:
-        if reply.ok is None:
-            self.counters["refresh_errors"] += 1
-            self.log.debug("pool query failed: %s", payload_bytes(reply.err))
-            return
-        msg = decode_message(
-            payload_bytes(reply.ok),
-            (EpisodeRecord, Empty, ErrorReply),
-            self.spec,
-            self.cfg.bus.max_payload_bytes,
-        )
-        if isinstance(msg, Empty):
-            self.counters["refresh_pool_empty"] += 1
-            return
-        if isinstance(msg, ErrorReply):
-            self.counters["refresh_errors"] += 1
-            self.log.warning("pool refused an episode request: %s: %s", msg.field, msg.reason)
+        msg = self.reply_message(reply, EpisodeRecord, "refresh")
+        if msg is None:
             return
         a = self.cfg.actor
         cols = nstep_episode(msg.obs, msg.action, msg.reward, msg.terminated, a.n_step, a.gamma)
