@@ -1,6 +1,6 @@
-"""Environments for der: registration of point-insertion and a validating ``make_env``.
+"""Environments for der: registration of point-insertion and lap-joint and a validating ``make_env``.
 
-Importing this package registers ``der/PointInsertion-v0`` with gymnasium (once).
+Importing this package registers ``der/PointInsertion-v0`` and ``der/LapJoint-v0`` with gymnasium (once).
 """
 
 from __future__ import annotations
@@ -9,11 +9,14 @@ import gymnasium as gym
 from gymnasium import spaces
 
 POINT_INSERTION_ID = "der/PointInsertion-v0"
+LAP_JOINT_ID = "der/LapJoint-v0"
 
 # Short names accepted by make_env (and so by configs) for registered gymnasium ids.
 ALIASES: dict[str, str] = {
     "point-insertion": POINT_INSERTION_ID,
     "point_insertion": POINT_INSERTION_ID,
+    "lap-joint": LAP_JOINT_ID,
+    "lap_joint": LAP_JOINT_ID,
 }
 
 
@@ -23,6 +26,13 @@ def _register() -> None:
             id=POINT_INSERTION_ID,
             entry_point="shared.envs.point_insertion:PointInsertionEnv",
             # The env truncates itself at its max_episode_steps kwarg, so no TimeLimit wrapper here.
+            max_episode_steps=None,
+        )
+    if LAP_JOINT_ID not in gym.envs.registry:
+        gym.register(
+            id=LAP_JOINT_ID,
+            # Imported lazily by gymnasium, so pybullet is only needed when the env is made.
+            entry_point="shared.envs.lap_joint:LapJointEnv",
             max_episode_steps=None,
         )
 
@@ -57,4 +67,4 @@ def make_env(env_id: str, **kwargs) -> gym.Env:
     return env
 
 
-__all__ = ["ALIASES", "POINT_INSERTION_ID", "make_env", "resolve_env_id"]
+__all__ = ["ALIASES", "LAP_JOINT_ID", "POINT_INSERTION_ID", "make_env", "resolve_env_id"]

@@ -1,5 +1,6 @@
 """Any registered gymnasium env with Box spaces runs through the whole pipeline (issue 2, item 7):
-Pendulum-v1 with the return-threshold success rule, all services in-process over real Zenoh."""
+Pendulum-v1 with the return-threshold success rule, and the PyBullet lap joint; all services
+in-process over real Zenoh."""
 
 from __future__ import annotations
 
@@ -38,3 +39,24 @@ def test_pendulum_trains_end_to_end(make_cfg):
     assert learner.counters["rejected"] == 0
     assert all(s.counters["rejected"] == 0 for s in services[:3])
     assert learner.version > 1
+
+
+def test_lap_joint_runs_through_the_services(make_cfg):
+    """The PyBullet lap joint (fast preset) feeds the shards and the learner like any env."""
+    cfg = make_cfg(
+        "env.id=lap-joint",
+        "replay.structure=none",
+        "learner.learning_starts=400",
+        "learner.train_batch_size=64",
+        "actor.workers=1",
+        "actor.exploration_steps=200",
+    )
+    spec = run_spec(cfg)
+    assert (spec.obs_dim, spec.act_dim, spec.max_episode_steps) == (13, 6, 300)
+    learner = LearnerService(cfg, spec)
+    services = [PoolService(cfg, spec), ReplayService(cfg, spec, 0), ReplayService(cfg, spec, 1), learner,
+                ActorService(cfg, spec, "0")]  # fmt: skip
+    with client_session(cfg) as session, running(session, cfg, services):
+        wait_for(lambda: learner.episodes >= 2 and learner.ddpg.updates >= 20, timeout=120, what="training")
+    assert learner.env_steps >= 600
+    assert all(s.counters["rejected"] == 0 for s in (*services[:3], learner))

@@ -1,0 +1,495 @@
+"""lap-joint: the paper's robot-less PyBullet half-lap (cross-lap) timber assembly task.
+
+Geometry (lengths in metres)
+----------------------------
+Two timbers of square section ``w = 34.925 mm``. The **ground timber** (fixed) lies along the x axis with a
+half-lap notch across its top face: a slot running along y, ``w + 2 c`` wide (in x) and ``17.46 mm`` deep.
+The **held timber** lies along y with the mirror notch across its bottom face, ``w + 2 c`` wide (in y).
+``c = 0.254 mm + variant mm`` is the clearance per side (notch variants 0/1/2/3 as in the original code;
+the paper's task is variant 1, "straight corners, no chamfer, 1 mm tolerance"). Both timbers are
+``length`` long (150 mm) and built from box collision shapes (compound multibodies). Assembled, the held
+timber's notch ceiling rests on the ground timber's notch floor, its legs straddle the ground timber, and
+top and bottom faces of the two timbers are (within 5 um) flush.
+
+Frames
+------
+* World frame: z up. The **nominal** goal (ground timber un-randomised) is the world origin with identity
+  orientation. The held piece's reference point (its base frame, also its centre of mass) is the centre of
+  its notch ceiling; at the goal it sits on the centre of the ground timber's notch floor (the ground's top
+  face is at z = 17.46 mm, its bottom at -17.465 mm). Per episode the ground timber is yawed uniformly
+  in ``ground_yaw_range`` (default [-2, 0] deg) about the goal point and shifted uniformly by
+  ``+-ground_xy_range`` (2 mm) in x and y, so the true goal ``goal_pos`` / ``goal_yaw`` differs from the
+  origin and is **not** in the observation (the policy has to find it, e.g. by force feedback).
+* Observation (13-D float32): ``[x, y, z, qx, qy, qz, qw, fx, fy, fz, tx, ty, tz]``: the held piece's
+  reference point in the world frame, its orientation quaternion xyzw (sign fixed so qw >= 0), then the
+  force (N) and torque (Nm, about the reference point) that the **environment exerts on the held piece**,
+  in the world frame: pressing the held piece down onto the ground timber gives ``fz > 0``. It is read from
+  the driving constraint (``getConstraintState``) and negated: in the quasi-static regime (zero gravity,
+  slow motion) the contact wrench equals minus the constraint's wrench on the piece.
+* Action (6-D, clipped to [-1, 1]): ``[vx, vy, vz, wx, wy, wz]``: world-frame linear velocity
+  ``a[:3] * max_vel`` (m/s) and angular velocity ``a[3:] * max_rad`` (rad/s) of the held piece.
+
+Control
+-------
+The held piece hangs on a ``JOINT_FIXED`` constraint to the world (``maxForce`` bounded, default 100 N).
+Each sim step the constraint's target pose is integrated from the commanded velocity (``changeConstraint``);
+the target is kept on a leash of ``leash_pos`` (1 mm) / ``leash_rad`` (0.02 rad) around the actual pose,
+so a blocked piece does not wind up its target (the force stays at most ``max_force``). Gravity 0, 150
+solver iterations, time step 1/250 s (FACTS).
+
+Presets (``preset=``)
+---------------------
+* ``"paper"``: 1 sim step per decision, 4000 max steps, ``max_vel`` 0.01 m/s, ``max_rad`` 0.01 rad/s.
+  The original started the held piece 0.24 m above; at 0.01 m/s x 4000 steps x 1/250 s = 0.16 m that is not
+  even reachable, so both presets start ``init_height`` = 50 mm above the goal (kwarg; the held piece's legs
+  then end about 15 mm above the ground timber's top).
+* ``"fast"`` (default): 25 sim steps per decision (0.1 s), 300 max decisions, ``max_vel`` 0.005 m/s
+  (0.5 mm per decision), ``max_rad`` 0.05 rad/s (5 mrad per decision).
+Any explicit kwarg overrides the preset.
+
+Reward, success, episodes
+-------------------------
+``d = ||p - goal_pos|| + 0.05 * orientation distance`` (rad; the angle to the nearer of the goal orientation
+and its 180-degree turn about z, both timbers being symmetric). Each step's reward is ``-d``, plus
+``success_reward`` (100) on success. Success (``info["is_success"]``, ``terminated=True``) is ``d <= eps``
+(``success_eps`` 0.005); with 5 mm the held piece must be well inside the notch (its bottom at most 5 mm
+above the notch floor, i.e. 12 mm below the ground's top). A contact-force safety limit: when the summed
+contact normal force between the timbers (checked at the end of each decision) exceeds ``safety_force``
+(200 N) the episode terminates as a failure with ``info["safety_stop"] = True``. Truncated after
+``max_episode_steps`` decisions.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pybullet as p
+from gymnasium import spaces
+
+TIMBER_WIDTH = 0.034925
+LAP_DEPTH = 0.01746
+BASE_CLEARANCE = 0.000254
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {"sim_steps_per_action": 1, "max_episode_steps": 4000, "max_vel": 0.01, "max_rad": 0.01},
+    "fast": {"sim_steps_per_action": 25, "max_episode_steps": 300, "max_vel": 0.005, "max_rad": 0.05},
+}
+
+
+def _fix_sign(q) -> tuple[float, float, float, float]:
+    x, y, z, w = q
+    if w < 0.0:
+        return -x, -y, -z, -w
+    return x, y, z, w
+
+
+def _quat_mul(a, b) -> tuple[float, float, float, float]:
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return (
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    )
+
+
+def _quat_angle(a, b) -> float:
+    """Rotation angle (rad) between two unit quaternions."""
+    dot = abs(a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3])
+    return 2.0 * math.acos(min(1.0, dot))
+
+
+def _rotvec_quat(wx: float, wy: float, wz: float) -> tuple[float, float, float, float]:
+    ang = math.sqrt(wx * wx + wy * wy + wz * wz)
+    if ang < 1e-15:
+        return 0.0, 0.0, 0.0, 1.0
+    s = math.sin(0.5 * ang) / ang
+    return wx * s, wy * s, wz * s, math.cos(0.5 * ang)
+
+
+def _quat_rotvec(q) -> tuple[float, float, float]:
+    """Rotation vector of a unit quaternion (shortest rotation)."""
+    x, y, z, w = _fix_sign(q)
+    s = math.sqrt(x * x + y * y + z * z)
+    if s < 1e-15:
+        return 0.0, 0.0, 0.0
+    ang = 2.0 * math.atan2(s, w)
+    return x / s * ang, y / s * ang, z / s * ang
+
+
+def yaw_quat(yaw: float) -> tuple[float, float, float, float]:
+    return 0.0, 0.0, math.sin(0.5 * yaw), math.cos(0.5 * yaw)
+
+
+class LapJointEnv(gym.Env):
+    """Half-lap timber joint in PyBullet (DIRECT, own client). See the module docstring."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(
+        self,
+        preset: str = "fast",
+        variant: int = 1,
+        sim_steps_per_action: int | None = None,
+        max_episode_steps: int | None = None,
+        max_vel: float | None = None,
+        max_rad: float | None = None,
+        time_step: float = 1.0 / 250.0,
+        solver_iterations: int = 150,
+        length: float = 0.15,
+        init_height: float = 0.05,
+        ground_xy_range: float = 0.002,
+        ground_yaw_range: tuple[float, float] = (math.radians(-2.0), 0.0),
+        max_force: float = 100.0,
+        safety_force: float = 200.0,
+        leash_pos: float = 0.001,
+        leash_rad: float = 0.02,
+        friction: float = 0.5,
+        held_mass: float = 0.1,
+        success_reward: float = 100.0,
+        success_eps: float = 0.005,
+        orientation_weight: float = 0.05,
+        workspace_xy: float = 0.1,
+        render_mode: str | None = None,
+        render_size: tuple[int, int] = (320, 240),
+    ) -> None:
+        super().__init__()
+        if preset not in PRESETS:
+            raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+        if variant not in (0, 1, 2, 3):
+            raise ValueError(f"variant must be 0, 1, 2 or 3, got {variant}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        cfg = dict(PRESETS[preset])
+        for key, val in (
+            ("sim_steps_per_action", sim_steps_per_action),
+            ("max_episode_steps", max_episode_steps),
+            ("max_vel", max_vel),
+            ("max_rad", max_rad),
+        ):
+            if val is not None:
+                cfg[key] = val
+        self.preset = preset
+        self.variant = int(variant)
+        self.sim_steps_per_action = int(cfg["sim_steps_per_action"])
+        self.max_episode_steps = int(cfg["max_episode_steps"])
+        self.max_vel = float(cfg["max_vel"])
+        self.max_rad = float(cfg["max_rad"])
+        if self.sim_steps_per_action < 1 or self.max_episode_steps < 1:
+            raise ValueError("sim_steps_per_action and max_episode_steps must be >= 1")
+        for name, value in (
+            ("max_vel", self.max_vel),
+            ("max_rad", self.max_rad),
+            ("time_step", time_step),
+            ("length", length),
+            ("init_height", init_height),
+            ("max_force", max_force),
+            ("safety_force", safety_force),
+            ("success_eps", success_eps),
+        ):
+            if not value > 0:
+                raise ValueError(f"{name} must be > 0, got {value}")
+        self.time_step = float(time_step)
+        self.solver_iterations = int(solver_iterations)
+        self.width = TIMBER_WIDTH
+        self.depth = LAP_DEPTH
+        self.clearance = BASE_CLEARANCE + 0.001 * self.variant
+        self.length = float(length)
+        self.init_height = float(init_height)
+        self.ground_xy_range = float(ground_xy_range)
+        self.ground_yaw_range = (float(ground_yaw_range[0]), float(ground_yaw_range[1]))
+        self.max_force = float(max_force)
+        self.safety_force = float(safety_force)
+        self.leash_pos = float(leash_pos)
+        self.leash_rad = float(leash_rad)
+        self.friction = float(friction)
+        self.held_mass = float(held_mass)
+        self.success_reward = float(success_reward)
+        self.success_eps = float(success_eps)
+        self.orientation_weight = float(orientation_weight)
+        self.workspace_xy = float(workspace_xy)
+        self.workspace_z = (-0.05, self.init_height + 0.1)
+        self.render_mode = render_mode
+        self.render_size = (int(render_size[0]), int(render_size[1]))
+
+        # Observation bounds: reported forces are clipped to them.
+        self.obs_force = 10.0 * max(self.max_force, self.safety_force)
+        self.obs_torque = self.obs_force * self.length
+        wxy, (zlo, zhi) = self.workspace_xy, self.workspace_z
+        f, t = self.obs_force, self.obs_torque
+        low = np.array([-wxy, -wxy, zlo, -1, -1, -1, 0, -f, -f, -f, -t, -t, -t], dtype=np.float32)
+        high = np.array([wxy, wxy, zhi, 1, 1, 1, 1, f, f, f, t, t, t], dtype=np.float32)
+        self.observation_space = spaces.Box(low=low, high=high, dtype=np.float32)
+        self.action_space = spaces.Box(low=-1.0, high=1.0, shape=(6,), dtype=np.float32)
+
+        self._cid = p.connect(p.DIRECT)
+        self._ground = self._held = self._constraint = -1
+        self.goal_pos = (0.0, 0.0, 0.0)
+        self.goal_yaw = 0.0
+        self._target_pos = [0.0, 0.0, self.init_height]
+        self._target_orn = (0.0, 0.0, 0.0, 1.0)
+        self._ft = [0.0] * 6
+        self._steps = 0
+        self._build(self.goal_pos, self.goal_yaw)
+
+    # ------------------------------------------------------------------ scene
+    def _box(self, half, pos) -> tuple[list[float], list[float]]:
+        return [float(h) for h in half], [float(v) for v in pos]
+
+    def _timber_shape(self, along_x: bool, notch_on_top: bool) -> int:
+        """Compound box shape of a notched timber, in its reference frame (origin: goal point)."""
+        w, dep, half_len = self.width, self.depth, 0.5 * self.length
+        notch_half = 0.5 * w + self.clearance
+        solid_h = w - dep
+        boxes = []
+        if notch_on_top:
+            # Ground: full-length slab below the notch floor (z in [-solid_h, 0]), blocks beside the notch.
+            boxes.append(self._box((half_len, 0.5 * w, 0.5 * solid_h), (0.0, 0.0, -0.5 * solid_h)))
+            z_c, h_c = 0.5 * dep, 0.5 * dep
+        else:
+            # Held: full-length slab above the notch ceiling (z in [0, w - dep]), legs below (z in [-dep, 0]).
+            boxes.append(self._box((half_len, 0.5 * w, 0.5 * solid_h), (0.0, 0.0, 0.5 * solid_h)))
+            z_c, h_c = -0.5 * dep, 0.5 * dep
+        seg_half = 0.5 * (half_len - notch_half)
+        seg_c = notch_half + seg_half
+        for sgn in (-1.0, 1.0):
+            boxes.append(self._box((seg_half, 0.5 * w, h_c), (sgn * seg_c, 0.0, z_c)))
+        if not along_x:
+            boxes = [([h[1], h[0], h[2]], [c[1], c[0], c[2]]) for h, c in boxes]
+        return p.createCollisionShapeArray(
+            shapeTypes=[p.GEOM_BOX] * len(boxes),
+            halfExtents=[b[0] for b in boxes],
+            collisionFramePositions=[b[1] for b in boxes],
+            physicsClientId=self._cid,
+        )
+
+    def _timber_visual(self, along_x: bool, notch_on_top: bool, rgba) -> int:
+        w, dep, half_len = self.width, self.depth, 0.5 * self.length
+        notch_half = 0.5 * w + self.clearance
+        solid_h = w - dep
+        zs = -0.5 * solid_h if notch_on_top else 0.5 * solid_h
+        zl = 0.5 * dep if notch_on_top else -0.5 * dep
+        seg_half = 0.5 * (half_len - notch_half)
+        seg_c = notch_half + seg_half
+        boxes = [((half_len, 0.5 * w, 0.5 * solid_h), (0.0, 0.0, zs))]
+        boxes += [((seg_half, 0.5 * w, 0.5 * dep), (s * seg_c, 0.0, zl)) for s in (-1.0, 1.0)]
+        if not along_x:
+            boxes = [((h[1], h[0], h[2]), (c[1], c[0], c[2])) for h, c in boxes]
+        return p.createVisualShapeArray(
+            shapeTypes=[p.GEOM_BOX] * len(boxes),
+            halfExtents=[list(b[0]) for b in boxes],
+            visualFramePositions=[list(b[1]) for b in boxes],
+            rgbaColors=[list(rgba)] * len(boxes),
+            physicsClientId=self._cid,
+        )
+
+    def _build(self, goal_pos, goal_yaw: float) -> None:
+        cid = self._cid
+        p.resetSimulation(physicsClientId=cid)
+        p.setGravity(0.0, 0.0, 0.0, physicsClientId=cid)
+        p.setPhysicsEngineParameter(
+            fixedTimeStep=self.time_step, numSolverIterations=self.solver_iterations, physicsClientId=cid
+        )
+        vis = self.render_mode == "rgb_array"
+        self._ground = p.createMultiBody(
+            baseMass=0.0,
+            baseCollisionShapeIndex=self._timber_shape(along_x=True, notch_on_top=True),
+            baseVisualShapeIndex=self._timber_visual(True, True, (0.8, 0.6, 0.4, 1.0)) if vis else -1,
+            basePosition=list(goal_pos),
+            baseOrientation=list(yaw_quat(goal_yaw)),
+            physicsClientId=cid,
+        )
+        start = [0.0, 0.0, self.init_height]
+        self._held = p.createMultiBody(
+            baseMass=self.held_mass,
+            baseCollisionShapeIndex=self._timber_shape(along_x=False, notch_on_top=False),
+            baseVisualShapeIndex=self._timber_visual(False, False, (0.5, 0.35, 0.2, 1.0)) if vis else -1,
+            basePosition=start,
+            baseOrientation=[0.0, 0.0, 0.0, 1.0],
+            physicsClientId=cid,
+        )
+        for body in (self._ground, self._held):
+            p.changeDynamics(body, -1, lateralFriction=self.friction, physicsClientId=cid)
+        self._constraint = p.createConstraint(
+            self._held,
+            -1,
+            -1,
+            -1,
+            p.JOINT_FIXED,
+            [0.0, 0.0, 0.0],
+            [0.0, 0.0, 0.0],
+            start,
+            childFrameOrientation=[0.0, 0.0, 0.0, 1.0],
+            physicsClientId=cid,
+        )
+        p.changeConstraint(self._constraint, maxForce=self.max_force, physicsClientId=cid)
+        self._target_pos = list(start)
+        self._target_orn = (0.0, 0.0, 0.0, 1.0)
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        rng = self.np_random
+        u = rng.uniform(-1.0, 1.0, size=2)
+        lo, hi = self.ground_yaw_range
+        self.goal_yaw = float(rng.uniform(lo, hi)) if hi > lo else lo
+        self.goal_pos = (float(u[0]) * self.ground_xy_range, float(u[1]) * self.ground_xy_range, 0.0)
+        self._build(self.goal_pos, self.goal_yaw)
+        self._ft = [0.0] * 6
+        self._steps = 0
+        pos, orn = self._pose()
+        d = self._distance(pos, orn)
+        return self._obs(pos, orn), self._info(d, False, 0.0, False)
+
+    def step(self, action):
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape[0] != 6:
+            raise ValueError(f"action must have 6 components, got shape {np.shape(action)}")
+        ax, ay, az, wx, wy, wz = np.clip(np.nan_to_num(a), -1.0, 1.0).tolist()
+        cid, dt = self._cid, self.time_step
+        lin = self.max_vel * dt
+        ang = self.max_rad * dt
+        dq = _rotvec_quat(wx * ang, wy * ang, wz * ang)
+        wxy, (zlo, zhi) = self.workspace_xy, self.workspace_z
+        tp = self._target_pos
+        for _ in range(self.sim_steps_per_action):
+            pos, orn = p.getBasePositionAndOrientation(self._held, physicsClientId=cid)
+            # Integrate the target; an increment that would take it further than the leash from the actual
+            # pose is dropped (no wind-up while blocked), but the target is never dragged by the piece.
+            lp = self.leash_pos
+            for k, v in ((0, ax), (1, ay), (2, az)):
+                new = tp[k] + v * lin
+                if abs(new - pos[k]) <= lp or abs(new - pos[k]) < abs(tp[k] - pos[k]):
+                    tp[k] = new
+            tp[0] = min(wxy, max(-wxy, tp[0]))
+            tp[1] = min(wxy, max(-wxy, tp[1]))
+            tp[2] = min(zhi, max(zlo, tp[2]))
+            to = _quat_mul(dq, self._target_orn)
+            new_err = _quat_angle(to, orn)
+            if new_err > self.leash_rad and new_err >= _quat_angle(self._target_orn, orn):
+                to = self._target_orn
+            self._target_orn = _fix_sign(to)
+            p.changeConstraint(
+                self._constraint,
+                jointChildPivot=tp,
+                jointChildFrameOrientation=self._target_orn,
+                maxForce=self.max_force,
+                physicsClientId=cid,
+            )
+            p.stepSimulation(physicsClientId=cid)
+
+        # Constraint wrench on the held piece (world frame); the environment's wrench is minus it.
+        cf = p.getConstraintState(self._constraint, physicsClientId=cid)
+        self._ft = [-float(v) for v in cf]
+        contact_force = 0.0
+        for c in p.getContactPoints(self._held, self._ground, physicsClientId=cid):
+            contact_force += c[9]
+        safety = contact_force > self.safety_force
+
+        self._steps += 1
+        pos, orn = self._pose()
+        d = self._distance(pos, orn)
+        success = (not safety) and d <= self.success_eps
+        reward = -d + (self.success_reward if success else 0.0)
+        terminated = success or safety
+        truncated = (not terminated) and self._steps >= self.max_episode_steps
+        return (
+            self._obs(pos, orn),
+            float(reward),
+            terminated,
+            truncated,
+            self._info(d, success, contact_force, safety),
+        )
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        w, h = self.render_size
+        view = p.computeViewMatrix(
+            cameraEyePosition=[0.18, -0.22, 0.16],
+            cameraTargetPosition=[0.0, 0.0, 0.01],
+            cameraUpVector=[0.0, 0.0, 1.0],
+            physicsClientId=self._cid,
+        )
+        proj = p.computeProjectionMatrixFOV(fov=45.0, aspect=w / h, nearVal=0.01, farVal=2.0)
+        img = p.getCameraImage(w, h, view, proj, renderer=p.ER_TINY_RENDERER, physicsClientId=self._cid)
+        rgba = np.asarray(img[2], dtype=np.uint8).reshape(h, w, 4)
+        return np.ascontiguousarray(rgba[:, :, :3])
+
+    def close(self) -> None:
+        if getattr(self, "_cid", -1) >= 0:
+            with contextlib.suppress(p.error):
+                p.disconnect(physicsClientId=self._cid)
+            self._cid = -1
+        super().close()
+
+    # ------------------------------------------------------------------ helpers for tests / scripted
+    def held_pose(self) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
+        """(position, quaternion xyzw) of the held piece's reference point, world frame."""
+        return self._pose()
+
+    def set_held_pose(self, position, yaw: float = 0.0) -> np.ndarray:
+        """Teleport the held piece (and its constraint target) for tests; returns the observation."""
+        orn = yaw_quat(yaw)
+        p.resetBasePositionAndOrientation(self._held, list(position), orn, physicsClientId=self._cid)
+        p.resetBaseVelocity(self._held, [0, 0, 0], [0, 0, 0], physicsClientId=self._cid)
+        self._target_pos = [float(v) for v in position]
+        self._target_orn = orn
+        p.changeConstraint(
+            self._constraint,
+            jointChildPivot=self._target_pos,
+            jointChildFrameOrientation=orn,
+            physicsClientId=self._cid,
+        )
+        self._ft = [0.0] * 6
+        pos, q = self._pose()
+        return self._obs(pos, q)
+
+    # ------------------------------------------------------------------ internals
+    def _pose(self):
+        pos, orn = p.getBasePositionAndOrientation(self._held, physicsClientId=self._cid)
+        return pos, _fix_sign(orn)
+
+    def _distance(self, pos, orn) -> float:
+        g = self.goal_pos
+        dp = math.sqrt((pos[0] - g[0]) ** 2 + (pos[1] - g[1]) ** 2 + (pos[2] - g[2]) ** 2)
+        ang = min(
+            _quat_angle(orn, yaw_quat(self.goal_yaw)), _quat_angle(orn, yaw_quat(self.goal_yaw + math.pi))
+        )
+        return dp + self.orientation_weight * ang
+
+    def _obs(self, pos, orn) -> np.ndarray:
+        f, t = self.obs_force, self.obs_torque
+        ft = self._ft
+        wxy, (zlo, zhi) = self.workspace_xy, self.workspace_z
+        return np.array(
+            [
+                min(wxy, max(-wxy, pos[0])),
+                min(wxy, max(-wxy, pos[1])),
+                min(zhi, max(zlo, pos[2])),
+                orn[0],
+                orn[1],
+                orn[2],
+                orn[3],
+                min(f, max(-f, ft[0])),
+                min(f, max(-f, ft[1])),
+                min(f, max(-f, ft[2])),
+                min(t, max(-t, ft[3])),
+                min(t, max(-t, ft[4])),
+                min(t, max(-t, ft[5])),
+            ],
+            dtype=np.float32,
+        )
+
+    def _info(self, d: float, success: bool, contact_force: float, safety: bool) -> dict[str, Any]:
+        return {
+            "is_success": bool(success),
+            "distance": float(d),
+            "contact_force": float(contact_force),
+            "safety_stop": bool(safety),
+        }
