@@ -16,9 +16,11 @@ der:
   refresh_interval: 1000
 actor:
   workers: 2
-  # Ape-X gives worker i of N the scale 0.4^(1+7i/(N-1)): with 2 workers, worker 0 gets 0.8 here (OU std
-  # about 0.3) and explores; worker 1 gets about 0.001 and acts almost greedily.
-  noise_scale: 2.0
+  # Ape-X gives worker i of N the scale 0.4^(1+7i/(N-1)): with 2 workers, worker 0 explores with
+  # Gaussian std 0.2 and worker 1 (std 0.0003) acts almost greedily. Independent Gaussian noise found the
+  # millimetre entry more reliably here than OU (docs/experiments.md); the paper's OU is the default.
+  noise_type: gaussian
+  noise_scale: 0.5
   exploration_steps: 1000
   max_steps_per_s: 150
 learner:

@@ -94,6 +94,9 @@ class ActorConfig(Section):
     noise_scale: float = Field(
         0.1, ge=0.0, description="OU noise scale before the per-worker 0.4^(1+7i/(N-1))"
     )
+    noise_type: Literal["ou", "gaussian"] = Field(
+        "ou", description="exploration noise: Ornstein-Uhlenbeck (paper, RLlib) or independent Gaussian"
+    )
     ou_theta: float = Field(0.15, ge=0.0, description="OU mean reversion")
     ou_sigma: float = Field(0.2, ge=0.0, description="OU diffusion")
     exploration_steps: int = Field(

@@ -57,6 +57,24 @@ class OUNoise:
         return (self.scale * self.state).astype(np.float32)
 
 
+class GaussianNoise:
+    """Independent N(0, scale^2) noise per step (the alternative to OU; no state to reset)."""
+
+    def __init__(self, act_dim: int, scale: float = 0.1, rng: np.random.Generator | None = None) -> None:
+        if act_dim < 1:
+            raise ValueError(f"act_dim: expected >= 1, got {act_dim}")
+        if not (np.isfinite(scale) and scale >= 0):
+            raise ValueError(f"scale: expected a finite value >= 0, got {scale}")
+        self.act_dim, self.scale = int(act_dim), float(scale)
+        self.rng = rng if rng is not None else np.random.default_rng()
+
+    def reset(self) -> None:
+        """Nothing to reset (kept for the OUNoise interface)."""
+
+    def sample(self) -> np.ndarray:
+        return (self.scale * self.rng.standard_normal(self.act_dim)).astype(np.float32)
+
+
 def _discounted_sum(rewards: list[float], gamma: float) -> float:
     """sum_j gamma**j * r_j, accumulated back to front; shared so streaming and batch agree bit for bit."""
     total = 0.0

@@ -8,6 +8,7 @@ and normaliser are pulled by version at most every `weight_sync_steps` steps.
 from __future__ import annotations
 
 import logging
+import os
 import random
 import threading
 import time
@@ -17,7 +18,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from services.actor.rollout import FragmentBuffer, NStepAccumulator, OUNoise, per_worker_noise_scale
+from services.actor.rollout import (
+    FragmentBuffer,
+    GaussianNoise,
+    NStepAccumulator,
+    OUNoise,
+    per_worker_noise_scale,
+)
 from shared.bus import AckedSender, LiveSet, blocking_publisher, open_session, payload_bytes
 from shared.config import RunConfig
 from shared.envs import make_env
@@ -63,11 +70,13 @@ class Pacer:
 class ActorWorker:
     """The env loop of one worker; `run(stop)` until stopped, then flush and close."""
 
-    def __init__(self, cfg: RunConfig, actor_id: str, worker_index: int):
+    def __init__(self, cfg: RunConfig, actor_id: str, worker_index: int, in_process: bool = False):
         self.cfg = cfg
         self.actor_id = actor_id
         self.worker_index = worker_index
         self.sender_id = f"{actor_id}.w{worker_index}"
+        self.in_process = in_process  # a spawned worker process (watches its parent) rather than a thread
+        self._parent_pid = os.getppid()
         self.log = logging.getLogger(f"der.actor.{self.sender_id}")
         self.keys = Keys(cfg.run_id)
         self.spec = run_spec(cfg)
@@ -75,12 +84,11 @@ class ActorWorker:
         self.rng = random.Random(self.seed)
         self.np_rng = np.random.default_rng(self.seed)
         a = cfg.actor
-        self.noise = OUNoise(
-            self.spec.act_dim,
-            theta=a.ou_theta,
-            sigma=a.ou_sigma,
-            scale=per_worker_noise_scale(a.noise_scale, worker_index, a.workers),
-            rng=self.np_rng,
+        scale = per_worker_noise_scale(a.noise_scale, worker_index, a.workers)
+        self.noise = (
+            OUNoise(self.spec.act_dim, theta=a.ou_theta, sigma=a.ou_sigma, scale=scale, rng=self.np_rng)
+            if a.noise_type == "ou"
+            else GaussianNoise(self.spec.act_dim, scale=scale, rng=self.np_rng)
         )
         self.policy = Actor(self.spec.obs_dim, self.spec.act_dim, tuple(cfg.learner.hidden))
         self.norm = RunningMeanStd(self.spec.obs_dim, clip=cfg.learner.obs_clip)
@@ -89,6 +97,13 @@ class ActorWorker:
         self.episodes = 0
         self.successes = 0
         self._last_sync_step = -(10**9)
+
+    def _orphaned(self) -> bool:
+        """True when the actor service died without stopping us (kill -9): never live on as an orphan."""
+        if not self.in_process or os.getppid() == self._parent_pid:
+            return False
+        self.log.warning("actor service %d is gone; worker %d stops", self._parent_pid, self.worker_index)
+        return True
 
     # ---- transport helpers -------------------------------------------------------------------------
     def _pick_shard(self) -> str | None:
@@ -195,7 +210,7 @@ class ActorWorker:
             "worker %d started (seed %d, noise scale %.4g)", self.worker_index, self.seed, self.noise.scale
         )
         try:
-            while not stop.is_set() and not self.shards.members():
+            while not stop.is_set() and not self.shards.members() and not self._orphaned():
                 stop.wait(0.05)
             ep_seed = self.seed * 7919 + self.episodes
             obs, _ = env.reset(seed=ep_seed)
@@ -205,6 +220,8 @@ class ActorWorker:
             pace = Pacer(a.max_steps_per_s)
             while not stop.is_set():
                 pace.wait(stop)
+                if self.steps % 200 == 0 and self._orphaned():
+                    break
                 if self.steps - self._last_sync_step >= a.weight_sync_steps:
                     self._sync_weights()
                 action = self._act(np.asarray(obs, np.float32))
@@ -259,7 +276,7 @@ def worker_process_main(cfg_json: str, actor_id: str, worker_index: int, stop: A
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides; it sets `stop`
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     cfg = RunConfig.model_validate_json(cfg_json)
-    ActorWorker(cfg, actor_id, worker_index).run(stop)
+    ActorWorker(cfg, actor_id, worker_index, in_process=True).run(stop)
 
 
 __all__ = ["ActorWorker", "worker_process_main"]

@@ -188,3 +188,16 @@ def test_fragment_buffer_copies_input() -> None:
     cols["reward"][:] = 99
     (fragment,) = buf.add(_rows(1, 1))
     np.testing.assert_array_equal(fragment["reward"], [0, 1])
+
+
+def test_gaussian_noise_is_independent_with_the_given_std():
+    from services.actor.rollout import GaussianNoise
+
+    noise = GaussianNoise(6, scale=0.2, rng=np.random.default_rng(0))
+    draws = np.stack([noise.sample() for _ in range(20_000)])
+    assert draws.dtype == np.float32 and draws.shape == (20_000, 6)
+    np.testing.assert_allclose(draws.std(axis=0), 0.2, rtol=0.05)
+    lag1 = np.corrcoef(draws[:-1, 0], draws[1:, 0])[0, 1]
+    assert abs(lag1) < 0.05  # unlike OU, no correlation between steps
+    with pytest.raises(ValueError, match="scale"):
+        GaussianNoise(6, scale=-1.0)
