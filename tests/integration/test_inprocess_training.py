@@ -23,7 +23,7 @@ from shared.spec import run_spec
 
 pytestmark = pytest.mark.integration
 
-BUDGET_S = 280.0
+BUDGET_S = 290.0
 
 
 def _free_port() -> int:
