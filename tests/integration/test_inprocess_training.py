@@ -40,6 +40,7 @@ def test_inprocess_training_reaches_success_with_der(tmp_path):
             f"out_dir={tmp_path}",
             "run_id=inproc",
             "stop.success_rate=0.5",
+            "learner.min_iter_time_s=5",
             f"stop.time_s={BUDGET_S}",
         ],
     )
