@@ -16,6 +16,19 @@ from tests.integration.conftest import client_session, running, wait_for
 pytestmark = pytest.mark.integration
 
 
+def _services(cfg, spec, use_threads: bool) -> tuple[LearnerService, list]:
+    """The pool, two shards, the learner and a one-worker actor; the learner is also returned alone."""
+    learner = LearnerService(cfg, spec)
+    actor = ActorService(cfg, spec, "0", use_threads=use_threads)
+    return learner, [
+        PoolService(cfg, spec),
+        ReplayService(cfg, spec, 0),
+        ReplayService(cfg, spec, 1),
+        learner,
+        actor,
+    ]
+
+
 def test_pendulum_trains_end_to_end(make_cfg):
     cfg = make_cfg(
         "env.id=Pendulum-v1",
@@ -30,9 +43,7 @@ def test_pendulum_trains_end_to_end(make_cfg):
     )
     spec = run_spec(cfg)
     assert (spec.obs_dim, spec.act_dim, spec.max_episode_steps) == (3, 1, 200)
-    learner = LearnerService(cfg, spec)
-    services = [PoolService(cfg, spec), ReplayService(cfg, spec, 0), ReplayService(cfg, spec, 1), learner,
-                ActorService(cfg, spec, "0", use_threads=True)]  # fmt: skip
+    learner, services = _services(cfg, spec, use_threads=True)
     with client_session(cfg) as session, running(session, cfg, services):
         wait_for(lambda: learner.episodes >= 3 and learner.ddpg.updates >= 20, timeout=90, what="training")
     assert learner.env_steps >= 600  # three whole 200-step episodes
@@ -53,9 +64,7 @@ def test_lap_joint_runs_through_the_services(make_cfg):
     )
     spec = run_spec(cfg)
     assert (spec.obs_dim, spec.act_dim, spec.max_episode_steps) == (13, 6, 300)
-    learner = LearnerService(cfg, spec)
-    services = [PoolService(cfg, spec), ReplayService(cfg, spec, 0), ReplayService(cfg, spec, 1), learner,
-                ActorService(cfg, spec, "0")]  # fmt: skip
+    learner, services = _services(cfg, spec, use_threads=False)
     with client_session(cfg) as session, running(session, cfg, services):
         wait_for(lambda: learner.episodes >= 2 and learner.ddpg.updates >= 20, timeout=120, what="training")
     assert learner.env_steps >= 600
