@@ -298,7 +298,9 @@ class RefreshSchedule:
     """When a shard should pull a pool episode: every interval_transitions inserted and/or interval_s seconds.
 
     Due as soon as either set interval has elapsed since the last mark (or since start_inserted/start_s);
-    pass start_s=time.monotonic() at start, else the time interval counts from 0.
+    pass start_s=time.monotonic() at start, else the time interval counts from 0. `retry` makes it due
+    again after a short delay, for an attempt that brought nothing (an empty pool before the first success):
+    without it a shard could wait a whole interval after the pool's first episode.
     """
 
     def __init__(
@@ -319,6 +321,7 @@ class RefreshSchedule:
         self.interval_s = interval_s
         self.last_inserted = int(start_inserted)
         self.last_s = float(start_s)
+        self.retry_at: float | None = None
 
     def due(self, inserted_total: int, now_s: float) -> bool:
         """True when a refresh should happen now."""
@@ -327,12 +330,20 @@ class RefreshSchedule:
             and inserted_total - self.last_inserted >= self.interval_transitions
         )
         by_time = self.interval_s is not None and now_s - self.last_s >= self.interval_s
-        return by_count or by_time
+        by_retry = self.retry_at is not None and now_s >= self.retry_at
+        return by_count or by_time or by_retry
 
     def mark(self, inserted_total: int, now_s: float) -> None:
         """Record that a refresh happened (or was attempted) at this point."""
         self.last_inserted = int(inserted_total)
         self.last_s = float(now_s)
+        self.retry_at = None
+
+    def retry(self, now_s: float, delay_s: float) -> None:
+        """The last attempt brought nothing: be due again `delay_s` after `now_s` (or earlier by interval)."""
+        if not (np.isfinite(delay_s) and delay_s > 0):
+            raise ValueError(f"delay_s must be finite and > 0, got {delay_s!r}")
+        self.retry_at = float(now_s) + float(delay_s)
 
 
 def _check_int(name: str, value: object, *, low: int, high: int | None = None) -> None:

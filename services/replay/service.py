@@ -57,6 +57,7 @@ class ReplayService(Service):
             else None
         )
         self._refresh_in_flight = False
+        self._refresh_got = 0
         self.demo_ids = self._preload_demos()
 
     def _preload_demos(self) -> list[int]:
@@ -126,6 +127,7 @@ class ReplayService(Service):
             return False
         self.schedule.mark(inserted, now)
         self._refresh_in_flight = True
+        self._refresh_got = 0
         inbox = self.inbox
         self.session.get(
             self.keys.pool_sample,
@@ -138,8 +140,13 @@ class ReplayService(Service):
         self.counters["refresh_requests"] += 1
         return True
 
+    # An attempt that brought no episode (empty pool, pool down) is retried soon, not an interval later.
+    REFRESH_RETRY_S = 1.0
+
     def on_pool_done(self, _: Any) -> None:
         self._refresh_in_flight = False
+        if self._refresh_got == 0 and self.schedule is not None:
+            self.schedule.retry(time.monotonic(), self.REFRESH_RETRY_S)
 
     def on_pool_reply(self, reply: Any) -> None:
         msg = self.reply_message(reply, EpisodeRecord, "refresh")
@@ -148,6 +155,7 @@ class ReplayService(Service):
         a = self.cfg.actor
         cols = nstep_episode(msg.obs, msg.action, msg.reward, msg.terminated, a.n_step, a.gamma)
         self.shard.add_demo_episode(cols, source=SOURCE_POOL)
+        self._refresh_got += 1
         self.counters["refreshes"] += 1
 
     def stats(self) -> dict[str, Any]:

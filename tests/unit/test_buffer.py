@@ -339,3 +339,15 @@ def test_refresh_schedule_by_transitions_and_time() -> None:
     for bad in ({}, {"interval_transitions": 0}, {"interval_s": -1.0}, {"interval_s": float("nan")}):
         with pytest.raises(ValueError):
             RefreshSchedule(**bad)
+
+
+def test_refresh_schedule_retries_soon_after_an_empty_attempt() -> None:
+    s = RefreshSchedule(interval_transitions=1000)
+    s.mark(1000, 10.0)  # an attempt at 1000 inserted that found the pool empty
+    assert not s.due(1001, 10.5)
+    s.retry(10.0, 1.0)
+    assert not s.due(1001, 10.9) and s.due(1001, 11.0)  # due again 1 s later, far before 2000
+    s.mark(1001, 11.0)  # the retry brought an episode: back to the normal interval
+    assert not s.due(1500, 100.0) and s.due(2001, 100.0)
+    with pytest.raises(ValueError):
+        s.retry(0.0, 0.0)
