@@ -17,10 +17,11 @@ der:
 actor:
   workers: 2
   # Ape-X gives worker i of N the scale 0.4^(1+7i/(N-1)): with 2 workers, worker 0 explores with
-  # Gaussian std 0.2 and worker 1 (std 0.0003) acts almost greedily. Independent Gaussian noise found the
-  # millimetre entry more reliably here than OU (docs/experiments.md); the paper's OU is the default.
+  # Gaussian std 0.8 and worker 1 (std 0.0013) acts almost greedily. Independent Gaussian noise found the
+  # millimetre entry more reliably here than OU, and std 0.8 about twice as fast as 0.2
+  # (docs/experiments.md); the paper's OU is the default.
   noise_type: gaussian
-  noise_scale: 0.5
+  noise_scale: 2.0
   exploration_steps: 1000
   max_steps_per_s: 150
 learner:

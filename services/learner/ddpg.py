@@ -88,8 +88,8 @@ class DDPG:
             list(self.critic.parameters()),
         )
         self._actor_l2, self._critic_l2 = _weights_only(self.actor), _weights_only(self.critic)
-        self.actor_opt = torch.optim.Adam(self._actor_params, lr=self.cfg.actor_lr, foreach=True)
-        self.critic_opt = torch.optim.Adam(self._critic_params, lr=self.cfg.critic_lr, foreach=True)
+        self.actor_opt = torch.optim.Adam(self._actor_params, lr=self.cfg.actor_lr, fused=True)
+        self.critic_opt = torch.optim.Adam(self._critic_params, lr=self.cfg.critic_lr, fused=True)
         self.samples_trained = 0
         self.target_updates = 0
         self.updates = 0
