@@ -1,6 +1,7 @@
-"""Environments for der: registration of point-insertion and lap-joint and a validating ``make_env``.
+"""der's environments: registers point-insertion, peg-in-hole and lap-joint; a validating ``make_env``.
 
-Importing this package registers ``der/PointInsertion-v0`` and ``der/LapJoint-v0`` with gymnasium (once).
+Importing this package registers ``der/PointInsertion-v0``, ``der/PegInHole-v0`` and ``der/LapJoint-v0``
+with gymnasium (once).
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from gymnasium import spaces
 
 POINT_INSERTION_ID = "der/PointInsertion-v0"
 LAP_JOINT_ID = "der/LapJoint-v0"
+PEG_IN_HOLE_ID = "der/PegInHole-v0"
 
 # Short names accepted by make_env (and so by configs) for registered gymnasium ids.
 ALIASES: dict[str, str] = {
@@ -17,6 +19,8 @@ ALIASES: dict[str, str] = {
     "point_insertion": POINT_INSERTION_ID,
     "lap-joint": LAP_JOINT_ID,
     "lap_joint": LAP_JOINT_ID,
+    "peg-in-hole": PEG_IN_HOLE_ID,
+    "peg_in_hole": PEG_IN_HOLE_ID,
 }
 
 
@@ -33,6 +37,12 @@ def _register() -> None:
             id=LAP_JOINT_ID,
             # Imported lazily by gymnasium, so pybullet is only needed when the env is made.
             entry_point="shared.envs.lap_joint:LapJointEnv",
+            max_episode_steps=None,
+        )
+    if PEG_IN_HOLE_ID not in gym.envs.registry:
+        gym.register(
+            id=PEG_IN_HOLE_ID,
+            entry_point="shared.envs.peg_in_hole:PegInHoleEnv",
             max_episode_steps=None,
         )
 
@@ -67,4 +77,4 @@ def make_env(env_id: str, **kwargs) -> gym.Env:
     return env
 
 
-__all__ = ["ALIASES", "LAP_JOINT_ID", "POINT_INSERTION_ID", "make_env", "resolve_env_id"]
+__all__ = ["ALIASES", "LAP_JOINT_ID", "PEG_IN_HOLE_ID", "POINT_INSERTION_ID", "make_env", "resolve_env_id"]
