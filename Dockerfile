@@ -8,6 +8,7 @@ COPY pyproject.toml README.md ./
 COPY shared ./shared
 COPY services ./services
 COPY configs ./configs
+COPY demos ./demos
 RUN pip install .
 # Unprivileged runtime user; runs/ is where the learner writes.
 RUN useradd --create-home der && mkdir -p /app/runs && chown der /app/runs

@@ -309,6 +309,10 @@ def build_parser() -> argparse.ArgumentParser:
     show.add_argument("config", nargs="?", help="config YAML (omit for the defaults)")
     show.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
     show.set_defaults(func=cmd_config_show)
+
+    from shared.demo_cli import add_demo_commands
+
+    add_demo_commands(sub)
     return p
 
 

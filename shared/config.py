@@ -55,9 +55,20 @@ class ReplayConfig(Section):
 
 
 class DemosConfig(Section):
-    source: Literal["scripted"] = Field("scripted", description="where human demos come from")
+    source: Literal["scripted", "files"] = Field(
+        "scripted",
+        description="where human demos come from: the task's scripted demonstrator, or der-demo files in "
+        "demos.path (see shared/demos.py)",
+    )
     count: int = Field(6, ge=1, le=1000, description="number of human demos (paper: 6)")
-    seed: int = Field(12345, description="seed of the demo episodes")
+    seed: int = Field(12345, description="seed of the scripted demo episodes")
+    path: str | None = Field(None, description="directory of *.npz demo files (demos.source = files)")
+
+    @model_validator(mode="after")
+    def _path_for_files(self) -> DemosConfig:
+        if self.source == "files" and not self.path:
+            raise ValueError("demos.path must name a directory of demo files when demos.source is 'files'")
+        return self
 
 
 class DERConfig(Section):

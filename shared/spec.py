@@ -53,12 +53,54 @@ def human_demos(cfg: RunConfig) -> list[dict[str, np.ndarray]]:
     """The run's human demonstrations as raw episodes (obs, action, reward, terminated)."""
     from shared.envs import resolve_env_id
 
+    task = resolve_env_id(cfg.env.id)
     if cfg.demos.source == "scripted":
-        if resolve_env_id(cfg.env.id) != "der/PointInsertion-v0":
-            raise ValueError(
-                f"demos.source 'scripted' has a controller only for point-insertion, not {cfg.env.id!r}"
-            )
-        from shared.envs.scripted import generate_demos
+        from shared.envs.demonstrators import generate
 
-        return generate_demos(cfg.demos.count, cfg.demos.seed, env_kwargs=dict(cfg.env.kwargs))
-    raise ValueError(f"demos.source {cfg.demos.source!r} is not supported")
+        demos = generate(task, cfg.demos.count, cfg.demos.seed, env_kwargs=dict(cfg.env.kwargs))
+    elif cfg.demos.source == "files":
+        demos = _demos_from_files(cfg, task)
+    else:  # pragma: no cover - the config's Literal rules this out
+        raise ValueError(f"demos.source {cfg.demos.source!r} is not supported")
+    return [d.episode() for d in demos]
+
+
+def _demos_from_files(cfg: RunConfig, task: str) -> list:
+    """The first demos.count files in demos.path recorded on this run's task and preset (name order)."""
+    from shared.demos import DemoError, load_dir
+
+    preset = cfg.env.kwargs.get("preset")
+    if preset is None:
+        from shared.envs import make_env
+
+        env = make_env(cfg.env.id, **cfg.env.kwargs)
+        preset = getattr(env.unwrapped, "preset", None)
+        env.close()
+    every = load_dir(_demo_dir(cfg.demos.path))
+    demos = [d for d in every if d.task == task and d.env_kwargs.get("preset") == preset]
+    if len(demos) < cfg.demos.count:
+        raise DemoError(
+            str(cfg.demos.path), "demos.count",
+            f"{cfg.demos.count} demos of {task} preset {preset!r} needed, the directory holds {len(demos)} "
+            f"(of {len(every)} files)",
+        )  # fmt: skip
+    demos = demos[: cfg.demos.count]
+    obs_dim, act_dim, _ = env_dims(cfg.env)
+    for d in demos:
+        if d.obs.shape[1] != obs_dim or d.action.shape[1] != act_dim:
+            raise DemoError(
+                f"{cfg.demos.path} (seed {d.seed})", "obs/action",
+                f"dims {d.obs.shape[1]}/{d.action.shape[1]}, the env has {obs_dim}/{act_dim}",
+            )  # fmt: skip
+    return demos
+
+
+def _demo_dir(path: str | None):
+    """demos.path as given (relative to the working directory), else relative to der's source tree."""
+    from pathlib import Path
+
+    p = Path(str(path))
+    if p.is_dir() or p.is_absolute():
+        return p
+    shipped = Path(__file__).resolve().parents[1] / p
+    return shipped if shipped.is_dir() else p

@@ -1,0 +1,183 @@
+"""Demo file format (shared/demos.py), scripted generation, the shipped demos and `der demo ...`."""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shared.cli import main
+from shared.demo_cli import replay
+from shared.demos import Demo, DemoError, load, load_dir, save, summary
+from shared.envs.demonstrators import generate
+
+pytestmark = pytest.mark.unit
+
+ROOT = Path(__file__).resolve().parents[2]
+SHIPPED = sorted((ROOT / "demos").glob("*/*.npz"))
+
+
+def _demo(**kw) -> Demo:
+    t = 5
+    base = {
+        "obs": np.zeros((t + 1, 13), np.float32),
+        "action": np.zeros((t, 6), np.float32),
+        "reward": np.full(t, -0.1, np.float32),
+        "task": "der/PegInHole-v0",
+        "env_kwargs": {"preset": "fast"},
+        "source": "scripted",
+        "device": "script",
+        "seed": 3,
+        "success": True,
+        "terminated": True,
+        "truncated": False,
+    }
+    base.update(kw)
+    return Demo(**base)
+
+
+def _rewrite(path: Path, **entries) -> None:
+    """Rewrite a demo archive with some entries replaced (None drops the entry)."""
+    with np.load(path, allow_pickle=False) as a:
+        data = {k: a[k] for k in a.files}
+    for k, v in entries.items():
+        if v is None:
+            data.pop(k, None)
+        else:
+            data[k] = v
+    np.savez(path, **data)
+
+
+def test_round_trip_keeps_arrays_and_metadata(tmp_path):
+    d = _demo(notes="hello")
+    path = save(d, tmp_path / "one")  # .npz is appended
+    assert path.name == "one.npz"
+    back = load(path)
+    for k in ("obs", "action", "reward"):
+        assert np.array_equal(getattr(back, k), getattr(d, k)) and getattr(back, k).dtype == np.float32
+    assert back.meta() == d.meta()
+    assert back.steps == 5 and back.episode_return == pytest.approx(-0.5)
+    ep = back.episode()
+    assert ep["terminated"] is True and ep["obs"].shape == (6, 13)
+
+
+@pytest.mark.parametrize(
+    ("kw", "field"),
+    [
+        ({"obs": np.zeros((5, 13), np.float32)}, "obs"),  # T rows instead of T + 1
+        ({"action": np.zeros((5, 6), np.float64)}, "action"),  # float64
+        ({"reward": np.array([0, 0, np.nan, 0, 0], np.float32)}, "reward"),
+        ({"reward": np.zeros((0,), np.float32), "obs": np.zeros((1, 13), np.float32),
+          "action": np.zeros((0, 6), np.float32)}, "reward"),  # fmt: skip
+        ({"source": "dream"}, "source"),
+        ({"seed": 1.5}, "seed"),
+        ({"success": "yes"}, "success"),
+        ({"terminated": True, "truncated": True}, "terminated/truncated"),
+        ({"env_kwargs": ["fast"]}, "env_kwargs"),
+    ],
+)
+def test_bad_episodes_are_refused_naming_the_field(kw, field):
+    with pytest.raises(DemoError) as e:
+        _demo(**kw)
+    assert e.value.field == field
+
+
+def test_bad_files_are_refused_naming_file_and_field(tmp_path):
+    good = save(_demo(), tmp_path / "good.npz")
+    cases = {
+        "missing": ({"reward": None}, "file"),
+        "version": ({"meta": np.array(json.dumps({**_demo().meta(), "version": 99}))}, "meta.version"),
+        "format": ({"meta": np.array(json.dumps({**_demo().meta(), "format": "other"}))}, "meta.format"),
+        "nojson": ({"meta": np.array("{not json")}, "meta"),
+        "fields": ({"meta": np.array(json.dumps({"format": "der-demo", "version": 1}))}, "meta"),
+        "shape": ({"action": np.zeros((4, 6), np.float32)}, "action"),
+    }
+    for name, (entries, field) in cases.items():
+        path = tmp_path / f"{name}.npz"
+        path.write_bytes(good.read_bytes())
+        _rewrite(path, **entries)
+        with pytest.raises(DemoError) as e:
+            load(path)
+        assert e.value.field == field, name
+        assert str(path) in str(e.value)
+    # Not an archive at all, a truncated archive, a missing file.
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"\x00garbage" * 10)
+    cut = tmp_path / "cut.npz"
+    cut.write_bytes(good.read_bytes()[:100])
+    for path in (junk, cut, tmp_path / "absent.npz"):
+        with pytest.raises(DemoError) as e:
+            load(path)
+        assert e.value.field == "file"
+    assert zipfile.is_zipfile(good)
+
+
+def test_load_dir_orders_counts_and_complains(tmp_path):
+    for i in (2, 0, 1):
+        save(_demo(seed=i), tmp_path / f"d-{i}.npz")
+    assert [d.seed for d in load_dir(tmp_path)] == [0, 1, 2]
+    assert [d.seed for d in load_dir(tmp_path, 2)] == [0, 1]
+    with pytest.raises(DemoError, match="3 demos, 4 requested"):
+        load_dir(tmp_path, 4)
+    with pytest.raises(DemoError, match="not found"):
+        load_dir(tmp_path / "nope")
+
+
+def test_generate_is_deterministic_and_successful():
+    a = generate("peg-in-hole", 2, seed=5)
+    b = generate("peg-in-hole", 2, seed=5)
+    assert all(d.success and d.terminated for d in a)
+    assert [d.seed for d in a] == [d.seed for d in b]
+    assert all(np.array_equal(x.obs, y.obs) and np.array_equal(x.action, y.action) for x, y in zip(a, b))
+    assert a[0].task == "der/PegInHole-v0" and a[0].source == "scripted"
+
+
+def test_six_shipped_demos_per_task_and_preset_all_replay_to_success():
+    by_group: dict[tuple[str, str], int] = {}
+    for path in SHIPPED:
+        d = load(path)
+        assert d.success and d.terminated, path
+        group = (d.task, d.env_kwargs.get("preset", ""))
+        by_group[group] = by_group.get(group, 0) + 1
+        r = replay(d)
+        assert r["success"] and r["steps"] == d.steps, (path, r)
+        assert r["max_pose_drift"] == 0.0, (path, r)  # bit-identical re-execution
+    assert by_group == {
+        ("der/PegInHole-v0", "fast"): 6,
+        ("der/PegInHole-v0", "paper"): 6,
+        ("der/LapJoint-v0", "fast"): 6,
+        ("der/LapJoint-v0", "paper"): 6,
+    }
+
+
+def test_summary_reports_forces():
+    obs = np.zeros((4, 13), np.float32)
+    obs[2, 9] = 30.0
+    s = summary(_demo(obs=obs, action=np.zeros((3, 6), np.float32), reward=np.zeros(3, np.float32)))
+    assert s["max_force_N"] == 30.0 and s["steps_in_contact"] == 1 and s["ended"] == "terminated"
+
+
+def test_cli_generate_inspect_replay(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "demos"
+    assert main(["demo", "generate", "--task", "lap-joint", "--count", "2", "--out", str(out)]) == 0
+    files = sorted(out.glob("*.npz"))
+    assert [f.name for f in files] == ["lap-joint-fast-00.npz", "lap-joint-fast-01.npz"]
+    assert main(["demo", "inspect", str(files[0])]) == 0
+    text = capsys.readouterr().out
+    assert "der/LapJoint-v0" in text and "max_force_N" in text
+    png = tmp_path / "lap-joint-fast-00.png"
+    assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
+    assert main(["demo", "replay", *map(str, files)]) == 0
+    assert capsys.readouterr().out.count("still succeeds") == 2
+    # A demo whose actions no longer solve the task: replay says so and exits 1.
+    d = load(files[0])
+    bad = save(_demo(task=d.task, env_kwargs=d.env_kwargs, seed=d.seed, obs=d.obs[:4], action=d.action[:3],
+                     reward=d.reward[:3], success=True), tmp_path / "short.npz")  # fmt: skip
+    assert main(["demo", "replay", str(bad)]) == 1
+    assert "FAILS" in capsys.readouterr().out
+    (tmp_path / "broken.npz").write_bytes(b"nope")
+    assert main(["demo", "inspect", str(tmp_path / "broken.npz")]) == 2
