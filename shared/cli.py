@@ -311,8 +311,10 @@ def build_parser() -> argparse.ArgumentParser:
     show.set_defaults(func=cmd_config_show)
 
     from shared.demo_cli import add_demo_commands
+    from shared.render_cli import add_render_command
 
     add_demo_commands(sub)
+    add_render_command(sub)
     return p
 
 

@@ -42,7 +42,9 @@ def cmd_generate(args: argparse.Namespace) -> int:
     def progress(done: int, total: int) -> None:
         print(f"  demo {done}/{total} recorded", flush=True)
 
-    print(f"generating {args.count} scripted demos of {resolve_env_id(args.task)} {kwargs} (seed {args.seed})")
+    print(
+        f"generating {args.count} scripted demos of {resolve_env_id(args.task)} {kwargs} (seed {args.seed})"
+    )
     demos = generate(args.task, args.count, args.seed, env_kwargs=kwargs, noise_std=args.noise,
                      pause_prob=args.pause, progress=progress)  # fmt: skip
     for i, demo in enumerate(demos):
@@ -166,7 +168,9 @@ def add_demo_commands(sub: Any) -> None:
         help="record successful episodes of the task's scripted demonstrator (human-like noise and pauses)",
     )
     gen.add_argument("--task", required=True, choices=TASKS, help="which task")
-    gen.add_argument("--preset", choices=("fast", "paper"), default="fast", help="env preset (PyBullet tasks)")
+    gen.add_argument(
+        "--preset", choices=("fast", "paper"), default="fast", help="env preset (PyBullet tasks)"
+    )
     gen.add_argument("--count", type=int, default=6, help="successful demos to keep (paper: 6)")
     gen.add_argument("--seed", type=int, default=0, help="seed of the episodes and of the noise")
     gen.add_argument("--noise", type=float, default=0.1, help="std of the Gaussian action noise")

@@ -63,7 +63,9 @@ class Demo:
     success: bool
     terminated: bool
     truncated: bool
-    created: str = field(default_factory=lambda: _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"))
+    created: str = field(
+        default_factory=lambda: _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+    )
     notes: str = ""
 
     def __post_init__(self) -> None:

@@ -26,7 +26,12 @@ class HumanLike:
                  seed: Any = None) -> None:  # fmt: skip
         if noise_std < 0 or not 0 <= pause_prob <= 1 or max_pause < 1:
             raise ValueError("noise_std must be >= 0, pause_prob in [0, 1], max_pause >= 1")
-        self.policy, self.noise_std, self.pause_prob, self.max_pause = policy, noise_std, pause_prob, max_pause
+        self.policy, self.noise_std, self.pause_prob, self.max_pause = (
+            policy,
+            noise_std,
+            pause_prob,
+            max_pause,
+        )
         self.rng = np.random.default_rng(seed)
         self._pause_left = 0
 
@@ -49,7 +54,9 @@ class HumanLike:
         return np.clip(act, -1.0, 1.0).astype(np.float32)
 
 
-def scripted_policy(env: gym.Env, noise_std: float = 0.1, pause_prob: float = 0.05, seed: Any = None) -> Policy:
+def scripted_policy(
+    env: gym.Env, noise_std: float = 0.1, pause_prob: float = 0.05, seed: Any = None
+) -> Policy:
     """The task's scripted demonstrator for ``env`` (a der task), with human-like noise and pauses."""
     base = env.unwrapped
     from shared.envs.lap_joint import LapJointEnv
@@ -140,5 +147,7 @@ def generate(task: str, count: int, seed: int, env_kwargs: dict[str, Any] | None
     finally:
         env.close()
     if len(demos) < count:
-        raise RuntimeError(f"only {len(demos)} of {count} scripted demos of {task} succeeded in {limit} attempts")
+        raise RuntimeError(
+            f"only {len(demos)} of {count} scripted demos of {task} succeeded in {limit} attempts"
+        )
     return demos

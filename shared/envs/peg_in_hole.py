@@ -154,6 +154,7 @@ class PegInHoleEnv(gym.Env):
         friction_jitter: float | None = None,
         render_mode: str | None = None,
         render_size: tuple[int, int] = (320, 240),
+        camera_distance: float = 0.8,
     ) -> None:
         super().__init__()
         if preset not in PRESETS:
@@ -239,6 +240,7 @@ class PegInHoleEnv(gym.Env):
         self.friction_jitter = fj
         self.render_mode = render_mode
         self.render_size = (int(render_size[0]), int(render_size[1]))
+        self.camera_distance = float(camera_distance)
 
         # Task frame origin (the goal) in world coordinates.
         self.goal_world = (self.hole_xy[0], self.hole_xy[1], self.block_height - self.hole_depth)
@@ -280,6 +282,8 @@ class PegInHoleEnv(gym.Env):
         for k in range(n):
             j = (k + 1) % n
             idx += [k, j, n + j, k, n + j, n + k]
+        # Both windings: the mirrored walls would otherwise show their back faces (culled when rendering).
+        idx += [v for t in range(0, len(idx), 3) for v in (idx[t], idx[t + 2], idx[t + 1])]
         return [list(v) for v in verts], idx
 
     def _build_block(self, vis: bool) -> list[int]:
@@ -548,8 +552,16 @@ class PegInHoleEnv(gym.Env):
         w, h = self.render_size
         g = self.goal_world
         view = p.computeViewMatrix(
-            cameraEyePosition=[g[0] + 0.35, g[1] - 0.45, g[2] + 0.35],
-            cameraTargetPosition=[g[0] - 0.05, g[1], g[2] + 0.08],
+            cameraEyePosition=[
+                g[0] + self.camera_distance * 0.55,
+                g[1] - self.camera_distance * 0.75,
+                g[2] + self.camera_distance * 0.6,
+            ],
+            cameraTargetPosition=[
+                g[0] - 0.08 * self.camera_distance,
+                g[1],
+                g[2] + 0.3 * self.camera_distance,
+            ],
             cameraUpVector=[0.0, 0.0, 1.0],
             physicsClientId=self._cid,
         )

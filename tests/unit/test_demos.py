@@ -70,8 +70,14 @@ def test_round_trip_keeps_arrays_and_metadata(tmp_path):
         ({"obs": np.zeros((5, 13), np.float32)}, "obs"),  # T rows instead of T + 1
         ({"action": np.zeros((5, 6), np.float64)}, "action"),  # float64
         ({"reward": np.array([0, 0, np.nan, 0, 0], np.float32)}, "reward"),
-        ({"reward": np.zeros((0,), np.float32), "obs": np.zeros((1, 13), np.float32),
-          "action": np.zeros((0, 6), np.float32)}, "reward"),  # fmt: skip
+        (
+            {
+                "reward": np.zeros((0,), np.float32),
+                "obs": np.zeros((1, 13), np.float32),
+                "action": np.zeros((0, 6), np.float32),
+            },
+            "reward",
+        ),  # fmt: skip
         ({"source": "dream"}, "source"),
         ({"seed": 1.5}, "seed"),
         ({"success": "yes"}, "success"),
@@ -131,7 +137,9 @@ def test_generate_is_deterministic_and_successful():
     b = generate("peg-in-hole", 2, seed=5)
     assert all(d.success and d.terminated for d in a)
     assert [d.seed for d in a] == [d.seed for d in b]
-    assert all(np.array_equal(x.obs, y.obs) and np.array_equal(x.action, y.action) for x, y in zip(a, b))
+    assert all(
+        np.array_equal(x.obs, y.obs) and np.array_equal(x.action, y.action) for x, y in zip(a, b, strict=True)
+    )
     assert a[0].task == "der/PegInHole-v0" and a[0].source == "scripted"
 
 
