@@ -159,8 +159,63 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 1 if bad else 0
 
 
+def cmd_record(args: argparse.Namespace) -> int:
+    from shared.envs import make_env
+    from shared.teleop import PygameTeleop, ScriptedSource, TeleopQuit, record
+
+    kwargs = _env_kwargs(args.preset, args.env)
+    w, h = (int(v) for v in args.size.lower().split("x"))
+    if args.input_script:
+        script = json.loads(Path(args.input_script).read_text())
+        if not isinstance(script, list):
+            print("der demo record: --input-script must hold a JSON list of key lists", file=sys.stderr)
+            return 2
+        source: Any = ScriptedSource(script)
+    else:
+        try:
+            source = PygameTeleop((w, h), prefer=args.device)
+        except Exception as e:  # no display, no gamepad, no pygame
+            print(f"der demo record: cannot open the teleoperation window: {e}", file=sys.stderr)
+            return 2
+    env = make_env(args.task, render_mode="rgb_array", render_size=(w // 2, h // 2), **kwargs)
+    out = Path(args.out or f"demos/{args.task}")
+    label = args.task + (f"-{kwargs['preset']}" if "preset" in kwargs else "")
+    kept, seed = 0, args.seed
+    print(f"recording {args.count} demo(s) of {args.task} {kwargs} with {source.device}; "
+          "Esc quits, Backspace discards (keys: see shared/teleop.py)")  # fmt: skip
+    try:
+        while kept < args.count:
+            try:
+                demo = record(env, source, seed, args.task, kwargs, fps=args.fps)
+            except TeleopQuit:
+                print("  quit")
+                break
+            seed += 1
+            if demo is None:
+                print(f"  episode {seed - 1}: discarded")
+            elif not demo.success:
+                print(f"  episode {demo.seed}: no success after {demo.steps} steps, not kept")
+            else:
+                path = save(demo, _free_name(out, label))
+                kept += 1
+                print(f"  {path}: {demo.steps} steps, return {demo.episode_return:.2f} ({kept}/{args.count})")
+            if args.input_script and source.position >= len(source.script):
+                break  # a scripted input is used once
+    finally:
+        source.close()
+        env.close()
+    return 0 if kept >= args.count else 1
+
+
+def _free_name(directory: Path, label: str) -> Path:
+    i = 0
+    while (directory / f"{label}-teleop-{i:02d}.npz").exists():
+        i += 1
+    return directory / f"{label}-teleop-{i:02d}.npz"
+
+
 def add_demo_commands(sub: Any) -> None:
-    demo = sub.add_parser("demo", help="demonstrations: generate, inspect, replay")
+    demo = sub.add_parser("demo", help="demonstrations: generate, record, inspect, replay")
     dsub = demo.add_subparsers(dest="demo_command", required=True)
 
     gen = dsub.add_parser(
@@ -178,6 +233,28 @@ def add_demo_commands(sub: Any) -> None:
     gen.add_argument("--env", action="append", default=[], metavar="KEY=VALUE", help="extra env kwarg")
     gen.add_argument("--out", help="output directory (default demos/TASK); files TASK-PRESET-NN.npz")
     gen.set_defaults(func=cmd_generate)
+
+    rec = dsub.add_parser(
+        "record",
+        help="teleoperate the task (keyboard, or a gamepad through pygame) and keep successful episodes",
+        description="Opens a window showing the scene; hold keys to move the held piece (W/S x, A/D y, "
+        "R/F z, Q/E yaw, I/K pitch, J/L roll, Shift fine), Backspace discards, Esc quits. Works on a "
+        "virtual display (Xvfb, or SDL_VIDEODRIVER=dummy).",
+    )
+    rec.add_argument("--task", required=True, choices=TASKS[:2], help="which task")
+    rec.add_argument("--preset", choices=("fast", "paper"), default="fast", help="env preset")
+    rec.add_argument("--count", type=int, default=1, help="successful demos to keep")
+    rec.add_argument("--seed", type=int, default=0, help="seed of the first episode (then +1 each)")
+    rec.add_argument("--device", choices=("auto", "keyboard", "gamepad"), default="auto",
+                     help="input device (auto: the first gamepad if any, else the keyboard)")  # fmt: skip
+    rec.add_argument("--fps", type=float, default=10.0, help="decisions per second at most")
+    rec.add_argument("--size", default="640x480", help="window size WxH")
+    rec.add_argument("--env", action="append", default=[], metavar="KEY=VALUE", help="extra env kwarg")
+    rec.add_argument("--out", help="output directory (default demos/TASK); files TASK-PRESET-teleop-NN.npz")
+    rec.add_argument(
+        "--input-script", metavar="JSON", help="drive with a scripted input (a JSON list of held-key lists)"
+    )
+    rec.set_defaults(func=cmd_record)
 
     ins = dsub.add_parser("inspect", help="print a demo's summary and plot its trajectory and forces")
     ins.add_argument("file", help="a .npz demo file")
