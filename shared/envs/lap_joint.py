@@ -47,6 +47,10 @@ Presets (``preset=``)
   (0.5 mm per decision), ``max_rad`` 0.05 rad/s (5 mrad per decision).
 Any explicit kwarg overrides the preset.
 
+Domain randomisation (``shared/envs/randomization.py``; all off by default, ``domain_randomization=True``
+turns on FACTS.md's values): ``ft_noise`` and ``ft_bias`` on the F/T reading, ``pose_noise`` on the observed
+pose, ``friction_jitter`` per episode.
+
 Reward, success, episodes
 -------------------------
 ``d = ||p - goal_pos|| + 0.05 * orientation distance`` (rad; the angle to the nearer of the goal orientation
@@ -70,6 +74,13 @@ import numpy as np
 import pybullet as p
 from gymnasium import spaces
 
+from shared.envs.quat import fix_sign as _fix_sign
+from shared.envs.quat import quat_angle as _quat_angle
+from shared.envs.quat import quat_mul as _quat_mul
+from shared.envs.quat import rotvec_quat as _rotvec_quat
+from shared.envs.quat import yaw_quat
+from shared.envs.randomization import DomainRandomization
+
 TIMBER_WIDTH = 0.034925
 LAP_DEPTH = 0.01746
 BASE_CLEARANCE = 0.000254
@@ -78,52 +89,6 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper": {"sim_steps_per_action": 1, "max_episode_steps": 4000, "max_vel": 0.01, "max_rad": 0.01},
     "fast": {"sim_steps_per_action": 25, "max_episode_steps": 300, "max_vel": 0.005, "max_rad": 0.05},
 }
-
-
-def _fix_sign(q) -> tuple[float, float, float, float]:
-    x, y, z, w = q
-    if w < 0.0:
-        return -x, -y, -z, -w
-    return x, y, z, w
-
-
-def _quat_mul(a, b) -> tuple[float, float, float, float]:
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return (
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-        aw * bw - ax * bx - ay * by - az * bz,
-    )
-
-
-def _quat_angle(a, b) -> float:
-    """Rotation angle (rad) between two unit quaternions."""
-    dot = abs(a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3])
-    return 2.0 * math.acos(min(1.0, dot))
-
-
-def _rotvec_quat(wx: float, wy: float, wz: float) -> tuple[float, float, float, float]:
-    ang = math.sqrt(wx * wx + wy * wy + wz * wz)
-    if ang < 1e-15:
-        return 0.0, 0.0, 0.0, 1.0
-    s = math.sin(0.5 * ang) / ang
-    return wx * s, wy * s, wz * s, math.cos(0.5 * ang)
-
-
-def _quat_rotvec(q) -> tuple[float, float, float]:
-    """Rotation vector of a unit quaternion (shortest rotation)."""
-    x, y, z, w = _fix_sign(q)
-    s = math.sqrt(x * x + y * y + z * z)
-    if s < 1e-15:
-        return 0.0, 0.0, 0.0
-    ang = 2.0 * math.atan2(s, w)
-    return x / s * ang, y / s * ang, z / s * ang
-
-
-def yaw_quat(yaw: float) -> tuple[float, float, float, float]:
-    return 0.0, 0.0, math.sin(0.5 * yaw), math.cos(0.5 * yaw)
 
 
 class LapJointEnv(gym.Env):
@@ -155,6 +120,11 @@ class LapJointEnv(gym.Env):
         success_eps: float = 0.005,
         orientation_weight: float = 0.05,
         workspace_xy: float = 0.1,
+        domain_randomization: bool = False,
+        ft_noise: tuple[float, float] | None = None,
+        ft_bias: tuple[float, float] | None = None,
+        pose_noise: tuple[float, float] | None = None,
+        friction_jitter: float | None = None,
         render_mode: str | None = None,
         render_size: tuple[int, int] = (320, 240),
     ) -> None:
@@ -216,6 +186,8 @@ class LapJointEnv(gym.Env):
         self.workspace_z = (-0.05, self.init_height + 0.1)
         self.render_mode = render_mode
         self.render_size = (int(render_size[0]), int(render_size[1]))
+        self.dr = DomainRandomization(domain_randomization, ft_noise, ft_bias, pose_noise, friction_jitter)
+        self._episode_friction = self.friction
 
         # Observation bounds: reported forces are clipped to them.
         self.obs_force = 10.0 * max(self.max_force, self.safety_force)
@@ -314,7 +286,7 @@ class LapJointEnv(gym.Env):
             physicsClientId=cid,
         )
         for body in (self._ground, self._held):
-            p.changeDynamics(body, -1, lateralFriction=self.friction, physicsClientId=cid)
+            p.changeDynamics(body, -1, lateralFriction=self._episode_friction, physicsClientId=cid)
         self._constraint = p.createConstraint(
             self._held,
             -1,
@@ -339,6 +311,7 @@ class LapJointEnv(gym.Env):
         lo, hi = self.ground_yaw_range
         self.goal_yaw = float(rng.uniform(lo, hi)) if hi > lo else lo
         self.goal_pos = (float(u[0]) * self.ground_xy_range, float(u[1]) * self.ground_xy_range, 0.0)
+        self._episode_friction = self.dr.new_episode(rng, self.friction)
         self._build(self.goal_pos, self.goal_yaw)
         self._ft = [0.0] * 6
         self._steps = 0
@@ -465,7 +438,7 @@ class LapJointEnv(gym.Env):
 
     def _obs(self, pos, orn) -> np.ndarray:
         f, t = self.obs_force, self.obs_torque
-        ft = self._ft
+        pos, orn, ft = self.dr.observe(self.np_random, pos, orn, self._ft)
         wxy, (zlo, zhi) = self.workspace_xy, self.workspace_z
         return np.array(
             [

@@ -56,7 +56,8 @@ Initial state: the peg upright, its tip ``init_height`` (15 mm) above the hole's
 yaw uniform in [0, 360) degrees: the peg sits in the gripper at that angle, so the arm starts in the same
 configuration every episode (the rest is fixed, as in the paper).
 
-Domain randomisation (all off by default; ``domain_randomization=True`` turns on FACTS.md's values):
+Domain randomisation (``shared/envs/randomization.py``; all off by default, ``domain_randomization=True``
+turns on FACTS.md's values):
 ``ft_noise`` (N, Nm) white noise std and ``ft_bias`` (N, Nm) per-episode bias std on the F/T reading,
 ``pose_noise`` (m, rad) std on the observed position and quaternion, ``friction_jitter`` (relative,
 uniform per episode).
@@ -74,7 +75,13 @@ import pybullet as p
 import pybullet_data
 from gymnasium import spaces
 
-from shared.envs.lap_joint import _fix_sign, _quat_angle, _quat_mul, _quat_rotvec, _rotvec_quat, yaw_quat
+from shared.envs.quat import fix_sign as _fix_sign
+from shared.envs.quat import quat_angle as _quat_angle
+from shared.envs.quat import quat_mul as _quat_mul
+from shared.envs.quat import quat_rotvec as _quat_rotvec
+from shared.envs.quat import rotvec_quat as _rotvec_quat
+from shared.envs.quat import yaw_quat
+from shared.envs.randomization import DomainRandomization
 
 PEG_SIZE = (0.03507, 0.03518)
 HOLE_SIZE = (0.03657, 0.03630)
@@ -89,23 +96,6 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper": {"sim_steps_per_action": 1, "max_episode_steps": 4000, "max_vel": 0.01, "max_rad": 0.1},
     "fast": {"sim_steps_per_action": 25, "max_episode_steps": 200, "max_vel": 0.01, "max_rad": 0.1},
 }
-
-DR_DEFAULTS: dict[str, Any] = {
-    "ft_noise": (0.5, 0.05),
-    "ft_bias": (2.0, 0.2),
-    "pose_noise": (0.001, 0.001),
-    "friction_jitter": 0.1,
-}
-
-
-def _pair(name: str, value: Any) -> tuple[float, float]:
-    try:
-        a, b = (float(v) for v in value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a pair (force/position, torque/angle), got {value!r}") from None
-    if not (a >= 0 and b >= 0 and math.isfinite(a) and math.isfinite(b)):
-        raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
-    return a, b
 
 
 def _yaw_sym_distance(q) -> float:
@@ -229,15 +219,9 @@ class PegInHoleEnv(gym.Env):
         self.success_eps = float(success_eps)
         self.orientation_weight = float(orientation_weight)
         self.workspace = float(workspace)
-        off = {"ft_noise": (0, 0), "ft_bias": (0, 0), "pose_noise": (0, 0), "friction_jitter": 0.0}
-        dr = DR_DEFAULTS if domain_randomization else off
-        self.ft_noise = _pair("ft_noise", dr["ft_noise"] if ft_noise is None else ft_noise)
-        self.ft_bias = _pair("ft_bias", dr["ft_bias"] if ft_bias is None else ft_bias)
-        self.pose_noise = _pair("pose_noise", dr["pose_noise"] if pose_noise is None else pose_noise)
-        fj = float(dr["friction_jitter"] if friction_jitter is None else friction_jitter)
-        if not 0 <= fj < 1:
-            raise ValueError(f"friction_jitter must be in [0, 1), got {fj}")
-        self.friction_jitter = fj
+        self.dr = DomainRandomization(domain_randomization, ft_noise, ft_bias, pose_noise, friction_jitter)
+        self.ft_noise, self.ft_bias = self.dr.ft_noise, self.dr.ft_bias
+        self.pose_noise, self.friction_jitter = self.dr.pose_noise, self.dr.friction_jitter
         self.render_mode = render_mode
         self.render_size = (int(render_size[0]), int(render_size[1]))
         self.camera_distance = float(camera_distance)
@@ -264,7 +248,6 @@ class PegInHoleEnv(gym.Env):
         self._target_pos = [0.0, 0.0, 0.0]
         self._target_orn = (0.0, 0.0, 0.0, 1.0)
         self._ft = [0.0] * 6
-        self._ft_bias = [0.0] * 6
         self._steps = 0
         self._build(0.0, self.friction)
 
@@ -460,9 +443,7 @@ class PegInHoleEnv(gym.Env):
         rng = self.np_random
         lo, hi = self.init_yaw_range
         yaw = float(rng.uniform(lo, hi)) if hi > lo else lo
-        friction = self.friction * (1.0 + float(rng.uniform(-1.0, 1.0)) * self.friction_jitter)
-        fb, tb = self.ft_bias
-        self._ft_bias = [float(v) for v in rng.normal(0.0, 1.0, 6) * np.array([fb] * 3 + [tb] * 3)]
+        friction = self.dr.new_episode(rng, self.friction)
         self._build(yaw, friction)
         self._ft = [0.0] * 6
         self._steps = 0
@@ -595,18 +576,7 @@ class PegInHoleEnv(gym.Env):
 
     def _obs(self, pos, orn) -> np.ndarray:
         f, t = self.obs_force, self.obs_torque
-        rng = self.np_random
-        ft = [v + b for v, b in zip(self._ft, self._ft_bias, strict=True)]
-        fn, tn = self.ft_noise
-        if fn > 0 or tn > 0:
-            ft = [v + float(n) for v, n in zip(ft, rng.normal(0.0, 1.0, 6) * np.array([fn] * 3 + [tn] * 3),
-                                               strict=True)]  # fmt: skip
-        pn, an = self.pose_noise
-        pos = list(pos)
-        if pn > 0:
-            pos = [v + float(n) for v, n in zip(pos, rng.normal(0.0, pn, 3), strict=True)]
-        if an > 0:
-            orn = _fix_sign(_quat_mul(_rotvec_quat(*(float(v) for v in rng.normal(0.0, an, 3))), orn))
+        pos, orn, ft = self.dr.observe(self.np_random, pos, orn, self._ft)
         w, (zlo, zhi) = self.workspace, self.z_range
         return np.array(
             [

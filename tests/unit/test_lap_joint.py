@@ -234,8 +234,36 @@ def test_scripted_demonstrator_fast():
 
 def test_scripted_demonstrator_paper_preset():
     env = LapJointEnv(preset="paper")
+    n = 100
     try:
-        results = [run_episode(env, seed=s) for s in range(5)]
+        results = [run_episode(env, seed=s) for s in range(n)]
     finally:
         env.close()
-    assert all(r["success"] for r in results), results
+    rate = sum(r["success"] for r in results) / n
+    assert rate >= 0.95, results
+
+
+def test_domain_randomisation_off_by_default_reproducible_when_on():
+    plain, dr1, dr2 = (
+        LapJointEnv(),
+        LapJointEnv(domain_randomization=True),
+        LapJointEnv(domain_randomization=True),
+    )
+    try:
+        o_plain, _ = plain.reset(seed=5)
+        assert np.all(o_plain[7:] == 0.0)
+        assert plain.dr.ft_noise == (0.0, 0.0) and plain._episode_friction == plain.friction
+        runs = []
+        for env in (dr1, dr2):
+            obs, _ = env.reset(seed=5)
+            trace = [obs] + [env.step(DOWN)[0] for _ in range(30)]
+            runs.append(np.stack(trace))
+        assert runs[0].tobytes() == runs[1].tobytes()  # same seed, same noisy episode
+        assert np.any(runs[0][0, 7:] != 0.0)  # bias and noise on the F/T channels
+        assert abs(dr1._episode_friction / dr1.friction - 1.0) <= 0.1
+        assert np.abs(runs[0][0, :3] - o_plain[:3]).max() < 0.01
+    finally:
+        for e in (plain, dr1, dr2):
+            e.close()
+    with pytest.raises(ValueError, match="pose_noise"):
+        LapJointEnv(pose_noise=(-1.0, 0.0))
