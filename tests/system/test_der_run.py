@@ -96,3 +96,26 @@ def test_config_show_prints_every_default_and_names_bad_keys():
     )  # fmt: skip
     assert bad.returncode == 2
     assert "replay.alpah" in bad.stderr and "actor.workers" in bad.stderr
+
+
+@pytest.mark.parametrize("config", ["peg-in-hole-fast", "lap-joint-fast"])
+def test_der_run_trains_a_pybullet_task_from_the_shipped_demos(tmp_path, config):
+    """The 2-core task configs run end to end: file demos in every shard, iterations, a checkpoint."""
+    args = [
+        script("der"), "run", str(REPO / "configs" / f"{config}.yaml"), "--out", str(tmp_path),
+        "--set", f"bus.hub=tcp/127.0.0.1:{free_port()}", "--set", "learner.min_iter_time_s=5",
+        "--set", "learner.learning_starts=500", "--set", "stop.iterations=2",
+    ]  # fmt: skip
+    out = subprocess.run(
+        args, cwd=REPO, capture_output=True, text=True, timeout=240, stdin=subprocess.DEVNULL
+    )
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    run_dir = _run_dir(tmp_path)
+    rows = list(csv.DictReader((run_dir / "progress.csv").read_text().splitlines()))
+    assert [int(r["iteration"]) for r in rows] == [1, 2]
+    last = rows[-1]
+    assert int(last["env_steps"]) > 0 and int(last["learner_updates"]) > 0
+    # The six shipped demos of the task's fast preset were loaded into both shards' demo zones.
+    for k in (0, 1):
+        assert int(last[f"shard{k}_zone_human"]) > 0, last
+    assert (run_dir / "checkpoints" / "final.pt").is_file()
