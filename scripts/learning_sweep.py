@@ -32,7 +32,7 @@ from shared.config import load_config
 from shared.envs import make_env
 from shared.nets import Actor
 from shared.normalize import RunningMeanStd
-from shared.spec import demo_capacity, human_demos, run_spec
+from shared.spec import human_demos, run_spec
 
 torch.set_num_threads(1)
 args = dict(a.split("=", 1) for a in sys.argv[1:])
@@ -46,18 +46,7 @@ spec = run_spec(cfg)
 a, lc = cfg.actor, cfg.learner
 rng = np.random.default_rng(seed)
 shards = [
-    ReplayShard(
-        capacity=cfg.replay.shard_capacity,
-        obs_dim=spec.obs_dim,
-        act_dim=spec.act_dim,
-        demo_capacity=demo_capacity(cfg),
-        der_enabled=cfg.der.enabled,
-        alpha=cfg.replay.alpha,
-        beta=cfg.replay.beta,
-        eps=cfg.replay.eps,
-        protect_human_demos=cfg.replay.protect_human_demos,
-        seed=seed * 10 + k,
-    )
+    ReplayShard.for_run(cfg, spec.obs_dim, spec.act_dim, k, seed=seed * 10 + k)
     for k in range(cfg.replay.num_shards)
 ]
 demos = human_demos(cfg)

@@ -12,6 +12,8 @@ demo slots, see FACTS.md) and a fresh uid, so a priority update for an overwritt
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from services.replay.sumtree import SumTree
@@ -87,6 +89,24 @@ class ReplayShard:
         self.inserted = {name: 0 for name in SOURCE_NAMES.values()}
 
     # ----------------------------------------------------------------------------------------- writing
+    @classmethod
+    def for_run(
+        cls, cfg: Any, obs_dim: int, act_dim: int, shard_id: int, seed: int | None = None
+    ) -> ReplayShard:
+        """Shard ``shard_id`` of a run config (shared.config.RunConfig): capacity, zone and PER settings.
+
+        The seed defaults to the one the replay service uses (cfg.seed * 1000 + 17 + shard_id).
+        """
+        from shared.spec import demo_capacity
+
+        r = cfg.replay
+        return cls(
+            capacity=r.shard_capacity, obs_dim=obs_dim, act_dim=act_dim, demo_capacity=demo_capacity(cfg),
+            der_enabled=cfg.der.enabled, alpha=r.alpha, beta=r.beta, eps=r.eps,
+            protect_human_demos=r.protect_human_demos,
+            seed=cfg.seed * 1000 + 17 + shard_id if seed is None else seed,
+        )  # fmt: skip
+
     def load_human_demos(self, episodes: list[dict[str, np.ndarray]]) -> None:
         """Preload human demonstration episodes (already n-step) into the zone; once, before any add.
 

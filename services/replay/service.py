@@ -24,7 +24,7 @@ from shared.messages import (
     SampleRequest,
 )
 from shared.service import Service
-from shared.spec import demo_capacity, human_demos
+from shared.spec import human_demos
 from shared.transitions import SOURCE_POOL
 from shared.wire import WireError
 
@@ -37,18 +37,7 @@ class ReplayService(Service):
         if not 0 <= shard_id < cfg.replay.num_shards:
             raise ValueError(f"shard id {shard_id} not in 0..{cfg.replay.num_shards - 1} (replay.num_shards)")
         self.shard_id = shard_id
-        self.shard = ReplayShard(
-            capacity=cfg.replay.shard_capacity,
-            obs_dim=spec.obs_dim,
-            act_dim=spec.act_dim,
-            demo_capacity=demo_capacity(cfg),
-            der_enabled=cfg.der.enabled,
-            alpha=cfg.replay.alpha,
-            beta=cfg.replay.beta,
-            eps=cfg.replay.eps,
-            protect_human_demos=cfg.replay.protect_human_demos,
-            seed=cfg.seed * 1000 + 17 + shard_id,
-        )
+        self.shard = ReplayShard.for_run(cfg, spec.obs_dim, spec.act_dim, shard_id)
         self.dedup = Dedup()
         self._priority_sub_key = self.keys.shard_priorities(shard_id)
         self.schedule = (

@@ -83,7 +83,7 @@ def scripted_policy(
     if isinstance(base, PegInHoleEnv):
         from shared.envs.peg_in_hole_scripted import ScriptedPegInHole
 
-        return ScriptedPegInHole(env, noise_std=noise_std, pause_prob=pause_prob, seed=seed)
+        return HumanLike(ScriptedPegInHole(env), noise_std, pause_prob, seed=seed)
     raise ValueError(
         f"no scripted demonstrator for {type(base).__name__}; der has them for "
         f"{POINT_INSERTION_ID}, {PEG_IN_HOLE_ID} and {LAP_JOINT_ID}"

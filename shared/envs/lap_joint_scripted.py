@@ -11,7 +11,10 @@ import math
 import gymnasium as gym
 import numpy as np
 
-from shared.envs.lap_joint import LapJointEnv, _quat_mul, _quat_rotvec, yaw_quat
+from shared.envs.lap_joint import LapJointEnv
+from shared.envs.quat import quat_mul as _quat_mul
+from shared.envs.quat import quat_rotvec as _quat_rotvec
+from shared.envs.quat import yaw_quat
 
 
 class ScriptedLapJoint:

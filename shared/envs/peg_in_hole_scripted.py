@@ -1,8 +1,8 @@
 """Scripted demonstrator for peg-in-hole: turn to the nearest goal yaw, centre over the hole, insert.
 
 It uses only the observation (the goal is the task-frame origin, the hole's mouth ``hole_depth`` above it)
-and the env's velocity scales; optional Gaussian action noise and short pauses (seeded) make its episodes
-differ the way a human's would.
+and the env's velocity scales; ``shared.envs.demonstrators.HumanLike`` adds the human-like action noise
+and pauses of the shipped demos.
 """
 
 from __future__ import annotations
@@ -12,8 +12,10 @@ import math
 import gymnasium as gym
 import numpy as np
 
-from shared.envs.lap_joint import _quat_mul, _quat_rotvec, yaw_quat
 from shared.envs.peg_in_hole import PegInHoleEnv
+from shared.envs.quat import quat_mul as _quat_mul
+from shared.envs.quat import quat_rotvec as _quat_rotvec
+from shared.envs.quat import yaw_quat
 
 
 def nearest_goal_rotation(q) -> tuple[float, float, float]:
@@ -33,8 +35,7 @@ class ScriptedPegInHole:
 
     ``xy_tol`` (m) and ``ang_tol`` (rad) decide when the peg is aligned enough to descend; ``hover`` (m)
     is the tip's height above the mouth while aligning; ``gain`` scales the proportional action (1 closes
-    the error in one decision). ``noise_std`` adds N(0, std) to every action component and ``pause_prob``
-    holds still for up to ``max_pause`` decisions, both from ``seed``.
+    the error in one decision).
     """
 
     def __init__(
@@ -44,27 +45,17 @@ class ScriptedPegInHole:
         ang_tol: float = 0.005,
         hover: float = 0.004,
         gain: float = 0.8,
-        noise_std: float = 0.0,
-        pause_prob: float = 0.0,
-        max_pause: int = 3,
-        seed: int | list[int] | None = None,
     ) -> None:
         base = env.unwrapped
         if not isinstance(base, PegInHoleEnv):
             raise TypeError(f"ScriptedPegInHole needs a PegInHoleEnv, got {type(base).__name__}")
-        if noise_std < 0 or not 0 <= pause_prob <= 1 or max_pause < 1:
-            raise ValueError("noise_std must be >= 0, pause_prob in [0, 1], max_pause >= 1")
         self.env = base
         self.xy_tol, self.ang_tol = float(xy_tol), float(ang_tol)
         self.hover, self.gain = float(hover), float(gain)
-        self.noise_std, self.pause_prob, self.max_pause = float(noise_std), float(pause_prob), int(max_pause)
-        self.rng = np.random.default_rng(seed)
         self.aligned = False
-        self._pause_left = 0
 
     def reset(self) -> None:
         self.aligned = False
-        self._pause_left = 0
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         env = self.env
@@ -86,13 +77,4 @@ class ScriptedPegInHole:
              k * rv[0] / ang_step, k * rv[1] / ang_step, k * rv[2] / ang_step],
             dtype=np.float64,
         )  # fmt: skip
-        if self.pause_prob > 0.0:
-            if self._pause_left > 0:
-                self._pause_left -= 1
-                return np.zeros(6, dtype=np.float32)
-            if self.rng.random() < self.pause_prob:
-                self._pause_left = int(self.rng.integers(0, self.max_pause))
-                return np.zeros(6, dtype=np.float32)
-        if self.noise_std > 0.0:
-            act = act + self.rng.normal(0.0, self.noise_std, size=6)
         return np.clip(act, -1.0, 1.0).astype(np.float32)

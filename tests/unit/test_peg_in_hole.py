@@ -9,9 +9,11 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from shared.envs import ALIASES, PEG_IN_HOLE_ID, make_env
-from shared.envs.lap_joint import _quat_angle, yaw_quat
+from shared.envs.demonstrators import HumanLike
 from shared.envs.peg_in_hole import PegInHoleEnv
 from shared.envs.peg_in_hole_scripted import ScriptedPegInHole
+from shared.envs.quat import quat_angle as _quat_angle
+from shared.envs.quat import yaw_quat
 
 pytestmark = pytest.mark.unit
 
@@ -279,7 +281,7 @@ def test_scripted_demonstrator_succeeds_in_95_percent(preset):
     try:
         infos = []
         for s in range(n):
-            policy = ScriptedPegInHole(env, noise_std=0.1, pause_prob=0.05, seed=s)
+            policy = HumanLike(ScriptedPegInHole(env), noise_std=0.1, pause_prob=0.05, seed=s)
             infos.append(episode(env, 1000 + s, policy))
     finally:
         env.close()
