@@ -65,7 +65,6 @@ contact normal force between the timbers (checked at the end of each decision) e
 
 from __future__ import annotations
 
-import contextlib
 import math
 from typing import Any
 
@@ -74,9 +73,18 @@ import numpy as np
 import pybullet as p
 from gymnasium import spaces
 
+from shared.envs.bullet import (
+    TaskStep,
+    advance_target,
+    check_action,
+    disconnect,
+    observation,
+    resolve_preset,
+    rgb_frame,
+    step_info,
+)
 from shared.envs.quat import fix_sign as _fix_sign
 from shared.envs.quat import quat_angle as _quat_angle
-from shared.envs.quat import quat_mul as _quat_mul
 from shared.envs.quat import rotvec_quat as _rotvec_quat
 from shared.envs.quat import yaw_quat
 from shared.envs.randomization import DomainRandomization
@@ -91,7 +99,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-class LapJointEnv(gym.Env):
+class LapJointEnv(TaskStep, gym.Env):
     """Half-lap timber joint in PyBullet (DIRECT, own client). See the module docstring."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -129,29 +137,20 @@ class LapJointEnv(gym.Env):
         render_size: tuple[int, int] = (320, 240),
     ) -> None:
         super().__init__()
-        if preset not in PRESETS:
-            raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
         if variant not in (0, 1, 2, 3):
             raise ValueError(f"variant must be 0, 1, 2 or 3, got {variant}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        cfg = dict(PRESETS[preset])
-        for key, val in (
-            ("sim_steps_per_action", sim_steps_per_action),
-            ("max_episode_steps", max_episode_steps),
-            ("max_vel", max_vel),
-            ("max_rad", max_rad),
-        ):
-            if val is not None:
-                cfg[key] = val
+        cfg = resolve_preset(
+            PRESETS, preset, sim_steps_per_action=sim_steps_per_action, max_episode_steps=max_episode_steps,
+            max_vel=max_vel, max_rad=max_rad,
+        )  # fmt: skip
         self.preset = preset
         self.variant = int(variant)
-        self.sim_steps_per_action = int(cfg["sim_steps_per_action"])
-        self.max_episode_steps = int(cfg["max_episode_steps"])
-        self.max_vel = float(cfg["max_vel"])
-        self.max_rad = float(cfg["max_rad"])
-        if self.sim_steps_per_action < 1 or self.max_episode_steps < 1:
-            raise ValueError("sim_steps_per_action and max_episode_steps must be >= 1")
+        self.sim_steps_per_action = cfg["sim_steps_per_action"]
+        self.max_episode_steps = cfg["max_episode_steps"]
+        self.max_vel = cfg["max_vel"]
+        self.max_rad = cfg["max_rad"]
         for name, value in (
             ("max_vel", self.max_vel),
             ("max_rad", self.max_rad),
@@ -320,33 +319,17 @@ class LapJointEnv(gym.Env):
         return self._obs(pos, orn), self._info(d, False, 0.0, False)
 
     def step(self, action):
-        a = np.asarray(action, dtype=np.float64).reshape(-1)
-        if a.shape[0] != 6:
-            raise ValueError(f"action must have 6 components, got shape {np.shape(action)}")
-        ax, ay, az, wx, wy, wz = np.clip(np.nan_to_num(a), -1.0, 1.0).tolist()
+        ax, ay, az, wx, wy, wz = check_action(action)
         cid, dt = self._cid, self.time_step
         lin = self.max_vel * dt
         ang = self.max_rad * dt
         dq = _rotvec_quat(wx * ang, wy * ang, wz * ang)
-        wxy, (zlo, zhi) = self.workspace_xy, self.workspace_z
-        tp = self._target_pos
+        tp, bounds, step_lin = self._target_pos, self._bounds(), (ax * lin, ay * lin, az * lin)
         for _ in range(self.sim_steps_per_action):
             pos, orn = p.getBasePositionAndOrientation(self._held, physicsClientId=cid)
-            # Integrate the target; an increment that would take it further than the leash from the actual
-            # pose is dropped (no wind-up while blocked), but the target is never dragged by the piece.
-            lp = self.leash_pos
-            for k, v in ((0, ax), (1, ay), (2, az)):
-                new = tp[k] + v * lin
-                if abs(new - pos[k]) <= lp or abs(new - pos[k]) < abs(tp[k] - pos[k]):
-                    tp[k] = new
-            tp[0] = min(wxy, max(-wxy, tp[0]))
-            tp[1] = min(wxy, max(-wxy, tp[1]))
-            tp[2] = min(zhi, max(zlo, tp[2]))
-            to = _quat_mul(dq, self._target_orn)
-            new_err = _quat_angle(to, orn)
-            if new_err > self.leash_rad and new_err >= _quat_angle(self._target_orn, orn):
-                to = self._target_orn
-            self._target_orn = _fix_sign(to)
+            self._target_orn = advance_target(
+                tp, self._target_orn, pos, orn, step_lin, dq, self.leash_pos, self.leash_rad, bounds
+            )
             p.changeConstraint(
                 self._constraint,
                 jointChildPivot=tp,
@@ -362,43 +345,16 @@ class LapJointEnv(gym.Env):
         contact_force = 0.0
         for c in p.getContactPoints(self._held, self._ground, physicsClientId=cid):
             contact_force += c[9]
-        safety = contact_force > self.safety_force
-
-        self._steps += 1
         pos, orn = self._pose()
-        d = self._distance(pos, orn)
-        success = (not safety) and d <= self.success_eps
-        reward = -d + (self.success_reward if success else 0.0)
-        terminated = success or safety
-        truncated = (not terminated) and self._steps >= self.max_episode_steps
-        return (
-            self._obs(pos, orn),
-            float(reward),
-            terminated,
-            truncated,
-            self._info(d, success, contact_force, safety),
-        )
+        return self._finish_step(pos, orn, contact_force)
 
     def render(self):
         if self.render_mode != "rgb_array":
             return None
-        w, h = self.render_size
-        view = p.computeViewMatrix(
-            cameraEyePosition=[0.18, -0.22, 0.16],
-            cameraTargetPosition=[0.0, 0.0, 0.01],
-            cameraUpVector=[0.0, 0.0, 1.0],
-            physicsClientId=self._cid,
-        )
-        proj = p.computeProjectionMatrixFOV(fov=45.0, aspect=w / h, nearVal=0.01, farVal=2.0)
-        img = p.getCameraImage(w, h, view, proj, renderer=p.ER_TINY_RENDERER, physicsClientId=self._cid)
-        rgba = np.asarray(img[2], dtype=np.uint8).reshape(h, w, 4)
-        return np.ascontiguousarray(rgba[:, :, :3])
+        return rgb_frame(self._cid, self.render_size, (0.18, -0.22, 0.16), (0.0, 0.0, 0.01))
 
     def close(self) -> None:
-        if getattr(self, "_cid", -1) >= 0:
-            with contextlib.suppress(p.error):
-                p.disconnect(physicsClientId=self._cid)
-            self._cid = -1
+        self._cid = disconnect(getattr(self, "_cid", -1))
         super().close()
 
     # ------------------------------------------------------------------ helpers for tests / scripted
@@ -436,33 +392,13 @@ class LapJointEnv(gym.Env):
         )
         return dp + self.orientation_weight * ang
 
+    def _bounds(self) -> tuple:
+        w = self.workspace_xy
+        return ((-w, w), (-w, w), self.workspace_z)
+
     def _obs(self, pos, orn) -> np.ndarray:
-        f, t = self.obs_force, self.obs_torque
         pos, orn, ft = self.dr.observe(self.np_random, pos, orn, self._ft)
-        wxy, (zlo, zhi) = self.workspace_xy, self.workspace_z
-        return np.array(
-            [
-                min(wxy, max(-wxy, pos[0])),
-                min(wxy, max(-wxy, pos[1])),
-                min(zhi, max(zlo, pos[2])),
-                orn[0],
-                orn[1],
-                orn[2],
-                orn[3],
-                min(f, max(-f, ft[0])),
-                min(f, max(-f, ft[1])),
-                min(f, max(-f, ft[2])),
-                min(t, max(-t, ft[3])),
-                min(t, max(-t, ft[4])),
-                min(t, max(-t, ft[5])),
-            ],
-            dtype=np.float32,
-        )
+        return observation(pos, orn, ft, self._bounds(), self.obs_force, self.obs_torque)
 
     def _info(self, d: float, success: bool, contact_force: float, safety: bool) -> dict[str, Any]:
-        return {
-            "is_success": bool(success),
-            "distance": float(d),
-            "contact_force": float(contact_force),
-            "safety_stop": bool(safety),
-        }
+        return step_info(d, success, contact_force, safety)

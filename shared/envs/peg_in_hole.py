@@ -65,7 +65,6 @@ uniform per episode).
 
 from __future__ import annotations
 
-import contextlib
 import math
 from typing import Any
 
@@ -75,6 +74,16 @@ import pybullet as p
 import pybullet_data
 from gymnasium import spaces
 
+from shared.envs.bullet import (
+    TaskStep,
+    advance_target,
+    check_action,
+    disconnect,
+    observation,
+    resolve_preset,
+    rgb_frame,
+    step_info,
+)
 from shared.envs.quat import fix_sign as _fix_sign
 from shared.envs.quat import quat_angle as _quat_angle
 from shared.envs.quat import quat_mul as _quat_mul
@@ -103,7 +112,7 @@ def _yaw_sym_distance(q) -> float:
     return min(_quat_angle(q, yaw_quat(k * 0.5 * math.pi)) for k in range(4))
 
 
-class PegInHoleEnv(gym.Env):
+class PegInHoleEnv(TaskStep, gym.Env):
     """KUKA iiwa peg-in-hole in PyBullet (DIRECT, its own client). See the module docstring."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -147,26 +156,17 @@ class PegInHoleEnv(gym.Env):
         camera_distance: float = 0.8,
     ) -> None:
         super().__init__()
-        if preset not in PRESETS:
-            raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        cfg = dict(PRESETS[preset])
-        for key, val in (
-            ("sim_steps_per_action", sim_steps_per_action),
-            ("max_episode_steps", max_episode_steps),
-            ("max_vel", max_vel),
-            ("max_rad", max_rad),
-        ):
-            if val is not None:
-                cfg[key] = val
+        cfg = resolve_preset(
+            PRESETS, preset, sim_steps_per_action=sim_steps_per_action, max_episode_steps=max_episode_steps,
+            max_vel=max_vel, max_rad=max_rad,
+        )  # fmt: skip
         self.preset = preset
-        self.sim_steps_per_action = int(cfg["sim_steps_per_action"])
-        self.max_episode_steps = int(cfg["max_episode_steps"])
-        self.max_vel = float(cfg["max_vel"])
-        self.max_rad = float(cfg["max_rad"])
-        if self.sim_steps_per_action < 1 or self.max_episode_steps < 1:
-            raise ValueError("sim_steps_per_action and max_episode_steps must be >= 1")
+        self.sim_steps_per_action = cfg["sim_steps_per_action"]
+        self.max_episode_steps = cfg["max_episode_steps"]
+        self.max_vel = cfg["max_vel"]
+        self.max_rad = cfg["max_rad"]
         for name, value in (
             ("max_vel", self.max_vel),
             ("max_rad", self.max_rad),
@@ -452,30 +452,16 @@ class PegInHoleEnv(gym.Env):
         return self._obs(pos, orn), self._info(d, False, 0.0, False)
 
     def step(self, action):
-        a = np.asarray(action, dtype=np.float64).reshape(-1)
-        if a.shape[0] != 6:
-            raise ValueError(f"action must have 6 components, got shape {np.shape(action)}")
-        ax, ay, az, wx, wy, wz = np.clip(np.nan_to_num(a), -1.0, 1.0).tolist()
+        ax, ay, az, wx, wy, wz = check_action(action)
         cid, dt = self._cid, self.time_step
         lin, ang = self.max_vel * dt, self.max_rad * dt
         dq = _rotvec_quat(wx * ang, wy * ang, wz * ang)
-        w, (zlo, zhi) = self.workspace, self.z_range
-        tp = self._target_pos
+        tp, bounds, step_lin = self._target_pos, self._bounds(), (ax * lin, ay * lin, az * lin)
         for _ in range(self.sim_steps_per_action):
             pos, orn = self._peg_pose()
-            lp = self.leash_pos
-            for k, v in ((0, ax), (1, ay), (2, az)):
-                new = tp[k] + v * lin
-                if abs(new - pos[k]) <= lp or abs(new - pos[k]) < abs(tp[k] - pos[k]):
-                    tp[k] = new
-            tp[0] = min(w, max(-w, tp[0]))
-            tp[1] = min(w, max(-w, tp[1]))
-            tp[2] = min(zhi, max(zlo, tp[2]))
-            to = _quat_mul(dq, self._target_orn)
-            new_err = _quat_angle(to, orn)
-            if new_err > self.leash_rad and new_err >= _quat_angle(self._target_orn, orn):
-                to = self._target_orn
-            self._target_orn = _fix_sign(to)
+            self._target_orn = advance_target(
+                tp, self._target_orn, pos, orn, step_lin, dq, self.leash_pos, self.leash_rad, bounds
+            )
             centre = self._tip_to_world_centre(tp, self._target_orn)
             q = self._dls(*self._flange_for_peg(centre, self._target_orn))
             p.setJointMotorControlArray(
@@ -485,21 +471,8 @@ class PegInHoleEnv(gym.Env):
             p.stepSimulation(physicsClientId=cid)
 
         self._ft, contact_force = self._read_ft()
-        safety = contact_force > self.safety_force
-        self._steps += 1
         pos, orn = self._peg_pose()
-        d = self._distance(pos, orn)
-        success = (not safety) and d <= self.success_eps
-        reward = -d + (self.success_reward if success else 0.0)
-        terminated = success or safety
-        truncated = (not terminated) and self._steps >= self.max_episode_steps
-        return (
-            self._obs(pos, orn),
-            float(reward),
-            terminated,
-            truncated,
-            self._info(d, success, contact_force, safety),
-        )
+        return self._finish_step(pos, orn, contact_force)
 
     def _read_ft(self) -> tuple[list[float], float]:
         """The environment's wrench on the peg and the summed contact normal force.
@@ -530,32 +503,12 @@ class PegInHoleEnv(gym.Env):
     def render(self):
         if self.render_mode != "rgb_array":
             return None
-        w, h = self.render_size
-        g = self.goal_world
-        view = p.computeViewMatrix(
-            cameraEyePosition=[
-                g[0] + self.camera_distance * 0.55,
-                g[1] - self.camera_distance * 0.75,
-                g[2] + self.camera_distance * 0.6,
-            ],
-            cameraTargetPosition=[
-                g[0] - 0.08 * self.camera_distance,
-                g[1],
-                g[2] + 0.3 * self.camera_distance,
-            ],
-            cameraUpVector=[0.0, 0.0, 1.0],
-            physicsClientId=self._cid,
-        )
-        proj = p.computeProjectionMatrixFOV(fov=45.0, aspect=w / h, nearVal=0.01, farVal=3.0)
-        img = p.getCameraImage(w, h, view, proj, renderer=p.ER_TINY_RENDERER, physicsClientId=self._cid)
-        rgba = np.asarray(img[2], dtype=np.uint8).reshape(h, w, 4)
-        return np.ascontiguousarray(rgba[:, :, :3])
+        g, d = self.goal_world, self.camera_distance
+        eye = (g[0] + 0.55 * d, g[1] - 0.75 * d, g[2] + 0.6 * d)
+        return rgb_frame(self._cid, self.render_size, eye, (g[0] - 0.08 * d, g[1], g[2] + 0.3 * d))
 
     def close(self) -> None:
-        if getattr(self, "_cid", -1) >= 0:
-            with contextlib.suppress(p.error):
-                p.disconnect(physicsClientId=self._cid)
-            self._cid = -1
+        self._cid = disconnect(getattr(self, "_cid", -1))
         super().close()
 
     # ------------------------------------------------------------------ helpers for tests / scripted
@@ -574,29 +527,13 @@ class PegInHoleEnv(gym.Env):
         dp = math.sqrt(pos[0] ** 2 + pos[1] ** 2 + pos[2] ** 2)
         return dp + self.orientation_weight * _yaw_sym_distance(orn)
 
+    def _bounds(self) -> tuple:
+        w = self.workspace
+        return ((-w, w), (-w, w), self.z_range)
+
     def _obs(self, pos, orn) -> np.ndarray:
-        f, t = self.obs_force, self.obs_torque
         pos, orn, ft = self.dr.observe(self.np_random, pos, orn, self._ft)
-        w, (zlo, zhi) = self.workspace, self.z_range
-        return np.array(
-            [
-                min(w, max(-w, pos[0])),
-                min(w, max(-w, pos[1])),
-                min(zhi, max(zlo, pos[2])),
-                orn[0],
-                orn[1],
-                orn[2],
-                orn[3],
-                *(min(f, max(-f, v)) for v in ft[:3]),
-                *(min(t, max(-t, v)) for v in ft[3:]),
-            ],
-            dtype=np.float32,
-        )
+        return observation(pos, orn, ft, self._bounds(), self.obs_force, self.obs_torque)
 
     def _info(self, d: float, success: bool, contact_force: float, safety: bool) -> dict[str, Any]:
-        return {
-            "is_success": bool(success),
-            "distance": float(d),
-            "contact_force": float(contact_force),
-            "safety_stop": bool(safety),
-        }
+        return step_info(d, success, contact_force, safety)
