@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
-import math
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -197,26 +196,14 @@ def load(path: str | Path) -> Demo:
 
 
 def _build(where: str, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> Demo:
-    demo = object.__new__(Demo)
-    values = {
-        "obs": arrays["obs"],
-        "action": arrays["action"],
-        "reward": arrays["reward"],
-        "task": meta["task"],
-        "env_kwargs": meta["env_kwargs"],
-        "source": meta["source"],
-        "device": meta["device"],
-        "seed": meta["seed"],
-        "success": meta["success"],
-        "terminated": meta["terminated"],
-        "truncated": meta["truncated"],
-        "created": meta.get("created", ""),
-        "notes": meta.get("notes", ""),
-    }
-    for k, v in values.items():
-        object.__setattr__(demo, k, v)
-    validate(demo, where)
-    return demo
+    keys = ("task", "env_kwargs", "source", "device", "seed", "success", "terminated", "truncated")
+    try:
+        return Demo(
+            obs=arrays["obs"], action=arrays["action"], reward=arrays["reward"], **{k: meta[k] for k in keys},
+            created=meta.get("created", ""), notes=meta.get("notes", ""),
+        )  # fmt: skip
+    except DemoError as e:  # name the file, not "demo"
+        raise DemoError(where, e.field, e.reason) from None
 
 
 def load_dir(directory: str | Path, count: int | None = None) -> list[Demo]:
@@ -257,6 +244,4 @@ def summary(demo: Demo) -> dict[str, Any]:
         out["max_force_N"] = round(float(force.max()), 3)
         out["max_torque_Nm"] = round(float(torque.max()), 4)
         out["steps_in_contact"] = int(np.sum(force > 1e-6))
-    if not math.isfinite(out["return"]):
-        raise DemoError("demo", "reward", "return is not finite")
     return out

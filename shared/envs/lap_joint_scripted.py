@@ -12,9 +12,7 @@ import gymnasium as gym
 import numpy as np
 
 from shared.envs.lap_joint import LapJointEnv
-from shared.envs.quat import quat_mul as _quat_mul
-from shared.envs.quat import quat_rotvec as _quat_rotvec
-from shared.envs.quat import yaw_quat
+from shared.envs.quat import rotation_to_nearest
 
 
 class ScriptedLapJoint:
@@ -56,11 +54,7 @@ class ScriptedLapJoint:
         q = tuple(float(v) for v in obs[3:7])
         ex, ey = gx - x, gy - y
         # Rotation from the current orientation to the goal (nearer of the two symmetric goals).
-        rots = []
-        for yaw in (env.goal_yaw, env.goal_yaw + math.pi):
-            rel = _quat_mul(yaw_quat(yaw), (-q[0], -q[1], -q[2], q[3]))
-            rots.append(_quat_rotvec(rel))
-        rv = min(rots, key=lambda r: r[0] ** 2 + r[1] ** 2 + r[2] ** 2)
+        rv = rotation_to_nearest(q, (env.goal_yaw, env.goal_yaw + math.pi))
         xy_err = math.hypot(ex, ey)
         ang_err = math.sqrt(rv[0] ** 2 + rv[1] ** 2 + rv[2] ** 2)
         if xy_err <= self.xy_tol and ang_err <= self.yaw_tol:

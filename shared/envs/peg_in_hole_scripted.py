@@ -13,21 +13,14 @@ import gymnasium as gym
 import numpy as np
 
 from shared.envs.peg_in_hole import PegInHoleEnv
-from shared.envs.quat import quat_mul as _quat_mul
-from shared.envs.quat import quat_rotvec as _quat_rotvec
-from shared.envs.quat import yaw_quat
+from shared.envs.quat import rotation_to_nearest
+
+GOAL_YAWS = tuple(k * 0.5 * math.pi for k in range(4))  # the square peg's 90-degree symmetry
 
 
 def nearest_goal_rotation(q) -> tuple[float, float, float]:
     """Rotation vector (task frame) from orientation q to the nearest of the four goal orientations."""
-    best = None
-    conj = (-q[0], -q[1], -q[2], q[3])
-    for k in range(4):
-        rv = _quat_rotvec(_quat_mul(yaw_quat(k * 0.5 * math.pi), conj))
-        n2 = rv[0] ** 2 + rv[1] ** 2 + rv[2] ** 2
-        if best is None or n2 < best[0]:
-            best = (n2, rv)
-    return best[1]
+    return rotation_to_nearest(q, GOAL_YAWS)
 
 
 class ScriptedPegInHole:

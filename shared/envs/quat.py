@@ -49,3 +49,10 @@ def quat_rotvec(q) -> tuple[float, float, float]:
 
 def yaw_quat(yaw: float) -> tuple[float, float, float, float]:
     return 0.0, 0.0, math.sin(0.5 * yaw), math.cos(0.5 * yaw)
+
+
+def rotation_to_nearest(q, yaws) -> tuple[float, float, float]:
+    """Rotation vector from orientation q to the nearest of the yaw-only goals Rz(yaw), yaw in ``yaws``."""
+    conj = (-q[0], -q[1], -q[2], q[3])
+    rots = [quat_rotvec(quat_mul(yaw_quat(yaw), conj)) for yaw in yaws]
+    return min(rots, key=lambda r: r[0] ** 2 + r[1] ** 2 + r[2] ** 2)
