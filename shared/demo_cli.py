@@ -114,35 +114,10 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     return 0
 
 
-def replay(demo: Demo) -> dict[str, Any]:
-    """Re-execute a demo's actions from its seed; report success and how far the observations drift."""
-    from shared.envs import make_env
-
-    env = make_env(demo.task, **demo.env_kwargs)
-    try:
-        obs, _ = env.reset(seed=demo.seed)
-        drift = float(np.max(np.abs(obs - demo.obs[0])))
-        info: dict[str, Any] = {}
-        steps, ended = 0, False
-        for a in demo.action:
-            obs, _, term, trunc, info = env.step(a)
-            steps += 1
-            drift = max(drift, float(np.max(np.abs(obs[:7] - demo.obs[steps, :7]))))
-            if term or trunc:
-                ended = True
-                break
-    finally:
-        env.close()
-    return {
-        "success": bool(info.get("is_success", False)),
-        "steps": steps,
-        "recorded_steps": demo.steps,
-        "ended_early": ended and steps < demo.steps,
-        "max_pose_drift": drift,
-    }
-
-
 def cmd_replay(args: argparse.Namespace) -> int:
+    from shared.demo_replay import Tolerance, replay
+
+    tol = Tolerance(position_m=args.tolerance_m, orientation_rad=args.tolerance_rad, obs=args.tolerance_obs)
     bad = 0
     for f in args.files:
         try:
@@ -152,10 +127,15 @@ def cmd_replay(args: argparse.Namespace) -> int:
             bad += 1
             continue
         r = replay(demo)
-        verdict = "still succeeds" if r["success"] else "FAILS"
-        print(f"{f}: {verdict} after {r['steps']}/{r['recorded_steps']} steps "
-              f"(max pose drift {r['max_pose_drift']:.2e})")  # fmt: skip
-        bad += not r["success"]
+        problems = r.problems(tol)
+        outcome = (
+            f"{'success' if r.success else 'no success'}, {r.ended} after {r.steps}/{r.recorded_steps} steps"
+        )
+        if problems:
+            print(f"{f}: DIFFERS ({'; '.join(problems)}); {outcome}, {r.drift_text()}")
+        else:
+            print(f"{f}: reproduced ({outcome}, {r.drift_text()})")
+        bad += bool(problems)
     return 1 if bad else 0
 
 
@@ -263,7 +243,18 @@ def add_demo_commands(sub: Any) -> None:
     ins.set_defaults(func=cmd_inspect)
 
     rep = dsub.add_parser(
-        "replay", help="re-execute demos' actions from their seeds; exit 1 unless every one still succeeds"
+        "replay",
+        help="re-execute demos' actions from their seeds; exit 1 unless each reproduces its episode",
+        description="Re-execute each demo's actions from its recorded seed and compare: the outcome "
+        "(success, length, how it ended) must match and the pose may drift at most the tolerance. Float "
+        "results differ in the last bits between CPUs, so another machine shows a tiny drift; the same "
+        "machine shows none.",
     )
     rep.add_argument("files", nargs="+", help=".npz demo files")
+    rep.add_argument("--tolerance-m", type=float, default=1e-6, help="largest position drift (m)")
+    rep.add_argument("--tolerance-rad", type=float, default=1e-6, help="largest orientation drift (rad)")
+    rep.add_argument(
+        "--tolerance-obs", type=float, default=1e-6,
+        help="largest observation drift, for envs without der's pose observation (relative above 1)",
+    )  # fmt: skip
     rep.set_defaults(func=cmd_replay)

@@ -15,11 +15,14 @@ key           dtype, shape        meaning
 ============  ==================  ==========================================================================
 
 ``meta`` fields: ``format`` ("der-demo"), ``version`` (1), ``task`` (gymnasium id, e.g.
-"der/PegInHole-v0"), ``env_kwargs`` (object; e.g. {"preset": "fast"}), ``source`` ("scripted" or
-"teleop"), ``device`` (e.g. "script", "keyboard", "gamepad"), ``seed`` (the env's reset seed, int),
-``success`` (bool), ``terminated``, ``truncated`` (bool: how the episode ended), ``created`` (ISO 8601
-UTC), and optionally ``notes``. Every value is checked on load; a bad file raises ``DemoError`` naming the
-file, the field and what is wrong.
+"der/PegInHole-v0"), ``env_kwargs`` (object; e.g. {"preset": "fast"}), ``source`` ("scripted",
+"teleop", "policy" or "minari"), ``device`` (e.g. "script", "keyboard", "gamepad",
+"policy:mymodule:controller", "minari:DATASET_ID"), ``seed`` (the env's reset seed, int), ``success``
+(bool), ``terminated``, ``truncated`` (bool: how the episode ended), ``created`` (ISO 8601 UTC), and
+optionally ``notes`` and ``success_rule`` (the rule ``success`` was decided by, as in the run config's
+``env.success``: ``{"mode": "auto" | "info" | "terminated" | "return_threshold", "return_threshold":
+number or null}``; files without it were decided by "auto"). Every value is checked on load; a bad file
+raises ``DemoError`` naming the file, the field and what is wrong.
 """
 
 from __future__ import annotations
@@ -35,7 +38,8 @@ import numpy as np
 
 FORMAT = "der-demo"
 VERSION = 1
-SOURCES = ("scripted", "teleop")
+SOURCES = ("scripted", "teleop", "policy", "minari")
+SUCCESS_MODES = ("auto", "info", "terminated", "return_threshold")
 MAX_STEPS = 1_000_000
 
 
@@ -66,6 +70,7 @@ class Demo:
         default_factory=lambda: _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
     )
     notes: str = ""
+    success_rule: dict[str, Any] = field(default_factory=lambda: {"mode": "auto", "return_threshold": None})
 
     def __post_init__(self) -> None:
         validate(self, "demo")
@@ -92,7 +97,14 @@ class Demo:
             "truncated": self.truncated,
             "created": self.created,
             "notes": self.notes,
+            "success_rule": self.success_rule,
         }
+
+    def rule(self):
+        """A fresh SuccessRule as this demo's ``success`` was decided (shared/envs/success.py)."""
+        from shared.envs.success import SuccessRule
+
+        return SuccessRule(self.success_rule["mode"], self.success_rule.get("return_threshold"))
 
     def episode(self) -> dict[str, Any]:
         """The raw-episode dict the replay shards preload (obs, action, reward, terminated)."""
@@ -146,6 +158,22 @@ def validate(demo: Demo, where: str) -> None:
             raise DemoError(where, name, f"expected true or false, got {getattr(demo, name)!r}")
     if demo.terminated and demo.truncated:
         raise DemoError(where, "terminated/truncated", "an episode cannot end both ways")
+    _validate_rule(demo.success_rule, where)
+
+
+def _validate_rule(rule: Any, where: str) -> None:
+    if not isinstance(rule, dict) or set(rule) - {"mode", "return_threshold"} or "mode" not in rule:
+        raise DemoError(where, "success_rule", f"expected {{mode, return_threshold}}, got {rule!r}")
+    mode, threshold = rule["mode"], rule.get("return_threshold")
+    if mode not in SUCCESS_MODES:
+        raise DemoError(where, "success_rule.mode", f"{mode!r}, expected one of {list(SUCCESS_MODES)}")
+    field_name = "success_rule.return_threshold"
+    if mode == "return_threshold":
+        number = isinstance(threshold, int | float) and not isinstance(threshold, bool)
+        if not number or not np.isfinite(threshold):
+            raise DemoError(where, field_name, f"expected a finite number, got {threshold!r}")
+    elif threshold is not None:
+        raise DemoError(where, field_name, f"only used by mode return_threshold, got {threshold!r}")
 
 
 def save(demo: Demo, path: str | Path) -> Path:
@@ -201,6 +229,7 @@ def _build(where: str, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> D
         return Demo(
             obs=arrays["obs"], action=arrays["action"], reward=arrays["reward"], **{k: meta[k] for k in keys},
             created=meta.get("created", ""), notes=meta.get("notes", ""),
+            success_rule=meta.get("success_rule", {"mode": "auto", "return_threshold": None}),
         )  # fmt: skip
     except DemoError as e:  # name the file, not "demo"
         raise DemoError(where, e.field, e.reason) from None

@@ -169,53 +169,75 @@ class PygameTeleop:
         self.pg.quit()
 
 
-def record(env: Any, source: Any, seed: int, task: str, env_kwargs: dict[str, Any], *,
-           fps: float = 10.0, render_every: int = 1) -> Demo | None:  # fmt: skip
-    """One teleoperated episode; None when the operator discards it, TeleopQuit when they quit.
+class Discarded(Exception):
+    """The operator discarded the episode (Backspace, Back on a gamepad)."""
 
-    The env steps at most ``fps`` decisions per second (0: as fast as the source answers) so that a
-    human can follow; ``render_every`` refreshes the window every N decisions.
+
+class TeleopPolicy:
+    """An input source as a policy for ``demonstrators.record``: polls, paces, shows the scene.
+
+    The source's 6-D [-1, 1] action drives the first ``act_dim`` dimensions of any bounded Box action
+    space (der's tasks use all six; for another env, dimension k follows the key pair of axis k:
+    W/S, A/D, R/F, J/L, I/K, Q/E), mapped to the env's bounds (shared/actions.py).
     """
-    from shared.envs import resolve_env_id
 
-    obs, info = env.reset(seed=seed)
-    obs_l, act_l, rew_l = [np.asarray(obs, np.float32)], [], []
-    terminated = truncated = False
-    period = 1.0 / fps if fps > 0 else 0.0
-    next_t = time.monotonic()
-    steps = 0
-    while not (terminated or truncated):
-        inp = source.poll()
+    def __init__(self, env: Any, source: Any, fps: float = 10.0, render_every: int = 1) -> None:
+        from shared.actions import ActionScaler
+
+        self.env, self.source = env, source
+        self.scaler = ActionScaler.for_space(env.action_space)
+        if self.scaler.dim > 6:
+            raise ValueError(
+                f"teleoperation drives at most 6 action dimensions; this env has {self.scaler.dim}"
+            )
+        self.period = 1.0 / fps if fps > 0 else 0.0
+        self.render_every = max(1, render_every)
+        self.reset()
+
+    def reset(self) -> None:
+        self.steps, self.episode_return = 0, 0.0
+        self.next_t = time.monotonic()
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        inp = self.source.poll()
         if inp.quit:
             raise TeleopQuit
         if inp.discard:
-            return None
-        obs, reward, terminated, truncated, info = env.step(inp.action)
-        steps += 1
-        obs_l.append(np.asarray(obs, np.float32))
-        act_l.append(np.asarray(inp.action, np.float32))
-        rew_l.append(reward)
-        if steps % render_every == 0 or terminated or truncated:
-            frame = env.render() if getattr(env, "render_mode", None) == "rgb_array" else None
-            source.show(frame, f"step {steps}  distance {1000 * info.get('distance', 0):.1f} mm  "
-                               f"force {info.get('contact_force', 0):.0f} N")  # fmt: skip
-        if period:
-            next_t += period
-            delay = next_t - time.monotonic()
+            raise Discarded
+        return self.scaler.to_env(np.asarray(inp.action, np.float64)[: self.scaler.dim])
+
+    def observe(self, obs: Any, reward: float, terminated: bool, truncated: bool, info: dict) -> None:
+        self.steps += 1
+        self.episode_return += float(reward)
+        if self.steps % self.render_every == 0 or terminated or truncated:
+            frame = self.env.render() if getattr(self.env, "render_mode", None) == "rgb_array" else None
+            if "distance" in info:  # der's assembly tasks
+                text = (f"step {self.steps}  distance {1000 * info['distance']:.1f} mm  "
+                        f"force {info.get('contact_force', 0):.0f} N")  # fmt: skip
+            else:
+                text = f"step {self.steps}  return {self.episode_return:.1f}"
+            self.source.show(frame, text)
+        if self.period:
+            self.next_t += self.period
+            delay = self.next_t - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
             else:
-                next_t = time.monotonic()
-    return Demo(
-        obs=np.stack(obs_l),
-        action=np.stack(act_l),
-        reward=np.asarray(rew_l, np.float32),
-        task=resolve_env_id(task),
-        env_kwargs=dict(env_kwargs),
-        source="teleop",
-        device=source.device,
-        seed=int(seed),
-        success=bool(info.get("is_success", False)),
-        terminated=bool(terminated),
-        truncated=bool(truncated),
-    )
+                self.next_t = time.monotonic()
+
+
+def record(env: Any, source: Any, seed: int, task: str, env_kwargs: dict[str, Any], *,
+           fps: float = 10.0, render_every: int = 1, rule: Any = None) -> Demo | None:  # fmt: skip
+    """One teleoperated episode; None when the operator discards it, TeleopQuit when they quit.
+
+    The env steps at most ``fps`` decisions per second (0: as fast as the source answers) so that a
+    human can follow; ``render_every`` refreshes the window every N decisions. Success is decided by
+    ``rule`` (a SuccessRule; default auto).
+    """
+    from shared.envs.demonstrators import record as rollout
+
+    policy = TeleopPolicy(env, source, fps=fps, render_every=render_every)
+    try:
+        return rollout(env, policy, seed, task, env_kwargs, source="teleop", device=source.device, rule=rule)
+    except Discarded:
+        return None

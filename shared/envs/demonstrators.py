@@ -15,6 +15,7 @@ import numpy as np
 
 from shared.demos import Demo
 from shared.envs import LAP_JOINT_ID, PEG_IN_HOLE_ID, POINT_INSERTION_ID, make_env, resolve_env_id
+from shared.envs.success import SuccessRule
 
 Policy = Callable[[np.ndarray], np.ndarray]
 
@@ -90,17 +91,46 @@ def scripted_policy(
     )
 
 
+def checked_action(action: Any, space: gym.spaces.Box) -> np.ndarray:
+    """A policy's action as float32 of the action space's shape, clipped to its bounds.
+
+    ValueError when the shape is wrong or a value is NaN or infinite: a controller bug, not an action.
+    """
+    a = np.asarray(action, dtype=np.float64)
+    if a.size != int(np.prod(space.shape)):
+        raise ValueError(
+            f"the policy returned an action of shape {a.shape}; the action space has shape {space.shape}"
+        )
+    a = a.reshape(space.shape)
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"the policy returned a non-finite action {a.tolist()}")
+    return np.clip(a, space.low, space.high).astype(np.float32)
+
+
 def record(env: gym.Env, policy: Policy, seed: int, task: str, env_kwargs: dict[str, Any],
-           source: str = "scripted", device: str = "script") -> Demo:  # fmt: skip
-    """Roll out one episode of ``policy`` from ``env.reset(seed=seed)`` into a Demo."""
+           source: str = "scripted", device: str = "script",
+           rule: SuccessRule | None = None) -> Demo:  # fmt: skip
+    """Roll out one episode of ``policy`` (obs -> action in the env's units) from ``env.reset(seed=seed)``.
+
+    Success is decided by ``rule`` (default ``auto``: ``info["is_success"]`` when the env reports it, else
+    terminated and not truncated). Actions are checked and clipped to the action space
+    (``checked_action``); the clipped ones are recorded. A policy with ``reset()`` is reset first; one
+    with ``observe(obs, reward, terminated, truncated, info)`` sees every step's outcome.
+    """
+    rule = rule if rule is not None else SuccessRule("auto")
+    rule.reset()
     obs, info = env.reset(seed=seed)
     if hasattr(policy, "reset"):
         policy.reset()
+    observe = getattr(policy, "observe", None)
     obs_l, act_l, rew_l = [np.asarray(obs, np.float32)], [], []
     terminated = truncated = False
     while not (terminated or truncated):
-        action = np.asarray(policy(obs), dtype=np.float32)
+        action = checked_action(policy(obs), env.action_space)
         obs, reward, terminated, truncated, info = env.step(action)
+        rule.update(reward, terminated, truncated, info)
+        if observe is not None:
+            observe(obs, reward, terminated, truncated, info)
         obs_l.append(np.asarray(obs, np.float32))
         act_l.append(action)
         rew_l.append(reward)
@@ -113,9 +143,10 @@ def record(env: gym.Env, policy: Policy, seed: int, task: str, env_kwargs: dict[
         source=source,
         device=device,
         seed=int(seed),
-        success=bool(info.get("is_success", False)),
+        success=rule.success(),
         terminated=bool(terminated),
         truncated=bool(truncated),
+        success_rule={"mode": rule.mode, "return_threshold": rule.return_threshold},
     )
 
 

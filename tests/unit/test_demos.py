@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from shared.cli import main
-from shared.demo_cli import replay
+from shared.demo_replay import ReplayResult, Tolerance, drift, quaternion_angle, replay
 from shared.demos import Demo, DemoError, load, load_dir, save, summary
 from shared.envs.demonstrators import generate
 
@@ -144,6 +144,8 @@ def test_generate_is_deterministic_and_successful():
 
 
 def test_six_shipped_demos_per_task_and_preset_all_replay_to_success():
+    """Same outcome and a pose within 1e-6 m / 1e-6 rad on any CPU: floats from physics differ in the
+    last bits between an Intel and an AMD machine (9.1e-13 m seen, issue 6), so no exact comparison."""
     by_group: dict[tuple[str, str], int] = {}
     for path in SHIPPED:
         d = load(path)
@@ -151,14 +153,60 @@ def test_six_shipped_demos_per_task_and_preset_all_replay_to_success():
         group = (d.task, d.env_kwargs.get("preset", ""))
         by_group[group] = by_group.get(group, 0) + 1
         r = replay(d)
-        assert r["success"] and r["steps"] == d.steps, (path, r)
-        assert r["max_pose_drift"] == 0.0, (path, r)  # bit-identical re-execution
+        assert r.success and r.steps == d.steps and r.ended == "terminated", (path, r)
+        assert r.problems(Tolerance(position_m=1e-6, orientation_rad=1e-6)) == [], (path, r)
     assert by_group == {
         ("der/PegInHole-v0", "fast"): 6,
         ("der/PegInHole-v0", "paper"): 6,
         ("der/LapJoint-v0", "fast"): 6,
         ("der/LapJoint-v0", "paper"): 6,
     }
+
+
+@pytest.mark.parametrize("name", ["peg-in-hole/peg-in-hole-paper-00.npz", "lap-joint/lap-joint-fast-00.npz"])
+def test_replay_is_bit_identical_within_one_process(name):
+    """Within one machine and process, re-execution is deterministic to the last bit."""
+    d = load(ROOT / "demos" / name)
+    first, second = replay(d), replay(d)
+    assert first.obs.shape == (d.steps + 1, 13)
+    assert np.array_equal(first.obs, second.obs)
+
+
+def test_quaternion_angle_against_acos_reference():
+    rng = np.random.default_rng(0)
+    q1 = rng.normal(size=(200, 4))
+    q1 /= np.linalg.norm(q1, axis=1, keepdims=True)
+    q2 = rng.normal(size=(200, 4))
+    q2 /= np.linalg.norm(q2, axis=1, keepdims=True)
+    naive = 2.0 * np.arccos(np.clip(np.abs(np.sum(q1 * q2, axis=1)), 0.0, 1.0))
+    np.testing.assert_allclose(quaternion_angle(q1, q2), naive, atol=1e-9)
+    np.testing.assert_allclose(quaternion_angle(q1, -q1), 0.0, atol=1e-12)  # q and -q: one rotation
+    assert np.all(quaternion_angle(q1, q1) == 0.0)
+
+
+def test_replay_problems_judge_outcome_and_drift():
+    rec = np.zeros((4, 13), np.float32)
+    rec[:, 6] = 1.0  # identity quaternion
+    moved = rec.copy()
+    moved[2, 0] += 5e-7  # 0.5 um
+    half_deg = np.radians(0.5)
+    moved[3, 5], moved[3, 6] = np.sin(half_deg / 2), np.cos(half_deg / 2)
+    pos, ang, _ = drift(rec, moved)
+    assert pos == pytest.approx(5e-7, rel=1e-3) and ang == pytest.approx(half_deg, rel=1e-3)
+    generic = drift(rec[:, :3], moved[:, :3])
+    assert generic[:2] == (None, None) and generic[2] == pytest.approx(5e-7, rel=1e-3)
+    d = _demo(obs=rec[:4], action=np.zeros((3, 6), np.float32), reward=np.zeros(3, np.float32))
+    r = ReplayResult(
+        success=True, steps=3, ended="terminated", recorded_success=d.success, recorded_steps=d.steps,
+        recorded_ended="terminated", position_drift_m=pos, orientation_drift_rad=ang, obs_drift=0.0,
+        obs=moved,
+    )  # fmt: skip
+    problems = r.problems(Tolerance(position_m=1e-6, orientation_rad=1e-6))
+    assert problems == [f"orientation drift {ang:.3g} rad > 1e-06 rad"]
+    assert r.problems(Tolerance(position_m=1e-6, orientation_rad=0.01)) == []
+    assert "position drift" in r.problems(Tolerance(position_m=1e-7, orientation_rad=0.01))[0]
+    r.success, r.steps = False, 2
+    assert len(r.problems(Tolerance(1.0, 1.0))) == 2
 
 
 def test_summary_reports_forces():
@@ -180,12 +228,13 @@ def test_cli_generate_inspect_replay(tmp_path, monkeypatch, capsys):
     png = tmp_path / "lap-joint-fast-00.png"
     assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
     assert main(["demo", "replay", *map(str, files)]) == 0
-    assert capsys.readouterr().out.count("still succeeds") == 2
+    out = capsys.readouterr().out
+    assert out.count("reproduced (success, terminated after") == 2 and "pose drift 0 m, 0 rad" in out
     # A demo whose actions no longer solve the task: replay says so and exits 1.
     d = load(files[0])
     bad = save(_demo(task=d.task, env_kwargs=d.env_kwargs, seed=d.seed, obs=d.obs[:4], action=d.action[:3],
                      reward=d.reward[:3], success=True), tmp_path / "short.npz")  # fmt: skip
     assert main(["demo", "replay", str(bad)]) == 1
-    assert "FAILS" in capsys.readouterr().out
+    assert "DIFFERS (success False, recorded True; cut after 3 steps" in capsys.readouterr().out
     (tmp_path / "broken.npz").write_bytes(b"nope")
     assert main(["demo", "inspect", str(tmp_path / "broken.npz")]) == 2

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from shared.cli import main
-from shared.demo_cli import replay
+from shared.demo_replay import replay
 from shared.demos import load
 from shared.envs.lap_joint import LapJointEnv
 from shared.teleop import PygameTeleop, ScriptedSource, TeleopQuit, keys_to_action, record
@@ -95,7 +95,7 @@ def test_cli_record_with_a_scripted_input(tmp_path, capsys):
     assert [f.name for f in files] == ["lap-joint-fast-teleop-00.npz"]
     demo = load(files[0])
     assert demo.source == "teleop" and demo.success
-    assert replay(demo)["success"]
+    assert replay(demo).problems() == []
     # A script that never reaches the goal keeps nothing and exits 1.
     script.write_text(json.dumps([["r"]] * 5))
     assert main(args) == 1
