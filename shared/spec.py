@@ -5,31 +5,64 @@ from __future__ import annotations
 import functools
 import json
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
+from shared.actions import ActionScaler
 from shared.config import EnvConfig, RunConfig
 from shared.messages import RunSpec
 
 
+@dataclass(frozen=True)
+class EnvInfo:
+    """What the services need to know of an env: dims, episode limit, action bounds, preset."""
+
+    gym_id: str
+    obs_dim: int
+    act_dim: int
+    max_episode_steps: int
+    act_low: tuple[float, ...]
+    act_high: tuple[float, ...]
+    preset: str | None
+
+    @property
+    def actions(self) -> ActionScaler:
+        """Policy units [-1, 1] <-> the env's action units (shared/actions.py)."""
+        return ActionScaler(np.array(self.act_low), np.array(self.act_high))
+
+
 @functools.lru_cache(maxsize=16)
-def _env_dims(env_id: str, kwargs_json: str) -> tuple[int, int, int]:
-    from shared.envs import make_env
+def _env_info(env_id: str, kwargs_json: str) -> EnvInfo:
+    from shared.envs import make_env, resolve_env_id
 
     env = make_env(env_id, **json.loads(kwargs_json))
     try:
-        obs_dim = int(np.prod(env.observation_space.shape))
-        act_dim = int(np.prod(env.action_space.shape))
+        space = env.action_space
         max_steps = env.spec.max_episode_steps if env.spec and env.spec.max_episode_steps else 0
         max_steps = max_steps or int(getattr(env.unwrapped, "max_episode_steps", 0) or 1000)
+        return EnvInfo(
+            gym_id=resolve_env_id(env_id),
+            obs_dim=int(np.prod(env.observation_space.shape)),
+            act_dim=int(np.prod(space.shape)),
+            max_episode_steps=int(max_steps),
+            act_low=tuple(float(v) for v in np.asarray(space.low, np.float64).reshape(-1)),
+            act_high=tuple(float(v) for v in np.asarray(space.high, np.float64).reshape(-1)),
+            preset=getattr(env.unwrapped, "preset", None),
+        )
     finally:
         env.close()
-    return obs_dim, act_dim, int(max_steps)
+
+
+def env_info(env: EnvConfig) -> EnvInfo:
+    """Made once per process and env config (the env is closed again at once)."""
+    return _env_info(env.id, json.dumps(env.kwargs, sort_keys=True))
 
 
 def env_dims(env: EnvConfig) -> tuple[int, int, int]:
     """(obs_dim, act_dim, max_episode_steps) of the configured env."""
-    return _env_dims(env.id, json.dumps(env.kwargs, sort_keys=True))
+    info = env_info(env)
+    return info.obs_dim, info.act_dim, info.max_episode_steps
 
 
 def run_spec(cfg: RunConfig) -> RunSpec:
@@ -50,33 +83,29 @@ def demo_capacity(cfg: RunConfig) -> int:
 
 
 def human_demos(cfg: RunConfig) -> list[dict[str, np.ndarray]]:
-    """The run's human demonstrations as raw episodes (obs, action, reward, terminated)."""
-    from shared.envs import resolve_env_id
-
-    task = resolve_env_id(cfg.env.id)
+    """The run's human demonstrations as raw episodes (obs, action, reward, terminated), actions in the
+    policy's units [-1, 1] like every other transition (shared/actions.py)."""
+    info = env_info(cfg.env)
     if cfg.demos.source == "scripted":
         from shared.envs.demonstrators import generate
 
-        demos = generate(task, cfg.demos.count, cfg.demos.seed, env_kwargs=dict(cfg.env.kwargs))
+        demos = generate(info.gym_id, cfg.demos.count, cfg.demos.seed, env_kwargs=dict(cfg.env.kwargs))
     elif cfg.demos.source == "files":
-        demos = _demos_from_files(cfg, task)
+        demos = demos_from_files(cfg)
     else:  # pragma: no cover - the config's Literal rules this out
         raise ValueError(f"demos.source {cfg.demos.source!r} is not supported")
-    return [d.episode() for d in demos]
+    scaler = info.actions
+    return [{**d.episode(), "action": scaler.from_env(d.action)} for d in demos]
 
 
-def _demos_from_files(cfg: RunConfig, task: str) -> list:
+def demos_from_files(cfg: RunConfig) -> list:
     """The first demos.count files in demos.path recorded on this run's task and preset (name order)."""
     from shared.demos import DemoError, load_dir
 
-    preset = cfg.env.kwargs.get("preset")
-    if preset is None:
-        from shared.envs import make_env
-
-        env = make_env(cfg.env.id, **cfg.env.kwargs)
-        preset = getattr(env.unwrapped, "preset", None)
-        env.close()
-    every = load_dir(_demo_dir(cfg.demos.path))
+    info = env_info(cfg.env)
+    task = info.gym_id
+    preset = cfg.env.kwargs.get("preset", info.preset)
+    every = load_dir(demo_dir(cfg.demos.path))
     demos = [d for d in every if d.task == task and d.env_kwargs.get("preset") == preset]
     if len(demos) < cfg.demos.count:
         raise DemoError(
@@ -85,17 +114,16 @@ def _demos_from_files(cfg: RunConfig, task: str) -> list:
             f"(of {len(every)} files)",
         )  # fmt: skip
     demos = demos[: cfg.demos.count]
-    obs_dim, act_dim, _ = env_dims(cfg.env)
     for d in demos:
-        if d.obs.shape[1] != obs_dim or d.action.shape[1] != act_dim:
+        if d.obs.shape[1] != info.obs_dim or d.action.shape[1] != info.act_dim:
             raise DemoError(
                 f"{cfg.demos.path} (seed {d.seed})", "obs/action",
-                f"dims {d.obs.shape[1]}/{d.action.shape[1]}, the env has {obs_dim}/{act_dim}",
+                f"dims {d.obs.shape[1]}/{d.action.shape[1]}, the env has {info.obs_dim}/{info.act_dim}",
             )  # fmt: skip
     return demos
 
 
-def _demo_dir(path: str | None):
+def demo_dir(path: str | None):
     """demos.path as given (relative to the working directory), else relative to der's source tree."""
     from pathlib import Path
 

@@ -42,7 +42,7 @@ from shared.messages import (
 )
 from shared.nets import Actor, load_actor_arrays
 from shared.normalize import ObsStatsAccumulator, RunningMeanStd
-from shared.spec import run_spec
+from shared.spec import env_info, run_spec
 
 
 def worker_seed(cfg: RunConfig, actor_id: str, worker_index: int) -> int:
@@ -80,6 +80,8 @@ class ActorWorker:
         self.log = logging.getLogger(f"der.actor.{self.sender_id}")
         self.keys = Keys(cfg.run_id)
         self.spec = run_spec(cfg)
+        # The policy acts in [-1, 1]; the env gets its own units (shared/actions.py).
+        self.actions = env_info(cfg.env).actions
         self.seed = worker_seed(cfg, actor_id, worker_index)
         self.rng = random.Random(self.seed)
         self.np_rng = np.random.default_rng(self.seed)
@@ -225,7 +227,7 @@ class ActorWorker:
                 if self.steps - self._last_sync_step >= a.weight_sync_steps:
                     self._sync_weights()
                 action = self._act(np.asarray(obs, np.float32))
-                next_obs, reward, terminated, truncated, info = env.step(action)
+                next_obs, reward, terminated, truncated, info = env.step(self.actions.to_env(action))
                 self.steps += 1
                 rule.update(reward, terminated, truncated, info)
                 ep["obs"].append(next_obs)
