@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import secrets
+import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
 
@@ -60,15 +62,11 @@ class DemosConfig(Section):
         description="where human demos come from: the task's scripted demonstrator, or der-demo files in "
         "demos.path (see shared/demos.py)",
     )
-    count: int = Field(6, ge=1, le=1000, description="number of human demos (paper: 6)")
+    count: int = Field(
+        6, ge=0, le=1000, description="number of human demos (paper: 6; at least 1 unless structure is none)"
+    )
     seed: int = Field(12345, description="seed of the scripted demo episodes")
     path: str | None = Field(None, description="directory of *.npz demo files (demos.source = files)")
-
-    @model_validator(mode="after")
-    def _path_for_files(self) -> DemosConfig:
-        if self.source == "files" and not self.path:
-            raise ValueError("demos.path must name a directory of demo files when demos.source is 'files'")
-        return self
 
 
 class DERConfig(Section):
@@ -185,6 +183,25 @@ class RunConfig(Section):
     def run_dir(self) -> Path:
         return Path(self.out_dir) / self.run_id
 
+    @property
+    def needs_demos(self) -> bool:
+        """Whether the shards preload human demos (every structure but none)."""
+        return self.replay.structure != "none"
+
+    @model_validator(mode="after")
+    def _demos_for_structure(self) -> RunConfig:
+        # Demo settings only matter when the structure preloads demos (issue 6).
+        if not self.needs_demos:
+            return self
+        if self.demos.count < 1:
+            raise ValueError(
+                f"demos.count must be >= 1 when replay.structure is {self.replay.structure!r} "
+                "(use replay.structure=none to train without human demos)"
+            )
+        if self.demos.source == "files" and not self.demos.path:
+            raise ValueError("demos.path must name a directory of demo files when demos.source is 'files'")
+        return self
+
 
 class ConfigError(ValueError):
     """A config that does not validate; the message names every bad key."""
@@ -194,7 +211,11 @@ def _format_errors(e: ValidationError) -> str:
     lines = []
     for err in e.errors():
         key = ".".join(str(x) for x in err["loc"]) or "(root)"
-        lines.append(f"  {key}: {err['msg']} (got {err.get('input')!r})")
+        got = err.get("input")
+        # A rule over several keys names them itself; the whole section it saw would only be noise.
+        shown = "" if isinstance(got, dict) else f" (got {got!r})"
+        msg = err["msg"].removeprefix("Value error, ")
+        lines.append(f"  {key}: {msg}{shown}")
     return "invalid config:\n" + "\n".join(lines)
 
 
@@ -232,10 +253,56 @@ def new_run_id() -> str:
     return time.strftime("%Y%m%d-%H%M%S") + "-" + secrets.token_hex(2)
 
 
+def _overridden(overrides: list[str], key: list[str]) -> bool:
+    """Whether an override sets `key` or a section holding it (or a key below it)."""
+    for item in overrides:
+        parts, _ = parse_override(item)
+        n = min(len(parts), len(key))
+        if parts[:n] == key[:n]:
+            return True
+    return False
+
+
+def _drop_foreign_env_kwargs(data: dict[str, Any], overrides: list[str], warn: Callable[[str], None]) -> None:
+    """--set env.id=OTHER keeps the file's env.kwargs only where OTHER accepts them (issue 6).
+
+    The kwargs of a config file belong to its env; an env.id override without env.kwargs overrides drops
+    the ones the new env's constructor does not take, with a warning, instead of failing inside
+    gymnasium.make.
+    """
+    env = data.get("env")
+    if not isinstance(env, dict) or not isinstance(env.get("kwargs"), dict) or not env["kwargs"]:
+        return
+    if not _overridden(overrides, ["env", "id"]) or _overridden(overrides, ["env", "kwargs"]):
+        return
+    from shared.envs import split_kwargs
+
+    try:
+        kept, dropped = split_kwargs(str(env.get("id")), env["kwargs"])
+    except ValueError:
+        return  # an unknown id: the run's checks name it
+    if dropped:
+        env["kwargs"] = kept
+        warn(
+            f"env.kwargs {', '.join(dropped)} of the config file do not apply to env.id {env.get('id')} "
+            "(its constructor does not take them); dropped"
+        )
+
+
+def _print_warning(message: str) -> None:
+    print(f"warning: {message}", file=sys.stderr)
+
+
 def load_config(
-    path: str | Path | None, overrides: list[str] | None = None, generate_run_id: bool = True
+    path: str | Path | None,
+    overrides: list[str] | None = None,
+    generate_run_id: bool = True,
+    warn: Callable[[str], None] = _print_warning,
 ) -> RunConfig:
-    """Load a YAML config, apply --set overrides, validate; fills run_id when empty."""
+    """Load a YAML config, apply --set overrides, validate; fills run_id when empty.
+
+    `warn` receives what was adjusted on the way (default: printed to stderr).
+    """
     data: dict[str, Any] = {}
     if path is not None:
         p = Path(path)
@@ -248,6 +315,7 @@ def load_config(
         if not isinstance(data, dict):
             raise ConfigError(f"{p}: top level must be a mapping, got {type(data).__name__}")
     data = apply_overrides(data, overrides or [])
+    _drop_foreign_env_kwargs(data, overrides or [], warn)
     try:
         cfg = RunConfig.model_validate(data)
     except ValidationError as e:

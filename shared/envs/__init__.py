@@ -6,6 +6,9 @@ with gymnasium (once).
 
 from __future__ import annotations
 
+import inspect
+from typing import Any
+
 import gymnasium as gym
 from gymnasium import spaces
 
@@ -55,17 +58,23 @@ def resolve_env_id(env_id: str) -> str:
     return ALIASES.get(env_id, env_id)
 
 
-def make_env(env_id: str, **kwargs) -> gym.Env:
-    """Make an env by alias or gymnasium id; its observation and action spaces must be 1-D Boxes.
-
-    Raises ValueError for an unknown id or for spaces der cannot handle (DDPG needs continuous 1-D actions).
-    """
+def registered_id(env_id: str) -> str:
+    """The gymnasium id of an alias or id; ValueError naming the choices when it is not registered."""
     gym_id = resolve_env_id(env_id)
     if gym_id not in gym.envs.registry:
         raise ValueError(
             f"unknown environment {env_id!r}: not an alias ({', '.join(sorted(ALIASES))}) "
             "nor a registered gymnasium id"
         )
+    return gym_id
+
+
+def make_env(env_id: str, **kwargs) -> gym.Env:
+    """Make an env by alias or gymnasium id; its observation and action spaces must be 1-D Boxes.
+
+    Raises ValueError for an unknown id or for spaces der cannot handle (DDPG needs continuous 1-D actions).
+    """
+    gym_id = registered_id(env_id)
     env = gym.make(gym_id, **kwargs)
     for what, space in (("observation", env.observation_space), ("action", env.action_space)):
         if not isinstance(space, spaces.Box) or len(space.shape) != 1:
@@ -77,4 +86,55 @@ def make_env(env_id: str, **kwargs) -> gym.Env:
     return env
 
 
-__all__ = ["ALIASES", "LAP_JOINT_ID", "PEG_IN_HOLE_ID", "POINT_INSERTION_ID", "make_env", "resolve_env_id"]
+# Keyword arguments gymnasium.make itself takes (not passed on to the env's constructor).
+MAKE_KWARGS = frozenset(
+    p.name for p in inspect.signature(gym.make).parameters.values() if p.kind is p.POSITIONAL_OR_KEYWORD
+) - {"id"}
+# The envs with a scripted demonstrator (shared/envs/demonstrators.py).
+SCRIPTED = frozenset({POINT_INSERTION_ID, PEG_IN_HOLE_ID, LAP_JOINT_ID})
+
+
+def accepted_kwargs(env_id: str) -> frozenset[str] | None:
+    """Names of the keyword arguments ``make_env(env_id, ...)`` accepts; None when it accepts any.
+
+    Read from the registered entry point's signature, so nothing is constructed. Unknown ids raise
+    ValueError (as make_env does).
+    """
+    gym_id = registered_id(env_id)
+    entry = gym.envs.registry[gym_id].entry_point
+    try:
+        creator = gym.envs.registration.load_env_creator(entry) if isinstance(entry, str) else entry
+        params = inspect.signature(creator).parameters.values()
+    except (ImportError, AttributeError, ValueError, TypeError):
+        return None  # cannot tell without making it: let make_env decide
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params):
+        return None
+    names = {p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+    return frozenset(names | MAKE_KWARGS)
+
+
+def split_kwargs(env_id: str, kwargs: dict[str, Any]) -> tuple[dict[str, Any], list[str]]:
+    """(the kwargs ``env_id`` accepts, the names of those it does not)."""
+    accepted = accepted_kwargs(env_id)
+    if accepted is None:
+        return dict(kwargs), []
+    return {k: v for k, v in kwargs.items() if k in accepted}, sorted(k for k in kwargs if k not in accepted)
+
+
+def has_scripted_demonstrator(env_id: str) -> bool:
+    """Whether der can generate demos of this env itself (demos.source: scripted)."""
+    return resolve_env_id(env_id) in SCRIPTED
+
+
+__all__ = [
+    "ALIASES",
+    "LAP_JOINT_ID",
+    "PEG_IN_HOLE_ID",
+    "POINT_INSERTION_ID",
+    "accepted_kwargs",
+    "has_scripted_demonstrator",
+    "make_env",
+    "registered_id",
+    "resolve_env_id",
+    "split_kwargs",
+]
