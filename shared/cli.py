@@ -1,6 +1,6 @@
 """`der`: run a whole training on this machine, inspect live services, show configs.
 
-der run CONFIG [--set key=value ...] [--out DIR]   start every service here and train
+der run CONFIG [--set key=value ...] [--out DIR]   start every service here and train (--check: only check)
 der status [--run-id ID]                            live services (liveliness) and their stats
 der config show CONFIG [--set key=value ...]        the resolved config with every default
 """
@@ -35,26 +35,61 @@ def _load(args: argparse.Namespace) -> RunConfig:
 
 
 # ---- der run ---------------------------------------------------------------------------------------
-class Launcher:
-    """Starts each service as its own process (the per-service CLIs), watches them, stops them."""
+class StartFailure(RuntimeError):
+    """A service of `der run` failed to start, or crashed once too often; the run cannot go on."""
 
-    def __init__(self, cfg: RunConfig, log_level: str):
+    def __init__(self, name: str, reason: str, log: Path):
+        super().__init__(f"{name} {reason}")
+        self.name, self.reason, self.log = name, reason, log
+
+
+def last_error_line(log: Path) -> str | None:
+    """The `error: ...` line a service leaves last on stderr (shared.service.fail), else its last line."""
+    try:
+        lines = [ln.strip() for ln in log.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return None
+    errors = [ln for ln in lines if ln.startswith("error: ")]
+    return errors[-1].removeprefix("error: ") if errors else (lines[-1] if lines else None)
+
+
+class Launcher:
+    """Starts each service as its own process (the per-service CLIs), watches them, stops them.
+
+    A service has started once its liveliness token is seen. One that exits before that failed to
+    start: the run stops (StartFailure). One that crashes after it started is restarted, up to
+    MAX_RESTARTS times; the learner is never restarted (its exit ends the run).
+    """
+
+    MAX_RESTARTS = 3
+
+    def __init__(self, cfg: RunConfig, log_level: str, start_timeout_s: float = 300.0):
         self.cfg = cfg
         self.log_level = log_level
+        self.start_timeout_s = start_timeout_s
         self.run_dir = cfg.run_dir
         self.procs: dict[str, subprocess.Popen] = {}
         self.restarts: dict[str, int] = {}
         self.commands: dict[str, list[str]] = {}
+        self.members: dict[str, tuple[str, str]] = {}  # service name -> (role, instance) of its token
+        self.started: dict[str, bool] = {}
+        self.spawned_at: dict[str, float] = {}
 
     def service_commands(self, config_path: Path) -> dict[str, list[str]]:
         base = [str(config_path), "--run-id", self.cfg.run_id, "--log-level", self.log_level]
         py = [sys.executable, "-m"]
         cmds = {"pool": [*py, "services.pool", *base]}
+        self.members = {"pool": ("pool", "0")}
         for k in range(self.cfg.replay.num_shards):
             cmds[f"replay-{k}"] = [*py, "services.replay", *base, "--shard-id", str(k)]
+            self.members[f"replay-{k}"] = ("replay", str(k))
         cmds["learner"] = [*py, "services.learner", *base]
         cmds["actor-0"] = [*py, "services.actor", *base, "--actor-id", "0"]
+        self.members.update(learner=("learner", "0"), **{"actor-0": ("actor", "0")})
         return cmds
+
+    def log_path(self, name: str) -> Path:
+        return self.run_dir / "logs" / f"{name}.log"
 
     def start(self) -> None:
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -66,25 +101,48 @@ class Launcher:
             self._spawn(name)
 
     def _spawn(self, name: str) -> None:
-        log = open(self.run_dir / "logs" / f"{name}.log", "ab")  # noqa: SIM115 - owned by the child
+        log = open(self.log_path(name), "ab")  # noqa: SIM115 - owned by the child
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         self.procs[name] = subprocess.Popen(
             self.commands[name], stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env
         )
         log.close()
+        self.started[name] = False
+        self.spawned_at[name] = time.monotonic()
 
-    def check(self) -> list[str]:
-        """Restart services that died (up to 3 times each); returns what happened."""
+    def all_started(self) -> bool:
+        return bool(self.started) and all(self.started.values())
+
+    def check(self, alive: dict[str, list[str]]) -> list[str]:
+        """Note who started (`alive`: role -> instances holding a token now), restart crashed services;
+        returns what happened. Raises StartFailure for a service that cannot start or keeps crashing."""
+        for name, (role, instance) in self.members.items():
+            if name in self.procs and instance in alive.get(role, ()):
+                self.started[name] = True
         events = []
+        now = time.monotonic()
         for name, p in list(self.procs.items()):
             code = p.poll()
-            if code is None or name == "learner":
+            if code is None:
+                if not self.started[name] and now - self.spawned_at[name] > self.start_timeout_s:
+                    raise StartFailure(
+                        name, f"did not start within {self.start_timeout_s:g} s", self.log_path(name)
+                    )
                 continue
+            why = last_error_line(self.log_path(name)) or f"exit code {code}"
+            if not self.started[name]:
+                raise StartFailure(name, f"failed to start (exit code {code}): {why}", self.log_path(name))
+            if name == "learner":
+                continue  # its exit ends the run; cmd_run reports it
             n = self.restarts.get(name, 0)
-            if n >= 3:
-                continue
+            if n >= self.MAX_RESTARTS:
+                raise StartFailure(
+                    name, f"crashed again after {n} restarts (exit code {code}): {why}", self.log_path(name)
+                )
             self.restarts[name] = n + 1
-            events.append(f"{name} exited with code {code}; restarting ({n + 1}/3)")
+            events.append(
+                f"{name} crashed (exit code {code}: {why}); restarting ({n + 1}/{self.MAX_RESTARTS})"
+            )
             self._spawn(name)
         return events
 
@@ -123,24 +181,39 @@ def _progress_line(row: dict[str, Any]) -> str:
 
 def cmd_run(args: argparse.Namespace) -> int:
     cfg = _load(args)
-    from shared.bus import open_session, payload_bytes
-    from shared.keys import Keys
-    from shared.messages import Done, Progress, decode_message
-    from shared.spec import run_spec
+    from shared.preflight import PreflightError, check_run
 
     try:
-        spec = run_spec(cfg)
-    except ValueError as e:
-        print(f"error: env.id: {e}", file=sys.stderr)
+        findings = check_run(cfg)
+    except PreflightError as e:
+        print(f"error: {e}", file=sys.stderr)
         return 2
+    if args.check:
+        print(f"ok: der run {cfg.run_id}: config and checks pass for the pool, {cfg.replay.num_shards} "
+              f"shard(s), the learner and an actor of {cfg.actor.workers} worker(s)")  # fmt: skip
+        for line in findings:
+            print(f"  {line}")
+        return 0
+    return _train(cfg, args, findings)
+
+
+def _train(cfg: RunConfig, args: argparse.Namespace, findings: list[str]) -> int:
+    from shared.bus import LiveSet, open_session, payload_bytes
+    from shared.keys import Keys
+    from shared.messages import Done, Progress, decode_message
+
     keys = Keys(cfg.run_id)
-    print(f"der run {cfg.run_id}: env {cfg.env.id} (obs {spec.obs_dim}, act {spec.act_dim}), "
-          f"{cfg.replay.num_shards} shards, {cfg.actor.workers} workers, "
-          f"DER {'on' if cfg.der.enabled else 'off'}, "
-          f"structure {cfg.replay.structure}")  # fmt: skip
+    print(f"der run {cfg.run_id}: {cfg.replay.num_shards} shards, {cfg.actor.workers} workers, "
+          f"DER {'on' if cfg.der.enabled else 'off'}, structure {cfg.replay.structure}")  # fmt: skip
+    for line in findings:
+        print(f"  {line}")
     print(f"run directory: {cfg.run_dir}")
     # The launcher's session opens first so it holds the hub endpoint for the whole run.
-    session = open_session(cfg.bus)
+    try:
+        session = open_session(cfg.bus)
+    except Exception as e:  # zenoh.ZError: an endpoint in use, a bad locator
+        print(f"error: bus: cannot open the Zenoh session: {e}", file=sys.stderr)
+        return 1
     rows: list[dict[str, Any]] = []
     done: list[Done] = []
     changed = threading.Event()
@@ -159,12 +232,14 @@ def cmd_run(args: argparse.Namespace) -> int:
         except ValueError:
             pass
 
-    subs = [
+    subs: list[Any] = [
         session.declare_subscriber(keys.progress, on_progress),
         session.declare_subscriber(keys.done, on_done),
     ]
-    launcher = Launcher(cfg, args.log_level)
-    interrupted = False
+    roles = {role: LiveSet(session, keys, role) for role in ("pool", "replay", "learner", "actor")}
+    subs += roles.values()
+    launcher = Launcher(cfg, args.log_level, start_timeout_s=args.start_timeout)
+    interrupted = failed = False
     stop_requested = threading.Event()
 
     def on_signal(signum: int, _frame: Any) -> None:
@@ -178,26 +253,38 @@ def cmd_run(args: argparse.Namespace) -> int:
     hard_limit = (cfg.stop.time_s or float("inf")) + 120.0
     try:
         launcher.start()
-        print(f"started {len(launcher.procs)} services (logs in {cfg.run_dir / 'logs'}); "
-              f"waiting for {cfg.learner.learning_starts} transitions before training")  # fmt: skip
+        print(f"starting {len(launcher.procs)} services (logs in {cfg.run_dir / 'logs'})", flush=True)
+        up = False
         while not done and not stop_requested.is_set():
-            changed.wait(1.0)
+            changed.wait(0.25)
             changed.clear()
             while shown < len(rows):
                 print(_progress_line(rows[shown]), flush=True)
                 shown += 1
-            for event in launcher.check():
+            for event in launcher.check({role: live.members() for role, live in roles.items()}):
                 print(f"warning: {event}", file=sys.stderr)
-            if launcher.procs["learner"].poll() is not None and not done:
-                print(f"error: the learner exited (code {launcher.procs['learner'].returncode}); "
-                      f"see {cfg.run_dir / 'logs' / 'learner.log'}", file=sys.stderr)  # fmt: skip
+            if not up and launcher.all_started():
+                up = True
+                print(f"all services up after {time.monotonic() - t0:.1f} s; training starts after "
+                      f"{cfg.learner.learning_starts} transitions", flush=True)  # fmt: skip
+            learner = launcher.procs["learner"]
+            if learner.poll() is not None and not done:
+                why = last_error_line(launcher.log_path("learner")) or "no error line"
+                print(f"error: the learner exited (code {learner.returncode}): {why}; "
+                      f"see {launcher.log_path('learner')}", file=sys.stderr)  # fmt: skip
+                failed = True
                 break
             if time.monotonic() - t0 > hard_limit:
                 print("error: run exceeded its time budget without the learner stopping", file=sys.stderr)
+                failed = True
                 break
         interrupted = stop_requested.is_set() and not done
         if interrupted:
             print("\ninterrupted: stopping every service (the learner writes a checkpoint)...", flush=True)
+    except StartFailure as e:
+        print(f"error: {e.name} {e.reason}", file=sys.stderr)
+        print(f"  (its log: {e.log}); stopping every service", file=sys.stderr, flush=True)
+        failed = True
     finally:
         launcher.stop()
         for s in subs:
@@ -206,7 +293,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     while shown < len(rows):
         print(_progress_line(rows[shown]))
         shown += 1
-    return _print_summary(cfg, interrupted)
+    if failed and not (cfg.run_dir / "summary.json").is_file():
+        return 1
+    code = _print_summary(cfg, interrupted)
+    return 1 if failed else code
 
 
 def _print_summary(cfg: RunConfig, interrupted: bool) -> int:
@@ -294,6 +384,15 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
     run.add_argument("--out", help="parent folder of the run directory (default: runs/)")
     run.add_argument("--log-level", default="INFO", help="log level of the services (their logs: RUN/logs/)")
+    run.add_argument(
+        "--check", action="store_true",
+        help="check the config, the env, the demos and the sizes as the run would, then exit without "
+        "starting anything",
+    )  # fmt: skip
+    run.add_argument(
+        "--start-timeout", type=float, default=300.0, metavar="S",
+        help="a service that has not started (declared its liveliness token) after S seconds fails the run",
+    )  # fmt: skip
     run.set_defaults(func=cmd_run)
 
     st = sub.add_parser("status", help="list the live services of a run (or of every run) and their stats")

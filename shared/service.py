@@ -15,6 +15,7 @@ import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from typing import Any
 
 import zenoh
@@ -54,6 +55,7 @@ class Service:
         self._token: Any = None
         self._ack_pubs: dict[str, Any] = {}
         self.started_at = time.monotonic()
+        self.started = False
 
     # ---- lifecycle ---------------------------------------------------------------------------------
     def open(self) -> None:
@@ -61,6 +63,7 @@ class Service:
         self.setup()
         self.queryable(self.keys.stats(self.role, self.instance), "stats")
         self._token = self.session.liveliness().declare_token(self.keys.alive(self.role, self.instance))
+        self.started = True  # from here on a failure is a crash (restartable), not a failed start
         self.log.info("started (run %s)", self.cfg.run_id)
 
     def setup(self) -> None:
@@ -228,7 +231,11 @@ def base_parser(prog: str, description: str) -> argparse.ArgumentParser:
         "--listen", action="append", default=[], metavar="ENDPOINT", help="Zenoh endpoint to listen"
     )
     p.add_argument("--log-level", default="INFO", help="logging level (DEBUG, INFO, WARNING)")
-    p.add_argument("--check", action="store_true", help="validate the command line and config, then exit")
+    p.add_argument(
+        "--check", action="store_true",
+        help="validate the command line and config and run the checks of this role (env, demos, sizes), "
+        "then exit without starting",
+    )  # fmt: skip
     return p
 
 
@@ -252,11 +259,8 @@ def setup_logging(level: str) -> None:
     )
 
 
-def serve_until_signal(service: Service, check_only: bool = False) -> int:
+def serve_until_signal(service: Service) -> int:
     """Run a service in the main thread until SIGTERM/SIGINT; returns the exit code."""
-    if check_only:
-        print(f"ok: {service.role} {service.instance} of run {service.cfg.run_id} (config valid)")
-        return 0
     stop = threading.Event()
 
     def _on_signal(signum: int, _frame: Any) -> None:
@@ -267,6 +271,55 @@ def serve_until_signal(service: Service, check_only: bool = False) -> int:
     signal.signal(signal.SIGINT, _on_signal)
     service.run(stop)
     return 0
+
+
+def fail(prog: str, message: str) -> None:
+    """The one line a failed service leaves last on stderr; `der run` shows it (issue 6)."""
+    print(f"error: {prog}: {message}", file=sys.stderr, flush=True)
+
+
+Build = Callable[[RunConfig, argparse.Namespace], Service]
+
+
+def service_main(parser: argparse.ArgumentParser, argv: list[str] | None, role: str, build: Build,
+                 shard_ids: Callable[[argparse.Namespace], list[int]] | None = None,
+                 overrides: Callable[[argparse.Namespace], list[str]] | None = None) -> int:  # fmt: skip
+    """The CLI of one service: config, the checks that apply to its role, then build and serve.
+
+    `overrides` turns role-specific flags into config overrides (applied after --set). Exit codes: 0
+    stopped cleanly, 2 a bad command line, config or check (nothing started), 1 the service failed
+    while starting or serving. Either way the last stderr line is `error: PROG: why`.
+    """
+    from shared.preflight import PreflightError, check_run
+
+    args = parser.parse_args(argv)
+    if overrides is not None:
+        args.set = [*args.set, *overrides(args)]
+    setup_logging(args.log_level)
+    cfg = cli_config_or_exit(args)
+    prog = parser.prog
+    try:
+        findings = check_run(cfg, roles=(role,), shard_ids=shard_ids(args) if shard_ids else None)
+    except PreflightError as e:
+        fail(prog, str(e))
+        return 2
+    if args.check:
+        print(f"ok: {prog} of run {cfg.run_id}: config and checks pass")
+        for line in findings:
+            print(f"  {line}")
+        return 0
+    try:
+        service = build(cfg, args)
+    except Exception as e:  # anything that stops it from starting: say why, in one line
+        logging.getLogger(f"der.{role}").exception("failed to start")
+        fail(prog, f"failed to start: {type(e).__name__}: {e}")
+        return 1
+    try:
+        return serve_until_signal(service)
+    except Exception as e:
+        service.log.exception("failed")
+        fail(prog, f"{'failed' if service.started else 'failed to start'}: {type(e).__name__}: {e}")
+        return 1
 
 
 def cli_config_or_exit(args: argparse.Namespace) -> RunConfig:

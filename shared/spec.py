@@ -98,22 +98,29 @@ def human_demos(cfg: RunConfig) -> list[dict[str, np.ndarray]]:
     return [{**d.episode(), "action": scaler.from_env(d.action)} for d in demos]
 
 
-def demos_from_files(cfg: RunConfig) -> list:
-    """The first demos.count files in demos.path recorded on this run's task and preset (name order)."""
-    from shared.demos import DemoError, load_dir
+def matching_demos(cfg: RunConfig) -> tuple[list, int]:
+    """The demos in demos.path recorded on this run's task and preset (name order), and how many demo
+    files the directory holds in all; DemoError for a missing directory or a bad file."""
+    from shared.demos import load_dir
 
     info = env_info(cfg.env)
-    task = info.gym_id
     preset = cfg.env.kwargs.get("preset", info.preset)
     every = load_dir(demo_dir(cfg.demos.path))
-    demos = [d for d in every if d.task == task and d.env_kwargs.get("preset") == preset]
-    if len(demos) < cfg.demos.count:
+    return [d for d in every if d.task == info.gym_id and d.env_kwargs.get("preset") == preset], len(every)
+
+
+def select_demos(cfg: RunConfig, found: list) -> list:
+    """The first demos.count of the matching demos, checked against the env's dims."""
+    from shared.demos import DemoError
+
+    info = env_info(cfg.env)
+    if len(found) < cfg.demos.count:
         raise DemoError(
             str(cfg.demos.path), "demos.count",
-            f"{cfg.demos.count} demos of {task} preset {preset!r} needed, the directory holds {len(demos)} "
-            f"(of {len(every)} files)",
+            f"{cfg.demos.count} demos of {info.gym_id} preset {info.preset!r} needed, the directory holds "
+            f"{len(found)}",
         )  # fmt: skip
-    demos = demos[: cfg.demos.count]
+    demos = found[: cfg.demos.count]
     for d in demos:
         if d.obs.shape[1] != info.obs_dim or d.action.shape[1] != info.act_dim:
             raise DemoError(
@@ -121,6 +128,11 @@ def demos_from_files(cfg: RunConfig) -> list:
                 f"dims {d.obs.shape[1]}/{d.action.shape[1]}, the env has {info.obs_dim}/{info.act_dim}",
             )  # fmt: skip
     return demos
+
+
+def demos_from_files(cfg: RunConfig) -> list:
+    """The first demos.count files in demos.path recorded on this run's task and preset (name order)."""
+    return select_demos(cfg, matching_demos(cfg)[0])
 
 
 def demo_dir(path: str | None):

@@ -4,18 +4,19 @@ from __future__ import annotations
 
 import sys
 
-from shared.service import base_parser, cli_config_or_exit, serve_until_signal, setup_logging
+from shared.service import base_parser, service_main
 
 
 def main(argv: list[str] | None = None) -> int:
     p = base_parser("der-learner", "Run the learner: DDPG on batches from the shards, publishes weights.")
-    args = p.parse_args(argv)
-    setup_logging(args.log_level)
-    cfg = cli_config_or_exit(args)
-    from services.learner.service import LearnerService
-    from shared.spec import run_spec
 
-    return serve_until_signal(LearnerService(cfg, run_spec(cfg)), args.check)
+    def build(cfg, args):
+        from services.learner.service import LearnerService
+        from shared.spec import run_spec
+
+        return LearnerService(cfg, run_spec(cfg))
+
+    return service_main(p, argv, "learner", build)
 
 
 if __name__ == "__main__":

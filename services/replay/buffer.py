@@ -31,6 +31,42 @@ EMPTY_UID = -1
 SOURCES = (SOURCE_AGENT, SOURCE_HUMAN, SOURCE_POOL)
 
 
+def human_demo_plan(lengths: list[int], *, capacity: int, zone_capacity: int, der_enabled: bool,
+                    protect: bool) -> tuple[int, int]:  # fmt: skip
+    """(newest episodes kept, zone capacity) when human demos of these lengths are preloaded into a shard.
+
+    DER off: all of them, the zone sized to hold them, at most capacity // 2. DER on with protection:
+    all, leaving room for one more episode as long as the longest demo. DER on without: the newest
+    whole episodes that fit the zone (the FIFO would evict the oldest first). ValueError when they
+    cannot be preloaded at all. Pure, so `der run --check` asks the same question before any shard runs.
+    """
+    total = sum(lengths)
+    if not der_enabled:
+        if total > capacity // 2:
+            raise ValueError(
+                f"human demos hold {total} transitions, more than capacity // 2 = {capacity // 2}"
+            )
+        return len(lengths), total
+    if protect:
+        if lengths and zone_capacity - total < max(lengths):
+            raise ValueError(
+                f"protected human demos hold {total} transitions; the zone of {zone_capacity} "
+                f"must keep room for one more episode of {max(lengths)} (the longest demo)"
+            )
+        return len(lengths), zone_capacity
+    keep, used = 0, 0
+    for n in reversed(lengths):
+        if used + n > zone_capacity:
+            break
+        keep, used = keep + 1, used + n
+    if lengths and keep == 0:
+        raise ValueError(
+            f"newest human demo episode has {lengths[-1]} transitions, "
+            f"more than the zone capacity {zone_capacity}"
+        )
+    return keep, zone_capacity
+
+
 class ReplayShard:
     """Proportional prioritized replay (Schaul et al. 2016) over agent data plus a demonstration zone."""
 
@@ -120,34 +156,13 @@ class ReplayShard:
         for i, (_, n) in enumerate(checked):
             if n == 0:
                 raise ValueError(f"human demo episode {i} has no transitions")
-        lengths = [n for _, n in checked]
-        total = sum(lengths)
-        if not self.der_enabled:
-            if total > self.capacity // 2:
-                raise ValueError(
-                    f"human demos hold {total} transitions, more than capacity // 2 = {self.capacity // 2}"
-                )
-            self._zone_capacity = total
-        elif self.protect_human_demos:
-            room = self._zone_capacity - total
-            if checked and room < max(lengths):
-                raise ValueError(
-                    f"protected human demos hold {total} transitions; the zone of {self._zone_capacity} "
-                    f"must keep room for one more episode of {max(lengths)} (the longest demo)"
-                )
-        else:
-            keep, used = 0, 0
-            for n in reversed(lengths):
-                if used + n > self._zone_capacity:
-                    break
-                keep, used = keep + 1, used + n
-            if checked and keep == 0:
-                raise ValueError(
-                    f"newest human demo episode has {lengths[-1]} transitions, "
-                    f"more than the zone capacity {self._zone_capacity}"
-                )
-            self.human_episodes_dropped = len(checked) - keep
-            checked = checked[len(checked) - keep :]
+        keep, zone = human_demo_plan(
+            [n for _, n in checked], capacity=self.capacity, zone_capacity=self._zone_capacity,
+            der_enabled=self.der_enabled, protect=self.protect_human_demos,
+        )  # fmt: skip
+        self._zone_capacity = zone
+        self.human_episodes_dropped = len(checked) - keep
+        checked = checked[len(checked) - keep :]
         self._demos_loaded = True
         if not checked:
             return
