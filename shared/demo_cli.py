@@ -1,4 +1,5 @@
-"""`der demo ...`: generate, inspect and replay demonstration files (format: shared/demos.py)."""
+"""`der demo ...`: generate, record, inspect, replay, import and export demonstration files (format:
+shared/demos.py; recording: shared/demo_record.py; Minari: shared/minari_io.py)."""
 
 from __future__ import annotations
 
@@ -45,8 +46,15 @@ def cmd_generate(args: argparse.Namespace) -> int:
     print(
         f"generating {args.count} scripted demos of {resolve_env_id(args.task)} {kwargs} (seed {args.seed})"
     )
-    demos = generate(args.task, args.count, args.seed, env_kwargs=kwargs, noise_std=args.noise,
-                     pause_prob=args.pause, progress=progress)  # fmt: skip
+    demos = generate(
+        args.task,
+        args.count,
+        args.seed,
+        env_kwargs=kwargs,
+        noise_std=args.noise,
+        pause_prob=args.pause,
+        progress=progress,
+    )
     for i, demo in enumerate(demos):
         path = save(demo, out / f"{label}-{i:02d}.npz")
         print(f"  {path}: {demo.steps} steps, return {demo.episode_return:.2f}, seed {demo.seed}")
@@ -139,63 +147,68 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 1 if bad else 0
 
 
-def cmd_record(args: argparse.Namespace) -> int:
-    from shared.envs import make_env
-    from shared.teleop import PygameTeleop, ScriptedSource, TeleopQuit, record
+def _demo_files(sources: list[str]) -> list[Path]:
+    files: list[Path] = []
+    for src in map(Path, sources):
+        files += sorted(src.glob("*.npz")) if src.is_dir() else [src]
+    return files
 
-    kwargs = _env_kwargs(args.preset, args.env)
-    w, h = (int(v) for v in args.size.lower().split("x"))
-    if args.input_script:
-        script = json.loads(Path(args.input_script).read_text())
-        if not isinstance(script, list):
-            print("der demo record: --input-script must hold a JSON list of key lists", file=sys.stderr)
-            return 2
-        source: Any = ScriptedSource(script)
-    else:
-        try:
-            source = PygameTeleop((w, h), prefer=args.device)
-        except Exception as e:  # no display, no gamepad, no pygame
-            print(f"der demo record: cannot open the teleoperation window: {e}", file=sys.stderr)
-            return 2
-    env = make_env(args.task, render_mode="rgb_array", render_size=(w // 2, h // 2), **kwargs)
-    out = Path(args.out or f"demos/{args.task}")
-    label = args.task + (f"-{kwargs['preset']}" if "preset" in kwargs else "")
-    kept, seed = 0, args.seed
-    print(f"recording {args.count} demo(s) of {args.task} {kwargs} with {source.device}; "
-          "Esc quits, Backspace discards (keys: see shared/teleop.py)")  # fmt: skip
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from shared.minari_io import MinariError, export_demos
+
+    files = _demo_files(args.sources)
     try:
-        while kept < args.count:
-            try:
-                demo = record(env, source, seed, args.task, kwargs, fps=args.fps)
-            except TeleopQuit:
-                print("  quit")
-                break
-            seed += 1
-            if demo is None:
-                print(f"  episode {seed - 1}: discarded")
-            elif not demo.success:
-                print(f"  episode {demo.seed}: no success after {demo.steps} steps, not kept")
-            else:
-                path = save(demo, _free_name(out, label))
-                kept += 1
-                print(f"  {path}: {demo.steps} steps, return {demo.episode_return:.2f} ({kept}/{args.count})")
-            if args.input_script and source.position >= len(source.script):
-                break  # a scripted input is used once
-    finally:
-        source.close()
-        env.close()
-    return 0 if kept >= args.count else 1
+        demos = [load(f) for f in files]
+        path = export_demos(
+            demos, args.dataset_id, root=args.root, data_format=args.data_format, description=args.description
+        )
+    except (DemoError, MinariError) as e:
+        print(f"der demo export: {e}", file=sys.stderr)
+        return 2
+    steps = sum(d.steps for d in demos)
+    print(
+        f"exported {len(demos)} demos ({steps} steps) of {demos[0].task} as Minari dataset "
+        f"{args.dataset_id}: {path}"
+    )
+    return 0
 
 
-def _free_name(directory: Path, label: str) -> Path:
-    i = 0
-    while (directory / f"{label}-teleop-{i:02d}.npz").exists():
-        i += 1
-    return directory / f"{label}-teleop-{i:02d}.npz"
+def cmd_import(args: argparse.Namespace) -> int:
+    from shared.envs.success import SuccessRule
+    from shared.minari_io import MinariError, import_dataset
+    from shared.preflight import demo_label
+
+    try:
+        rule = SuccessRule(args.success, args.return_threshold)
+        demos, left_out = import_dataset(
+            args.dataset, root=args.root, task=args.task, rule=rule, keep_failures=args.all
+        )
+    except (MinariError, ValueError) as e:
+        print(f"der demo import: {e}", file=sys.stderr)
+        return 2
+    if not demos:
+        print(
+            f"der demo import: none of the {left_out} episodes of {args.dataset} succeeded by the rule "
+            f"{args.success!r}; choose another --success or keep them all with --all",
+            file=sys.stderr,
+        )
+        return 1
+    out = Path(args.out or f"demos/{demo_label(demos[0].task)}")
+    label = f"{demo_label(demos[0].task)}-{demo_label(args.dataset.rstrip('/').split('/')[-1])}"
+    for i, d in enumerate(demos):
+        save(d, out / f"{label}-{i:03d}.npz")
+    print(
+        f"imported {len(demos)} episodes of {demos[0].task} from {args.dataset} into {out}"
+        + (f" ({left_out} unsuccessful ones left out)" if left_out else "")
+    )
+    return 0
 
 
 def add_demo_commands(sub: Any) -> None:
-    demo = sub.add_parser("demo", help="demonstrations: generate, record, inspect, replay")
+    demo = sub.add_parser(
+        "demo", help="demonstrations: generate, record, inspect, replay, import/export (Minari)"
+    )
     dsub = demo.add_subparsers(dest="demo_command", required=True)
 
     gen = dsub.add_parser(
@@ -214,27 +227,47 @@ def add_demo_commands(sub: Any) -> None:
     gen.add_argument("--out", help="output directory (default demos/TASK); files TASK-PRESET-NN.npz")
     gen.set_defaults(func=cmd_generate)
 
-    rec = dsub.add_parser(
-        "record",
-        help="teleoperate the task (keyboard, or a gamepad through pygame) and keep successful episodes",
-        description="Opens a window showing the scene; hold keys to move the held piece (W/S x, A/D y, "
-        "R/F z, Q/E yaw, I/K pitch, J/L roll, Shift fine), Backspace discards, Esc quits. Works on a "
-        "virtual display (Xvfb, or SDL_VIDEODRIVER=dummy).",
+    from shared.demo_record import add_record_command
+
+    add_record_command(dsub)
+
+    exp = dsub.add_parser(
+        "export",
+        help="write der-demo files of one env as a Minari dataset",
+        description="Write der-demo files (of one env: the same task and env kwargs) as a Minari dataset. "
+        "Everything a demo holds comes back with der demo import. Needs Minari (pip install 'der[minari]').",
     )
-    rec.add_argument("--task", required=True, choices=TASKS[:2], help="which task")
-    rec.add_argument("--preset", choices=("fast", "paper"), default="fast", help="env preset")
-    rec.add_argument("--count", type=int, default=1, help="successful demos to keep")
-    rec.add_argument("--seed", type=int, default=0, help="seed of the first episode (then +1 each)")
-    rec.add_argument("--device", choices=("auto", "keyboard", "gamepad"), default="auto",
-                     help="input device (auto: the first gamepad if any, else the keyboard)")  # fmt: skip
-    rec.add_argument("--fps", type=float, default=10.0, help="decisions per second at most")
-    rec.add_argument("--size", default="640x480", help="window size WxH")
-    rec.add_argument("--env", action="append", default=[], metavar="KEY=VALUE", help="extra env kwarg")
-    rec.add_argument("--out", help="output directory (default demos/TASK); files TASK-PRESET-teleop-NN.npz")
-    rec.add_argument(
-        "--input-script", metavar="JSON", help="drive with a scripted input (a JSON list of held-key lists)"
+    exp.add_argument("sources", nargs="+", help=".npz demo files or directories of them")
+    exp.add_argument("--dataset-id", required=True, help="Minari dataset id, e.g. der/pendulum/controller-v0")
+    exp.add_argument(
+        "--root", help="datasets directory (default: $MINARI_DATASETS_PATH or ~/.minari/datasets)"
     )
-    rec.set_defaults(func=cmd_record)
+    exp.add_argument("--data-format", choices=("hdf5", "arrow"), default="hdf5", help="Minari storage format")
+    exp.add_argument("--description", help="dataset description")
+    exp.set_defaults(func=cmd_export)
+
+    imp = dsub.add_parser(
+        "import",
+        help="turn a Minari dataset's successful episodes into der-demo files",
+        description="Read a Minari dataset (by id under --root, or by its directory) and write its "
+        "successful episodes as der-demo files. Datasets exported by der keep every field; for others "
+        "success follows --success (auto: the dataset's infos['is_success'], else terminated).",
+    )
+    imp.add_argument("dataset", help="dataset id (under --root) or the dataset's directory")
+    imp.add_argument("--out", help="output directory (default demos/TASK)")
+    imp.add_argument(
+        "--root", help="datasets directory (default: $MINARI_DATASETS_PATH or ~/.minari/datasets)"
+    )
+    imp.add_argument("--task", help="env id, when the dataset names none")
+    imp.add_argument(
+        "--success",
+        choices=("auto", "info", "terminated", "return_threshold"),
+        default="auto",
+        help="success rule for datasets not made by der",
+    )
+    imp.add_argument("--return-threshold", type=float, help="episode return that counts as success")
+    imp.add_argument("--all", action="store_true", help="keep unsuccessful episodes too")
+    imp.set_defaults(func=cmd_import)
 
     ins = dsub.add_parser("inspect", help="print a demo's summary and plot its trajectory and forces")
     ins.add_argument("file", help="a .npz demo file")
@@ -254,7 +287,9 @@ def add_demo_commands(sub: Any) -> None:
     rep.add_argument("--tolerance-m", type=float, default=1e-6, help="largest position drift (m)")
     rep.add_argument("--tolerance-rad", type=float, default=1e-6, help="largest orientation drift (rad)")
     rep.add_argument(
-        "--tolerance-obs", type=float, default=1e-6,
+        "--tolerance-obs",
+        type=float,
+        default=1e-6,
         help="largest observation drift, for envs without der's pose observation (relative above 1)",
-    )  # fmt: skip
+    )
     rep.set_defaults(func=cmd_replay)

@@ -238,3 +238,46 @@ def test_cli_generate_inspect_replay(tmp_path, monkeypatch, capsys):
     assert "DIFFERS (success False, recorded True; cut after 3 steps" in capsys.readouterr().out
     (tmp_path / "broken.npz").write_bytes(b"nope")
     assert main(["demo", "inspect", str(tmp_path / "broken.npz")]) == 2
+
+
+def test_policy_references_load_functions_classes_and_files(tmp_path, monkeypatch):
+    from shared.policy_ref import PolicyRefError, load_policy
+
+    (tmp_path / "ctrl_mod.py").write_text(
+        "import numpy as np\n"
+        "def zero(obs):\n    return np.zeros(1)\n"
+        "class Counter:\n    def __init__(self):\n        self.n = 0\n"
+        "    def __call__(self, obs):\n        self.n += 1\n        return np.ones(1)\n"
+        "NOT_CALLABLE = 3\n"
+    )
+    monkeypatch.chdir(tmp_path)
+    assert load_policy("ctrl_mod:zero")(None).tolist() == [0.0]
+    assert load_policy("ctrl_mod:Counter")(None).tolist() == [1.0]  # a class is instantiated once
+    assert load_policy(f"{tmp_path / 'ctrl_mod.py'}:zero")(None).tolist() == [0.0]
+    for ref, match in (("ctrl_mod", "MODULE:FUNCTION"), ("ctrl_mod:nope", "no attribute 'nope'"),
+                       ("ctrl_mod:NOT_CALLABLE", "not a callable"), ("no_such_mod:f", "cannot import"),
+                       ("missing.py:f", "not found")):  # fmt: skip
+        with pytest.raises(PolicyRefError, match=match):
+            load_policy(ref)
+
+
+def test_record_checks_and_clips_the_policys_actions():
+    import gymnasium as gym
+
+    from shared.envs.demonstrators import record
+    from shared.envs.success import SuccessRule
+
+    env = gym.make("Pendulum-v1")
+    try:
+        d = record(env, lambda obs: np.array([5.0]), 0, "Pendulum-v1", {}, source="policy", device="t",
+                   rule=SuccessRule("return_threshold", -1e9))  # fmt: skip
+        assert (
+            d.steps == 200 and d.truncated and d.success and np.all(d.action == 2.0)
+        )  # clipped to the bound
+        assert d.success_rule == {"mode": "return_threshold", "return_threshold": -1e9}
+        with pytest.raises(ValueError, match="shape"):
+            record(env, lambda obs: np.zeros(2), 0, "Pendulum-v1", {})
+        with pytest.raises(ValueError, match="non-finite"):
+            record(env, lambda obs: np.array([np.nan]), 0, "Pendulum-v1", {})
+    finally:
+        env.close()

@@ -1,0 +1,38 @@
+# Any gymnasium env with 1-D Box spaces (the config for "bring your own env"), sized for 2 cores.
+# Pick the env and how success is decided on the command line, e.g.
+#   der run configs/gymnasium.yaml --set env.id=MountainCarContinuous-v0 --set env.success=terminated
+# No human demos by default (most envs have no demonstrator; DER still feeds the zones with the agents'
+# own successes). With demos of the env (der demo record --policy, der demo import):
+#   --set replay.structure=all_shots_all --set demos.source=files --set demos.path=demos/<env>
+env:
+  id: Pendulum-v1
+  # Pendulum never terminates: an episode (200 steps) that keeps the pole up most of the time scores
+  # above -200; a random policy scores about -1,200.
+  success: return_threshold
+  return_threshold: -200
+replay:
+  num_shards: 2
+  capacity_total: 200000
+  structure: none
+der:
+  enabled: true
+  refresh_interval: 1000
+demos:
+  count: 6
+actor:
+  workers: 2
+  # As in point-insertion: Gaussian exploration, worker 0 with std 0.8 (in [-1, 1] policy units),
+  # worker 1 nearly greedy (Ape-X's 0.4^(1+7i/(N-1))).
+  noise_type: gaussian
+  noise_scale: 2.0
+  exploration_steps: 1000
+  # Leave a core to the learner on 2 cores.
+  max_steps_per_s: 200
+learner:
+  train_batch_size: 256
+  learning_starts: 1000
+  target_update_samples: 20000
+  min_iter_time_s: 10
+stop:
+  success_rate: 0.9
+  time_s: 600
