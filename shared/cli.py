@@ -43,14 +43,28 @@ class StartFailure(RuntimeError):
         self.name, self.reason, self.log = name, reason, log
 
 
-def last_error_line(log: Path) -> str | None:
-    """The `error: ...` line a service leaves last on stderr (shared.service.fail), else its last line."""
+def last_error_line(log: Path, offset: int = 0) -> str | None:
+    """The last `error: ...` line a service wrote to its log after `offset` (shared.service.fail)."""
     try:
-        lines = [ln.strip() for ln in log.read_text(errors="replace").splitlines() if ln.strip()]
+        with open(log, "rb") as f:
+            f.seek(offset)
+            text = f.read().decode(errors="replace")
     except OSError:
         return None
-    errors = [ln for ln in lines if ln.startswith("error: ")]
-    return errors[-1].removeprefix("error: ") if errors else (lines[-1] if lines else None)
+    errors = [ln.strip() for ln in text.splitlines() if ln.startswith("error: ")]
+    return errors[-1].removeprefix("error: ") if errors else None
+
+
+def exit_reason(code: int, error: str | None) -> str:
+    if error:
+        return error
+    if code < 0:
+        return (
+            f"killed by {signal.Signals(-code).name}"
+            if -code in signal.valid_signals()
+            else f"signal {-code}"
+        )
+    return "no error line in its log"
 
 
 class Launcher:
@@ -74,6 +88,7 @@ class Launcher:
         self.members: dict[str, tuple[str, str]] = {}  # service name -> (role, instance) of its token
         self.started: dict[str, bool] = {}
         self.spawned_at: dict[str, float] = {}
+        self.log_offset: dict[str, int] = {}  # where this incarnation's output starts in its log
 
     def service_commands(self, config_path: Path) -> dict[str, list[str]]:
         base = [str(config_path), "--run-id", self.cfg.run_id, "--log-level", self.log_level]
@@ -102,6 +117,7 @@ class Launcher:
 
     def _spawn(self, name: str) -> None:
         log = open(self.log_path(name), "ab")  # noqa: SIM115 - owned by the child
+        self.log_offset[name] = log.tell()
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         self.procs[name] = subprocess.Popen(
             self.commands[name], stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env
@@ -109,6 +125,11 @@ class Launcher:
         log.close()
         self.started[name] = False
         self.spawned_at[name] = time.monotonic()
+
+    def exit_reason(self, name: str) -> str:
+        """Why the last incarnation of a service ended: its error line, or the signal that killed it."""
+        code = self.procs[name].returncode
+        return exit_reason(code, last_error_line(self.log_path(name), self.log_offset.get(name, 0)))
 
     def all_started(self) -> bool:
         return bool(self.started) and all(self.started.values())
@@ -129,7 +150,7 @@ class Launcher:
                         name, f"did not start within {self.start_timeout_s:g} s", self.log_path(name)
                     )
                 continue
-            why = last_error_line(self.log_path(name)) or f"exit code {code}"
+            why = self.exit_reason(name)
             if not self.started[name]:
                 raise StartFailure(name, f"failed to start (exit code {code}): {why}", self.log_path(name))
             if name == "learner":
@@ -269,7 +290,7 @@ def _train(cfg: RunConfig, args: argparse.Namespace, findings: list[str]) -> int
                       f"{cfg.learner.learning_starts} transitions", flush=True)  # fmt: skip
             learner = launcher.procs["learner"]
             if learner.poll() is not None and not done:
-                why = last_error_line(launcher.log_path("learner")) or "no error line"
+                why = launcher.exit_reason("learner")
                 print(f"error: the learner exited (code {learner.returncode}): {why}; "
                       f"see {launcher.log_path('learner')}", file=sys.stderr)  # fmt: skip
                 failed = True

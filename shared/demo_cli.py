@@ -14,6 +14,7 @@ import numpy as np
 from shared.demos import Demo, DemoError, load, save, summary
 
 TASKS = ("peg-in-hole", "lap-joint", "point-insertion")
+MINARI_ROOT_HELP = "datasets directory (default: $MINARI_DATASETS_PATH or ~/.minari/datasets)"
 
 
 def _env_kwargs(preset: str | None, pairs: list[str]) -> dict[str, Any]:
@@ -239,9 +240,7 @@ def add_demo_commands(sub: Any) -> None:
     )
     exp.add_argument("sources", nargs="+", help=".npz demo files or directories of them")
     exp.add_argument("--dataset-id", required=True, help="Minari dataset id, e.g. der/pendulum/controller-v0")
-    exp.add_argument(
-        "--root", help="datasets directory (default: $MINARI_DATASETS_PATH or ~/.minari/datasets)"
-    )
+    exp.add_argument("--root", help=MINARI_ROOT_HELP)
     exp.add_argument("--data-format", choices=("hdf5", "arrow"), default="hdf5", help="Minari storage format")
     exp.add_argument("--description", help="dataset description")
     exp.set_defaults(func=cmd_export)
@@ -255,9 +254,7 @@ def add_demo_commands(sub: Any) -> None:
     )
     imp.add_argument("dataset", help="dataset id (under --root) or the dataset's directory")
     imp.add_argument("--out", help="output directory (default demos/TASK)")
-    imp.add_argument(
-        "--root", help="datasets directory (default: $MINARI_DATASETS_PATH or ~/.minari/datasets)"
-    )
+    imp.add_argument("--root", help=MINARI_ROOT_HELP)
     imp.add_argument("--task", help="env id, when the dataset names none")
     imp.add_argument(
         "--success",

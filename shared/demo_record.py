@@ -95,7 +95,7 @@ def record_with_policy(args: argparse.Namespace, env_cfg: EnvConfig) -> int:
     env, kwargs = _made(env_cfg)
     out = Path(args.out or f"demos/{_label(env_cfg.id, {})}")
     label = _label(env_cfg.id, kwargs)
-    rule = SuccessRule(env_cfg.success, env_cfg.return_threshold)
+    rule = SuccessRule.for_env(env_cfg)
     print(
         f"recording {count} successful episode(s) of {env_cfg.id} {kwargs} with {args.policy} "
         f"(success: {env_cfg.success}; at most {limit} episodes)",
@@ -159,7 +159,7 @@ def record_teleop(args: argparse.Namespace, env_cfg: EnvConfig) -> int:
     env, kwargs = _made(env_cfg, render_mode="rgb_array", render_size=(w // 2, h // 2))
     out = Path(args.out or f"demos/{_label(env_cfg.id, {})}")
     label = _label(env_cfg.id, kwargs)
-    rule = SuccessRule(env_cfg.success, env_cfg.return_threshold)
+    rule = SuccessRule.for_env(env_cfg)
     kept, seed = 0, args.seed
     print(
         f"recording {count} demo(s) of {env_cfg.id} {kwargs} with {source.device}; "

@@ -206,7 +206,7 @@ class ActorWorker:
         token = self.session.liveliness().declare_token(self.keys.alive("worker", self.sender_id))
         nstep = NStepAccumulator(a.n_step, a.gamma, self.spec.obs_dim, self.spec.act_dim)
         frags = FragmentBuffer(a.sample_batch_size)
-        rule = SuccessRule(self.cfg.env.success, self.cfg.env.return_threshold)
+        rule = SuccessRule.for_env(self.cfg.env)
         obs_stats = ObsStatsAccumulator(self.spec.obs_dim)
         self.log.info(
             "worker %d started (seed %d, noise scale %.4g)", self.worker_index, self.seed, self.noise.scale

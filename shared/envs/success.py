@@ -40,6 +40,13 @@ class SuccessRule:
         self.return_threshold = return_threshold
         self.reset()
 
+    @classmethod
+    def for_env(cls, env: Any) -> SuccessRule:
+        """The rule of a config's env section (shared.config.EnvConfig): env.return_threshold only counts
+        with env.success return_threshold, so a config may keep a threshold while trying another rule."""
+        threshold = env.return_threshold if env.success == "return_threshold" else None
+        return cls(env.success, threshold)
+
     def reset(self) -> None:
         self.episode_return = 0.0
         self.steps = 0

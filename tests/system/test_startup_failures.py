@@ -4,10 +4,12 @@ liveliness token (restarts are only for services that crash after they started).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 import subprocess
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -16,7 +18,7 @@ from shared.bus import LiveSet, open_session
 from shared.cli import Launcher, StartFailure
 from shared.config import load_config
 from shared.keys import Keys
-from tests.system.conftest import REPO, free_port, script
+from tests.system.conftest import REPO, free_port, script, wait_for
 
 pytestmark = pytest.mark.system
 
@@ -89,32 +91,37 @@ def test_der_run_reports_a_busy_endpoint_in_one_line(tmp_path):
     assert "error: bus: cannot open the Zenoh session" in out.stderr and "Traceback" not in out.stderr
 
 
-def test_launcher_stops_every_service_when_one_fails_to_start(tmp_path):
-    """The shards cannot preload demos (no demonstrator for Pendulum): the launcher, not its checks,
-    must see them exit before their tokens appear, stop the others, and name the cause."""
+@contextlib.contextmanager
+def _launched(tmp_path: Path, *overrides: str) -> Iterator[tuple[Launcher, Callable[[], list[str]]]]:
+    """A Launcher started on a config of its own, and a check() that feeds it the live tokens."""
     cfg = load_config(
-        None,
-        ["env.id=Pendulum-v1", "replay.structure=one_shot_all", f"out_dir={tmp_path}",
-         f"bus.hub=tcp/127.0.0.1:{free_port()}", "bus.lease_ms=2000"],
-    )  # fmt: skip
+        None, [*overrides, f"out_dir={tmp_path}", f"bus.hub=tcp/127.0.0.1:{free_port()}", "bus.lease_ms=2000"]
+    )
     session = open_session(cfg.bus)
     keys = Keys(cfg.run_id)
     live = {role: LiveSet(session, keys, role) for role in ("pool", "replay", "learner", "actor")}
     launcher = Launcher(cfg, "INFO")
-    before = _service_pids()
-    t0 = time.monotonic()
     try:
         launcher.start()
-        with pytest.raises(StartFailure) as failure:
-            while time.monotonic() - t0 < 30:
-                launcher.check({role: ls.members() for role, ls in live.items()})
-                time.sleep(0.2)
-        took = time.monotonic() - t0
+        yield launcher, lambda: launcher.check({role: ls.members() for role, ls in live.items()})
     finally:
         launcher.stop()
         for ls in live.values():
             ls.close()
         session.close()
+
+
+def test_launcher_stops_every_service_when_one_fails_to_start(tmp_path):
+    """The shards cannot preload demos (no demonstrator for Pendulum): the launcher, not its checks,
+    must see them exit before their tokens appear, stop the others, and name the cause."""
+    before = _service_pids()
+    t0 = time.monotonic()
+    with _launched(tmp_path, "env.id=Pendulum-v1", "replay.structure=one_shot_all") as (launcher, check):
+        with pytest.raises(StartFailure) as failure:
+            while time.monotonic() - t0 < 30:
+                check()
+                time.sleep(0.2)
+        took = time.monotonic() - t0
     assert took < 30
     assert failure.value.name.startswith("replay-"), failure.value
     assert "failed to start" in failure.value.reason and "no scripted demonstrator" in failure.value.reason
@@ -122,3 +129,30 @@ def test_launcher_stops_every_service_when_one_fails_to_start(tmp_path):
     assert all(p.poll() is not None for p in launcher.procs.values())
     assert _service_pids() - before == set(), "service processes were left behind"
     assert os.path.isfile(failure.value.log)
+
+
+def test_launcher_restarts_a_crashed_service_three_times_then_stops_the_run(tmp_path):
+    """Restarts are for services that crash after they started: kill -9 of the pool (started) brings a
+    new pool that starts again; the fourth crash ends the run with the reason."""
+    events: list[str] = []
+    overrides = ("replay.structure=none", "actor.workers=1", "learner.min_iter_time_s=1000")
+    with _launched(tmp_path, *overrides) as (launcher, check):
+
+        def started() -> bool:
+            events.extend(check())
+            return launcher.all_started()
+
+        wait_for(started, 90, "every service to start")
+        for n in range(1, 4):
+            launcher.procs["pool"].kill()
+            launcher.procs["pool"].wait()
+            wait_for(
+                lambda n=n: started() and launcher.restarts.get("pool") == n, 60, f"restart {n} of the pool"
+            )
+        launcher.procs["pool"].kill()
+        launcher.procs["pool"].wait()
+        with pytest.raises(StartFailure, match="crashed again after 3 restarts") as failure:
+            wait_for(started, 30, "the fourth crash to stop the run")
+    assert failure.value.name == "pool" and "killed by SIGKILL" in failure.value.reason
+    assert [e.split(";")[0] for e in events] == ["pool crashed (exit code -9: killed by SIGKILL)"] * 3
+    assert launcher.restarts == {"pool": 3}
