@@ -100,3 +100,21 @@ def test_cli_record_with_a_scripted_input(tmp_path, capsys):
     script.write_text(json.dumps([["r"]] * 5))
     assert main(args) == 1
     assert "not kept" in capsys.readouterr().out
+
+
+def test_teleoperation_drives_any_bounded_box_env():
+    """Pendulum's one torque follows W/S, scaled to its bounds [-2, 2]; success by the given rule."""
+    import gymnasium as gym
+
+    from shared.envs.success import SuccessRule
+
+    env = gym.make("Pendulum-v1")
+    try:
+        source = ScriptedSource([["w"]] * 3 + [["s", "shift"]] * 2)
+        demo = record(env, source, seed=4, task="Pendulum-v1", env_kwargs={}, fps=0,
+                      rule=SuccessRule("return_threshold", -1e9))  # fmt: skip
+    finally:
+        env.close()
+    assert demo is not None and demo.steps == 200 and demo.truncated and demo.success
+    assert demo.action[:5, 0].tolist() == [2.0, 2.0, 2.0, -0.5, -0.5]  # full torque, then a quarter
+    assert np.all(demo.action[5:] == 0.0)  # no key held: no torque
