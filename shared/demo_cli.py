@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from shared.demos import Demo, DemoError, load, save, summary
+from shared.envs.success import MODES as SUCCESS_MODES
 
 TASKS = ("peg-in-hole", "lap-joint", "point-insertion")
 MINARI_ROOT_HELP = "datasets directory (default: $MINARI_DATASETS_PATH or ~/.minari/datasets)"
@@ -258,7 +259,7 @@ def add_demo_commands(sub: Any) -> None:
     imp.add_argument("--task", help="env id, when the dataset names none")
     imp.add_argument(
         "--success",
-        choices=("auto", "info", "terminated", "return_threshold"),
+        choices=SUCCESS_MODES,
         default="auto",
         help="success rule for datasets not made by der",
     )

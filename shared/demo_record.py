@@ -16,6 +16,7 @@ from typing import Any
 
 from shared.config import ConfigError, EnvConfig, load_config
 from shared.demos import Demo, save
+from shared.envs.success import MODES as SUCCESS_MODES
 
 
 def record_env(args: argparse.Namespace) -> EnvConfig:
@@ -230,7 +231,7 @@ def add_record_command(dsub: Any) -> None:
     )
     rec.add_argument(
         "--success",
-        choices=("auto", "info", "terminated", "return_threshold"),
+        choices=SUCCESS_MODES,
         help="success rule (default: the config's env.success, else auto)",
     )
     rec.add_argument("--return-threshold", type=float, help="episode return that counts as success")

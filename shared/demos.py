@@ -36,10 +36,11 @@ from typing import Any
 
 import numpy as np
 
+from shared.envs.success import MODES
+
 FORMAT = "der-demo"
 VERSION = 1
 SOURCES = ("scripted", "teleop", "policy", "minari")
-SUCCESS_MODES = ("auto", "info", "terminated", "return_threshold")
 MAX_STEPS = 1_000_000
 
 
@@ -165,8 +166,8 @@ def _validate_rule(rule: Any, where: str) -> None:
     if not isinstance(rule, dict) or set(rule) - {"mode", "return_threshold"} or "mode" not in rule:
         raise DemoError(where, "success_rule", f"expected {{mode, return_threshold}}, got {rule!r}")
     mode, threshold = rule["mode"], rule.get("return_threshold")
-    if mode not in SUCCESS_MODES:
-        raise DemoError(where, "success_rule.mode", f"{mode!r}, expected one of {list(SUCCESS_MODES)}")
+    if mode not in MODES:
+        raise DemoError(where, "success_rule.mode", f"{mode!r}, expected one of {list(MODES)}")
     field_name = "success_rule.return_threshold"
     if mode == "return_threshold":
         number = isinstance(threshold, int | float) and not isinstance(threshold, bool)
