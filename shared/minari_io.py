@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import importlib.util
 import json
 import os
 import warnings
@@ -30,6 +31,8 @@ import numpy as np
 
 from shared.demos import Demo, DemoError
 
+# Minari's storage formats and the package each needs.
+STORAGE_BACKENDS = {"hdf5": "h5py", "arrow": "pyarrow"}
 INSTALL_HINT = "Minari is not installed: pip install 'der[minari]' (or pip install 'minari[hdf5]')"
 
 
@@ -82,6 +85,11 @@ def export_demos(demos: list[Demo], dataset_id: str, root: str | Path | None = N
     minari = _minari()
     from minari.data_collector.episode_buffer import EpisodeBuffer
 
+    backend = STORAGE_BACKENDS.get(data_format)
+    if backend is None:
+        raise MinariError(f"data format {data_format!r}: expected one of {sorted(STORAGE_BACKENDS)}")
+    if importlib.util.find_spec(backend) is None:  # checked first: Minari would leave an empty dataset behind
+        raise MinariError(f"the {data_format} format needs {backend}: pip install 'minari[{data_format}]'")
     task, env_kwargs = demos[0].task, demos[0].env_kwargs
     buffers = []
     for i, d in enumerate(demos):
@@ -123,10 +131,15 @@ def _open(ref: str, root: str | Path | None) -> Any:
     path = Path(ref)
     for data in (path / "data", path):
         if (data / "metadata.json").is_file():
-            return minari.MinariDataset(str(data))
+            try:
+                return minari.MinariDataset(str(data))
+            except ImportError as e:
+                raise MinariError(f"dataset {ref!r}: {e}") from None
     with datasets_root(root):
         try:
             return minari.load_dataset(ref)
+        except ImportError as e:  # a dataset in a format whose package is missing
+            raise MinariError(f"dataset {ref!r}: {e}") from None
         except FileNotFoundError as e:
             raise MinariError(f"no Minari dataset {ref!r}: {e}") from None
         except ValueError as e:

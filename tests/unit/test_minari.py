@@ -94,3 +94,17 @@ def test_refusals_say_why(tmp_path):
     loaded.storage.update_episode_metadata([{"der_meta": json.dumps({"task": "x"})}], episode_indices=[0])
     with pytest.raises(MinariError, match="episode 0: der_meta"):
         import_dataset(str(data.parent))
+
+
+def test_a_storage_format_without_its_package_is_refused_before_anything_is_written(tmp_path, monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "pyarrow" else real(name, *a)
+    )
+    with pytest.raises(MinariError, match="needs pyarrow"):
+        export_demos([_pendulum_demo(0)], "der/arrow-v0", root=tmp_path, data_format="arrow")
+    assert not (tmp_path / "der" / "arrow-v0").exists()
+    with pytest.raises(MinariError, match="data format 'csv'"):
+        export_demos([_pendulum_demo(0)], "der/csv-v0", root=tmp_path, data_format="csv")
