@@ -100,7 +100,8 @@ class Launcher:
             self.members[f"replay-{k}"] = ("replay", str(k))
         cmds["learner"] = [*py, "services.learner", *base]
         cmds["actor-0"] = [*py, "services.actor", *base, "--actor-id", "0"]
-        self.members.update(learner=("learner", "0"), **{"actor-0": ("actor", "0")})
+        self.members["learner"] = ("learner", "0")
+        self.members["actor-0"] = ("actor", "0")
         return cmds
 
     def log_path(self, name: str) -> Path:

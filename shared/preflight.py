@@ -120,8 +120,7 @@ def check_demos(cfg: RunConfig, info: EnvInfo, shard_ids: list[int]) -> str:
             raise PreflightError("replay", f"shard {k}: {e}") from None
         if keep < len(ids):
             notes.append(f"shard {k} keeps {keep} of its {len(ids)} demos (zone of {zone})")
-    where = Path(str(d.path))
-    line = f"demos: {len(demos)} of {info.gym_id} from {where} ({sum(lengths)} transitions)"
+    line = f"demos: {len(demos)} of {info.gym_id} from {d.path} ({sum(lengths)} transitions)"
     return line + ("; " + "; ".join(notes) if notes else "")
 
 
