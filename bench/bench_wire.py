@@ -19,7 +19,9 @@ def main() -> None:
     for k in cols:
         cols[k][:] = rng.standard_normal(cols[k].shape)
     spec = RunSpec(13, 6, max_fragment_rows=ROWS)
-    msg = ExperienceFragment(sender="bench", seq=1, worker=0, policy_version=0, columns=cols)
+    msg = ExperienceFragment(
+        sender="bench", incarnation="0" * 16, seq=1, worker=0, policy_version=0, columns=cols
+    )
 
     def ours() -> None:
         decode_message(msg.encode(), (ExperienceFragment,), spec)

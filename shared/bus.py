@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import secrets
 import threading
 import time
 from collections import OrderedDict, deque
@@ -32,7 +33,18 @@ def zenoh_config(bus: BusConfig, listen: list[str], connect: list[str]) -> zenoh
     c.insert_json5("connect/endpoints", json.dumps(connect))
     c.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast))
     c.insert_json5("transport/link/tx/lease", str(bus.lease_ms))
+    # Zenoh reassembles messages up to 1 GiB by default; refuse at the link what no service would accept
+    # (the envelope and Zenoh framing fit in the headroom).
+    c.insert_json5("transport/link/rx/max_message_size", str(bus.max_payload_bytes + ZENOH_HEADROOM_BYTES))
     return c
+
+
+ZENOH_HEADROOM_BYTES = 64 * 1024
+
+
+def new_incarnation() -> str:
+    """A fresh 64-bit id for one life of a sender (16 hex digits, shared.messages.INCARNATION_PATTERN)."""
+    return secrets.token_hex(8)
 
 
 def _fallback_listen(hub: str) -> str:
@@ -75,43 +87,92 @@ def payload_bytes(obj: Any) -> bytes:
     return b"" if p is None else p.to_bytes()
 
 
-class Inbox:
-    """Bounded queue filled by Zenoh callbacks, drained by the service's own thread.
+def payload_size(obj: Any) -> int:
+    """Length of a sample's, query's or reply's payload without copying it (0 when none)."""
+    if isinstance(obj, (bytes, bytearray, memoryview)):
+        return len(obj)
+    ok = getattr(obj, "ok", None)  # a query reply: its sample's payload
+    p = getattr(ok if ok is not None else obj, "payload", None)
+    return 0 if p is None else len(p)
 
-    Callbacks never block: when full, the item is dropped and counted (acknowledged
-    senders resend it; telemetry loses a sample).
+
+class Inbox:
+    """Queue filled by Zenoh callbacks, drained by the service's own thread; bounded in items and bytes.
+
+    Callbacks never block: a data item that would pass either bound is dropped and counted by tag
+    (acknowledged senders resend it, a dropped query times out at its caller, telemetry loses a sample).
+    Control items (`control=True`: the end-of-replies markers a service counts its in-flight queries
+    by) are never dropped: losing one would leave that count wrong for good. They are tiny and one per
+    query the service itself sent, so they cannot grow the queue without bound.
     """
 
-    def __init__(self, maxlen: int = 10_000):
-        self._q: deque[tuple[str, Any]] = deque()
-        self._maxlen = maxlen
+    def __init__(self, max_items: int = 10_000, max_bytes: int = 256 * 1024 * 1024):
+        if max_items < 1 or max_bytes < 1:
+            raise ValueError(f"Inbox bounds must be >= 1, got max_items={max_items}, max_bytes={max_bytes}")
+        self._q: deque[tuple[str, Any, int]] = deque()
+        self.max_items = max_items
+        self.max_bytes = max_bytes
+        self.bytes = 0
         self.dropped = 0
+        self.dropped_bytes = 0
+        self.dropped_by_tag: dict[str, int] = {}
+        self._lock = threading.Lock()
         self._ready = threading.Event()
 
-    def put(self, tag: str, item: Any) -> None:
-        if len(self._q) >= self._maxlen:
-            self.dropped += 1
-            if hasattr(item, "drop"):
-                item.drop()
-            return
-        self._q.append((tag, item))
-        self._ready.set()
+    def put(self, tag: str, item: Any, nbytes: int | None = None, control: bool = False) -> bool:
+        """Enqueue; False when the item was dropped (counted). `nbytes` defaults to its payload size.
+
+        One item is always accepted into an empty queue, so a message as large as the byte bound passes.
+        """
+        size = 0 if control else (payload_size(item) if nbytes is None else int(nbytes))
+        with self._lock:
+            full = bool(self._q) and (len(self._q) >= self.max_items or self.bytes + size > self.max_bytes)
+            accept = control or not full
+            if accept:
+                self._q.append((tag, item, size))
+                self.bytes += size
+            else:
+                self.dropped += 1
+                self.dropped_bytes += size
+                self.dropped_by_tag[tag] = self.dropped_by_tag.get(tag, 0) + 1
+        if accept:
+            self._ready.set()
+            return True
+        drop = getattr(item, "drop", None)
+        if drop is not None:
+            drop()  # a query: finalise it now so its caller is not left waiting for the timeout
+        return False
+
+    def _pop(self) -> tuple[str, Any] | None:
+        with self._lock:
+            if not self._q:
+                return None
+            tag, item, size = self._q.popleft()
+            self.bytes -= size
+            return tag, item
 
     def get(self, timeout: float) -> tuple[str, Any] | None:
-        try:
-            return self._q.popleft()
-        except IndexError:
-            self._ready.clear()
-            if self._q:
-                return self._q.popleft()
-            self._ready.wait(timeout)
-            try:
-                return self._q.popleft()
-            except IndexError:
-                return None
+        got = self._pop()
+        if got is not None:
+            return got
+        self._ready.clear()
+        got = self._pop()  # an item put between the first pop and the clear
+        if got is not None:
+            return got
+        self._ready.wait(timeout)
+        return self._pop()
 
     def __len__(self) -> int:
         return len(self._q)
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            "items": len(self._q),
+            "bytes": self.bytes,
+            "dropped": self.dropped,
+            "dropped_bytes": self.dropped_bytes,
+            "dropped_by_tag": dict(self.dropped_by_tag),
+        }
 
 
 def blocking_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
@@ -126,29 +187,45 @@ def blocking_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
 class AckedSender:
     """Sends messages that the receiver acknowledges; resends after a timeout, counts every outcome.
 
+    One instance is one incarnation of a sender: its acks arrive on a key of their own, so a late ack
+    meant for the previous life (whose sequence numbers restarted at 1) can never pop a message of this
+    one. A resend goes to the same destination while `rekey(old_key)` says it is still there; only a
+    destination that has gone gets the message moved elsewhere. Should a moved message still be acked
+    by both (the first receiver was slow, not gone), the second ack is counted as `duplicate_stores`.
+
     Not thread-safe except for the ack callback, which only enqueues.
     """
+
+    MOVED_MEMORY = 10_000  # acked messages that were moved, remembered to spot a second receiver's ack
 
     def __init__(
         self,
         session: zenoh.Session,
         sender_id: str,
-        ack_key: str,
+        keys: Any,
         timeout_s: float,
         max_unacked: int,
         max_attempts: int,
+        incarnation: str | None = None,
     ):
         self._session = session
         self.sender_id = sender_id
+        self.incarnation = incarnation or new_incarnation()
         self._timeout_s = timeout_s
         self._max_unacked = max_unacked
         self._max_attempts = max_attempts
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._acks: deque[bytes] = deque(maxlen=100_000)
+        # seq -> [payload, key, sent_at, attempts, rekey, moved]
         self._pending: OrderedDict[int, list[Any]] = OrderedDict()
+        self._moved_acked: OrderedDict[int, str] = OrderedDict()
         self._seq = 0
-        self.counts = {"sent": 0, "acked": 0, "rejected": 0, "resent": 0, "dropped": 0, "bad_acks": 0}
-        self._sub = session.declare_subscriber(ack_key, lambda s: self._acks.append(payload_bytes(s)))
+        self.counts = {
+            "sent": 0, "acked": 0, "rejected": 0, "resent": 0, "moved": 0, "dropped": 0, "bad_acks": 0,
+            "duplicate_stores": 0,
+        }  # fmt: skip
+        self.ack_key = keys.ack(sender_id, self.incarnation)
+        self._sub = session.declare_subscriber(self.ack_key, lambda s: self._acks.append(payload_bytes(s)))
 
     def next_seq(self) -> int:
         self._seq += 1
@@ -160,15 +237,36 @@ class AckedSender:
             pub = self._pubs[key] = blocking_publisher(self._session, key)
         pub.put(payload)
 
-    def send(self, seq: int, payload: bytes, key: str, rekey: Callable[[], str | None] | None = None) -> None:
-        """Send now; `rekey` picks a new destination for a resend (e.g. another live shard)."""
-        self._pending[seq] = [payload, key, time.monotonic(), 1, rekey]
+    def send(
+        self, seq: int, payload: bytes, key: str, rekey: Callable[[str], str | None] | None = None
+    ) -> None:
+        """Send now; for a resend, `rekey(key)` returns where it goes (the same key while that receiver
+        is alive, another live one when it is gone, None: keep the key)."""
+        self._pending[seq] = [payload, key, time.monotonic(), 1, rekey, False]
         self._put(key, payload)
         self.counts["sent"] += 1
 
     @property
     def in_flight(self) -> int:
         return len(self._pending)
+
+    def _on_ack(self, ack: Ack) -> None:
+        for seq in ack.accepted:
+            entry = self._pending.pop(seq, None)
+            if entry is not None:
+                self.counts["acked"] += 1
+                if entry[5]:
+                    self._moved_acked[seq] = ack.receiver
+                    while len(self._moved_acked) > self.MOVED_MEMORY:
+                        self._moved_acked.popitem(last=False)
+            elif self._moved_acked.get(seq, ack.receiver) != ack.receiver:
+                self.counts["duplicate_stores"] += 1
+                log.warning("%s: message %d was stored by both %s and %s", self.sender_id, seq,
+                            self._moved_acked.pop(seq), ack.receiver)  # fmt: skip
+        for seq, reason in ack.rejected:
+            if self._pending.pop(seq, None) is not None:
+                self.counts["rejected"] += 1
+                log.warning("%s: message %d rejected by %s: %s", self.sender_id, seq, ack.receiver, reason)
 
     def poll(self) -> None:
         """Apply received acks; resend or drop what timed out."""
@@ -179,18 +277,13 @@ class AckedSender:
             except ValueError:
                 self.counts["bad_acks"] += 1
                 continue
-            for seq in ack.accepted:
-                if self._pending.pop(seq, None) is not None:
-                    self.counts["acked"] += 1
-            for seq, reason in ack.rejected:
-                if self._pending.pop(seq, None) is not None:
-                    self.counts["rejected"] += 1
-                    log.warning(
-                        "%s: message %d rejected by %s: %s", self.sender_id, seq, ack.receiver, reason
-                    )
+            if ack.incarnation != self.incarnation:
+                self.counts["bad_acks"] += 1
+                continue
+            self._on_ack(ack)
         now = time.monotonic()
         for seq, entry in list(self._pending.items()):
-            payload, key, sent_at, attempts, rekey = entry
+            payload, key, sent_at, attempts, rekey, moved = entry
             if now - sent_at < self._timeout_s:
                 break  # ordered by send time
             del self._pending[seq]
@@ -198,10 +291,11 @@ class AckedSender:
                 self.counts["dropped"] += 1
                 log.warning("%s: message %d dropped after %d attempts", self.sender_id, seq, attempts)
                 continue
-            new_key = rekey() if rekey else key
-            if new_key is None:
-                new_key = key
-            self._pending[seq] = [payload, new_key, now, attempts + 1, rekey]
+            new_key = (rekey(key) if rekey else None) or key
+            if new_key != key:
+                moved = True
+                self.counts["moved"] += 1
+            self._pending[seq] = [payload, new_key, now, attempts + 1, rekey, moved]
             self._put(new_key, payload)
             self.counts["resent"] += 1
 
@@ -227,24 +321,70 @@ class AckedSender:
 
 
 class Dedup:
-    """Remembers recent (sender, seq) pairs so a resent message is acknowledged but stored once."""
+    """Remembers recent sequence numbers per sender incarnation, so a resent message is acked, stored once.
 
-    def __init__(self, per_sender: int = 4096):
-        self._seen: dict[str, tuple[set[int], deque[int]]] = {}
+    Keyed by (sender, incarnation): a restarted sender's seqs start again at 1 under a new incarnation
+    and are never mistaken for its previous life's. Bounded: the last `per_sender` seqs of each of the
+    `max_senders` most recently heard incarnations (an incarnation silent longer than every other one
+    has stopped resending long ago). `stored` counts what each remembered incarnation got stored here.
+    """
+
+    def __init__(self, per_sender: int = 4096, max_senders: int = 1024):
+        if per_sender < 1 or max_senders < 1:
+            raise ValueError(f"Dedup bounds must be >= 1, got {per_sender}, {max_senders}")
+        self._seen: OrderedDict[tuple[str, str], tuple[set[int], deque[int]]] = OrderedDict()
+        self.stored: dict[tuple[str, str], int] = {}
         self._per_sender = per_sender
+        self._max_senders = max_senders
+        self.forgotten_senders = 0
 
-    def seen(self, sender: str, seq: int) -> bool:
-        entry = self._seen.get(sender)
+    def seen(self, sender: str, incarnation: str, seq: int) -> bool:
+        """True for a duplicate; otherwise records (sender, incarnation, seq) and returns False."""
+        key = (sender, incarnation)
+        entry = self._seen.get(key)
         if entry is None:
-            entry = self._seen[sender] = (set(), deque())
+            entry = self._seen[key] = (set(), deque())
+            self.stored[key] = 0
+            while len(self._seen) > self._max_senders:
+                old, _ = self._seen.popitem(last=False)
+                self.stored.pop(old, None)
+                self.forgotten_senders += 1
+        else:
+            self._seen.move_to_end(key)
         seen, order = entry
         if seq in seen:
             return True
         seen.add(seq)
         order.append(seq)
+        self.stored[key] += 1
         if len(order) > self._per_sender:
             seen.discard(order.popleft())
         return False
+
+    def __len__(self) -> int:
+        return len(self._seen)
+
+    def state(self) -> dict[str, Any]:
+        """JSON-able state for a checkpoint (restored by `from_state`)."""
+        return {
+            "per_sender": self._per_sender,
+            "max_senders": self._max_senders,
+            "forgotten_senders": self.forgotten_senders,
+            "senders": [
+                [sender, inc, list(order), self.stored[(sender, inc)]]
+                for (sender, inc), (_, order) in self._seen.items()
+            ],
+        }
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]) -> Dedup:
+        d = cls(int(state["per_sender"]), int(state["max_senders"]))
+        d.forgotten_senders = int(state["forgotten_senders"])
+        for sender, inc, seqs, stored in state["senders"]:
+            order = deque(int(x) for x in seqs)
+            d._seen[(str(sender), str(inc))] = (set(order), order)
+            d.stored[(str(sender), str(inc))] = int(stored)
+        return d
 
 
 class LiveSet:

@@ -163,6 +163,11 @@ class BusConfig(Section):
     multicast: bool = Field(False, description="Zenoh multicast scouting (off: explicit endpoints only)")
     lease_ms: int = Field(3000, ge=500, description="Zenoh link lease; a silent peer is dropped after it")
     max_payload_bytes: int = Field(64 * 1024 * 1024, ge=1024, description="largest message a service accepts")
+    inbox_max_bytes: int = Field(
+        256 * 1024 * 1024, ge=1024,
+        description="bytes a service queues between its Zenoh callbacks and its thread; beyond it data "
+        "messages are dropped and counted (acked senders resend), control markers never",
+    )  # fmt: skip
 
 
 class RunConfig(Section):

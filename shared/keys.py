@@ -63,8 +63,9 @@ class Keys:
     def episode_metrics(self) -> str:
         return f"{self.base}/actor/metrics"
 
-    def ack(self, sender: str) -> str:
-        return f"{self.base}/ack/{check_token(sender, 'sender')}"
+    def ack(self, sender: str, incarnation: str) -> str:
+        """Acks for one incarnation of a sender: a restarted sender never hears its previous life's."""
+        return f"{self.base}/ack/{check_token(sender, 'sender')}/{check_token(incarnation, 'incarnation')}"
 
     def stats(self, role: str, instance: str) -> str:
         """Stats queryable of one service instance."""

@@ -40,6 +40,11 @@ def _to_columns(v: Any, info: ValidationInfo) -> dict[str, np.ndarray]:
 Array = Annotated[Any, BeforeValidator(_to_array)]
 Columns = Annotated[dict[str, Any], BeforeValidator(_to_columns)]
 _SENDER = re.compile(r"^[A-Za-z0-9_.\-]{1,200}$")
+SENDER_PATTERN = r"^[A-Za-z0-9_.\-]{1,200}$"
+# A sender's incarnation: 16 hex digits drawn afresh at every start (shared.bus.new_incarnation), so
+# sequence numbers that restart at 1 after a restart never collide with the previous life's.
+INCARNATION_PATTERN = r"^[0-9a-f]{16}$"
+_INCARNATION = re.compile(INCARNATION_PATTERN)
 
 
 @dataclass(frozen=True)
@@ -134,16 +139,23 @@ def decode_message(
     return msg
 
 
-def peek_sender(payload: bytes) -> tuple[str | None, int]:
-    """Best-effort (sender, seq) of an acknowledged message that failed validation, to reject it."""
+def peek_sender(payload: bytes) -> tuple[str | None, str | None, int]:
+    """Best-effort (sender, incarnation, seq) of an acknowledged message that failed validation, to
+    reject it; (None, None, -1) unless all three are well-formed (they name the key the reject goes to)."""
     try:
         _, body = decode_envelope(payload)
     except WireError:
-        return None, -1
-    sender, seq = body.get("sender"), body.get("seq")
-    if isinstance(sender, str) and isinstance(seq, int) and _SENDER.match(sender):
-        return sender, seq
-    return None, -1
+        return None, None, -1
+    sender, inc, seq = body.get("sender"), body.get("incarnation"), body.get("seq")
+    if (
+        isinstance(sender, str)
+        and isinstance(inc, str)
+        and type(seq) is int
+        and _SENDER.match(sender)
+        and _INCARNATION.match(inc)
+    ):
+        return sender, inc, seq
+    return None, None, -1
 
 
 # ---- experience: actor -> replay shard, acknowledged -------------------------------------------------
@@ -151,8 +163,9 @@ class ExperienceFragment(Message):
     """A fragment of n-step transitions from one actor worker (raw, unnormalised observations)."""
 
     KIND: ClassVar[str] = "experience"
-    sender: str = Field(pattern=r"^[A-Za-z0-9_.\-]{1,200}$")
-    seq: StrictInt = Field(ge=0)
+    sender: str = Field(pattern=SENDER_PATTERN)
+    incarnation: str = Field(pattern=INCARNATION_PATTERN)
+    seq: StrictInt = Field(ge=0, lt=2**63)
     worker: int = Field(ge=0)
     policy_version: int = Field(ge=-1)
     columns: Columns
@@ -162,10 +175,12 @@ class ExperienceFragment(Message):
 
 
 class Ack(Message):
-    """Receipt for acknowledged messages: accepted sequence numbers and rejected ones with a reason."""
+    """Receipt for acknowledged messages of one sender incarnation: accepted sequence numbers and
+    rejected ones with a reason. `receiver` names the service that stored them ("replay/1")."""
 
     KIND: ClassVar[str] = "ack"
     receiver: str
+    incarnation: str = Field(pattern=INCARNATION_PATTERN)
     accepted: list[int]
     rejected: list[tuple[int, str]] = []
 
@@ -175,8 +190,9 @@ class EpisodeRecord(Message):
     """One whole episode with provenance; raw observations, actions in env units."""
 
     KIND: ClassVar[str] = "episode"
-    sender: str = Field(pattern=r"^[A-Za-z0-9_.\-]{1,200}$")
-    seq: StrictInt = Field(ge=0)
+    sender: str = Field(pattern=SENDER_PATTERN)
+    incarnation: str = Field(pattern=INCARNATION_PATTERN)
+    seq: StrictInt = Field(ge=0, lt=2**63)
     actor_id: str
     worker: int = Field(ge=-1)
     episode_id: int

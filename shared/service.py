@@ -49,11 +49,11 @@ class Service:
         self.keys = Keys(cfg.run_id)
         self.log = logging.getLogger(f"der.{self.role}.{instance}")
         self.counters: Counter[str] = Counter()
-        self.inbox = Inbox()
+        self.inbox = Inbox(max_bytes=cfg.bus.inbox_max_bytes)
         self.session: zenoh.Session | None = None
         self._declared: list[Any] = []
         self._token: Any = None
-        self._ack_pubs: dict[str, Any] = {}
+        self._ack_pubs: dict[tuple[str, str], Any] = {}
         self.started_at = time.monotonic()
         self.started = False
 
@@ -185,25 +185,31 @@ class Service:
     # ---- acknowledgements (shared by the shard and the pool) ---------------------------------------
     MAX_ACK_PUBLISHERS = 1024
 
-    def ack(self, sender: str, accepted: list[int], rejected: list[tuple[int, str]]) -> None:
-        """Answer an acknowledged sender on its ack key (publishers kept for the most recent senders)."""
+    def ack(
+        self, sender: str, incarnation: str, accepted: list[int], rejected: list[tuple[int, str]]
+    ) -> None:
+        """Answer one sender incarnation on its ack key (publishers kept for the most recent ones)."""
         pubs = self._ack_pubs
-        pub = pubs.pop(sender, None)
+        pub = pubs.pop((sender, incarnation), None)
         if pub is None:
             if len(pubs) >= self.MAX_ACK_PUBLISHERS:
                 pubs.pop(next(iter(pubs))).undeclare()  # least recently used
-            pub = blocking_publisher(self.session, self.keys.ack(sender))
-        pubs[sender] = pub  # re-insert: dicts keep insertion order, so this marks it most recent
-        pub.put(Ack(receiver=f"{self.role}/{self.instance}", accepted=accepted, rejected=rejected).encode())
+            pub = blocking_publisher(self.session, self.keys.ack(sender, incarnation))
+        pubs[(sender, incarnation)] = pub  # re-insert: dicts keep insertion order, so this marks it recent
+        msg = Ack(
+            receiver=f"{self.role}/{self.instance}", incarnation=incarnation, accepted=accepted,
+            rejected=rejected,
+        )  # fmt: skip
+        pub.put(msg.encode())
 
     def decode_acked(self, payload: bytes, cls: type[Message]) -> Message:
         """Decode an acknowledged message; on failure tell its sender (if readable) so it stops resending."""
         try:
             return self.decode(payload, cls)
         except WireError as e:
-            sender, seq = peek_sender(payload)
-            if sender is not None:
-                self.ack(sender, [], [(seq, str(e))])
+            sender, incarnation, seq = peek_sender(payload)
+            if sender is not None and incarnation is not None:
+                self.ack(sender, incarnation, [], [(seq, str(e))])
             raise
 
     # ---- stats -------------------------------------------------------------------------------------
@@ -214,6 +220,7 @@ class Service:
     def stats(self) -> dict[str, Any]:
         data: dict[str, Any] = dict(self.counters)
         data["inbox_dropped"] = self.inbox.dropped
+        data["inbox"] = self.inbox.stats()
         data["uptime_s"] = round(time.monotonic() - self.started_at, 3)
         return data
 

@@ -12,7 +12,8 @@ from typing import Any
 import msgpack
 import numpy as np
 
-WIRE_VERSION = 1
+# 2: acknowledged messages and acks carry the sender's incarnation (issue 7).
+WIRE_VERSION = 2
 DEFAULT_MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
 ALLOWED_DTYPES = ("float32", "float64", "int64", "int32", "uint8", "bool")
 

@@ -7,6 +7,7 @@ and normaliser are pulled by version at most every `weight_sync_steps` steps.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import random
@@ -112,6 +113,15 @@ class ActorWorker:
         live = self.shards.members()
         return self.keys.shard_insert(int(self.rng.choice(live))) if live else None
 
+    def _resend_key(self, key: str) -> str | None:
+        """Where a fragment goes again: the same shard while it is alive (its de-duplication then stores
+        it once), another live one only when it has gone (a fragment moved to a second shard while the
+        first still holds it would be stored twice)."""
+        live = self.shards.members()
+        if any(self.keys.shard_insert(int(m)) == key for m in live if m.isdigit()):
+            return key
+        return self._pick_shard()
+
     def _sync_weights(self) -> None:
         self._last_sync_step = self.steps
         replies = self.session.get(
@@ -155,12 +165,13 @@ class ActorWorker:
         seq = self.sender.next_seq()
         msg = ExperienceFragment(
             sender=self.sender_id,
+            incarnation=self.sender.incarnation,
             seq=seq,
             worker=self.worker_index,
             policy_version=self.version,
             columns=cols,
         )
-        self.sender.send(seq, msg.encode(), key, rekey=self._pick_shard)
+        self.sender.send(seq, msg.encode(), key, rekey=self._resend_key)
 
     def _end_episode(self, ep: dict[str, list], terminated: bool, truncated: bool, success: bool,
                      obs_stats: ObsStatsAccumulator, ep_seed: int) -> None:  # fmt: skip
@@ -179,7 +190,8 @@ class ActorWorker:
             self.successes += 1
             seq = self.sender.next_seq()
             rec = EpisodeRecord(
-                sender=self.sender_id, seq=seq, actor_id=self.actor_id, worker=self.worker_index,
+                sender=self.sender_id, incarnation=self.sender.incarnation, seq=seq, actor_id=self.actor_id,
+                worker=self.worker_index,
                 episode_id=self.episodes, policy_version=self.version, seed=ep_seed,
                 obs=np.asarray(ep["obs"], np.float32), action=np.asarray(ep["action"], np.float32),
                 reward=np.asarray(ep["reward"], np.float32), terminated=terminated, truncated=truncated,
@@ -194,12 +206,7 @@ class ActorWorker:
         self.session = open_session(self.cfg.bus)
         a = self.cfg.actor
         self.sender = AckedSender(
-            self.session,
-            self.sender_id,
-            self.keys.ack(self.sender_id),
-            a.ack_timeout_s,
-            a.max_unacked,
-            a.max_attempts,
+            self.session, self.sender_id, self.keys, a.ack_timeout_s, a.max_unacked, a.max_attempts
         )
         self.shards = LiveSet(self.session, self.keys, "replay")
         self.metrics_pub = blocking_publisher(self.session, self.keys.episode_metrics)
@@ -209,8 +216,9 @@ class ActorWorker:
         rule = SuccessRule.for_env(self.cfg.env)
         obs_stats = ObsStatsAccumulator(self.spec.obs_dim)
         self.log.info(
-            "worker %d started (seed %d, noise scale %.4g)", self.worker_index, self.seed, self.noise.scale
-        )
+            "worker %d started (incarnation %s, seed %d, noise scale %.4g)", self.worker_index,
+            self.sender.incarnation, self.seed, self.noise.scale,
+        )  # fmt: skip
         try:
             while not stop.is_set() and not self.shards.members() and not self._orphaned():
                 stop.wait(0.05)
@@ -252,13 +260,15 @@ class ActorWorker:
             # At shutdown never wait for capacity: the shards may be stopping too.
             if rest is not None and live_key is not None and self.sender.in_flight < a.max_unacked:
                 seq = self.sender.next_seq()
-                msg = ExperienceFragment(sender=self.sender_id, seq=seq, worker=self.worker_index,
+                msg = ExperienceFragment(sender=self.sender_id, incarnation=self.sender.incarnation, seq=seq,
+                                         worker=self.worker_index,
                                          policy_version=self.version, columns=rest)  # fmt: skip
                 self.sender.send(seq, msg.encode(), live_key)
             if not self.sender.flush(timeout_s=1.5):
                 self.log.warning("%d messages unacknowledged at shutdown", self.sender.in_flight)
-            self.log.info("worker %d stopped: %d steps, %d episodes, %s", self.worker_index, self.steps,
-                          self.episodes, self.sender.counts)  # fmt: skip
+            self.log.info("worker %d stopped (incarnation %s): %d steps, %d episodes, %s",
+                          self.worker_index, self.sender.incarnation, self.steps, self.episodes,
+                          json.dumps(self.sender.counts))  # fmt: skip
         finally:
             token.undeclare()
             self.metrics_pub.undeclare()

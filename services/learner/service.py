@@ -170,7 +170,7 @@ class LearnerService(Service):
         self.session.get(
             self.keys.shard_sample(shard),
             handler=zenoh.handlers.Callback(
-                lambda r: inbox.put("batch", r), lambda: inbox.put("batch_done", None)
+                lambda r: inbox.put("batch", r), lambda: inbox.put("batch_done", None, control=True)
             ),
             payload=SampleRequest(batch_size=self.cfg.learner.train_batch_size).encode(),
             timeout=5.0,

@@ -29,21 +29,26 @@ class PoolService(Service):
         ep = self.decode_acked(payload, EpisodeRecord)
         if not ep.success:
             # Checked before de-duplication: a resent unsuccessful episode is refused again, never acked.
-            self.ack(ep.sender, [], [(ep.seq, "episode.success: only successful episodes enter the pool")])
+            self.ack(
+                ep.sender,
+                ep.incarnation,
+                [],
+                [(ep.seq, "episode.success: only successful episodes enter the pool")],
+            )
             self.counters["rejected.unsuccessful"] += 1
             return
         steps = int(ep.reward.shape[0])
         if steps > self.store.capacity_transitions:
             # Refused before de-duplication, so a resend is not acked as a stored duplicate.
             err = WireError("episode.reward", f"{steps} steps exceed pool.capacity_transitions")
-            self.ack(ep.sender, [], [(ep.seq, str(err))])
+            self.ack(ep.sender, ep.incarnation, [], [(ep.seq, str(err))])
             raise err
-        if not self.dedup.seen(ep.sender, ep.seq):
+        if not self.dedup.seen(ep.sender, ep.incarnation, ep.seq):
             self.store.add(payload, steps)
             self.counters["episodes_received"] += 1
         else:
             self.counters["duplicates"] += 1
-        self.ack(ep.sender, [ep.seq], [])
+        self.ack(ep.sender, ep.incarnation, [ep.seq], [])
 
     def on_sample(self, payload: bytes, query: Any) -> Message | bytes:
         self.decode(payload, EpisodeRequest)

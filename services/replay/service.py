@@ -72,12 +72,12 @@ class ReplayService(Service):
     # ---- inserts (acknowledged) --------------------------------------------------------------------
     def on_insert(self, payload: bytes) -> None:
         frag = self.decode_acked(payload, ExperienceFragment)
-        if self.dedup.seen(frag.sender, frag.seq):
+        if self.dedup.seen(frag.sender, frag.incarnation, frag.seq):
             self.counters["duplicates"] += 1
         else:
             self.shard.add(frag.columns)
             self.counters["fragments_inserted"] += 1
-        self.ack(frag.sender, [frag.seq], [])
+        self.ack(frag.sender, frag.incarnation, [frag.seq], [])
 
     # ---- sampling and priorities -------------------------------------------------------------------
     def on_sample(self, payload: bytes, query: zenoh.Query) -> Message:
@@ -121,7 +121,7 @@ class ReplayService(Service):
         self.session.get(
             self.keys.pool_sample,
             handler=zenoh.handlers.Callback(
-                lambda r: inbox.put("pool_reply", r), lambda: inbox.put("pool_done", None)
+                lambda r: inbox.put("pool_reply", r), lambda: inbox.put("pool_done", None, control=True)
             ),
             payload=EpisodeRequest().encode(),
             timeout=5.0,

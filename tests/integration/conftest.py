@@ -263,10 +263,16 @@ def fragment_columns(rows: int, obs_dim: int = OBS_DIM, act_dim: int = ACT_DIM, 
     return c
 
 
-def make_fragment(sender: str, seq: int, rows: int = 10, **col_kw: Any) -> ExperienceFragment:
+TEST_INCARNATION = "00000000000000aa"
+
+
+def make_fragment(
+    sender: str, seq: int, rows: int = 10, incarnation: str = TEST_INCARNATION, **col_kw: Any
+) -> ExperienceFragment:
     return ExperienceFragment(
-        sender=sender, seq=seq, worker=0, policy_version=1, columns=fragment_columns(rows, **col_kw)
-    )
+        sender=sender, incarnation=incarnation, seq=seq, worker=0, policy_version=1,
+        columns=fragment_columns(rows, **col_kw),
+    )  # fmt: skip
 
 
 def make_episode(
@@ -274,6 +280,7 @@ def make_episode(
 ) -> EpisodeRecord:
     fields: dict[str, Any] = dict(
         sender=sender,
+        incarnation=TEST_INCARNATION,
         seq=seq,
         actor_id="test",
         worker=0,

@@ -114,7 +114,7 @@ def env(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Env]:
                 env.acks.append(ack)
 
         # Declared before any service starts, so the ack route exists before the first ack is sent.
-        ack_sub = session.declare_subscriber(f"{keys.base}/ack/*", on_ack)
+        ack_sub = session.declare_subscriber(f"{keys.base}/ack/**", on_ack)
         services = [ReplayService(cfg, spec, 0), PoolService(cfg, spec), LearnerService(cfg, spec)]
         try:
             with running(session, cfg, services):
@@ -195,7 +195,7 @@ Case = tuple[Callable[[str, int], bytes], tuple[str, ...], bool]
 FRAGMENT_CASES: dict[str, Case] = {
     "truncated": (lambda s, q: truncated(make_fragment(s, q).encode()), ("payload",), False),
     "garbage": (lambda s, q: GARBAGE, ("payload", "envelope"), False),
-    "version2": (lambda s, q: with_version(make_fragment(s, q).encode(), 2), ("envelope.v",), False),
+    "version99": (lambda s, q: with_version(make_fragment(s, q).encode(), 99), ("envelope.v",), False),
     "obs_dim_12": (lambda s, q: make_fragment(s, q, obs_dim=12).encode(), ("columns.obs",), True),
     "float64": (
         lambda s, q: as_dtype(make_fragment(s, q), "obs", np.float64).encode(),
@@ -220,7 +220,7 @@ FRAGMENT_CASES: dict[str, Case] = {
 EPISODE_CASES: dict[str, Case] = {
     "truncated": (lambda s, q: truncated(make_episode(s, q).encode()), ("payload",), False),
     "garbage": (lambda s, q: GARBAGE, ("payload", "envelope"), False),
-    "version2": (lambda s, q: with_version(make_episode(s, q).encode(), 2), ("envelope.v",), False),
+    "version99": (lambda s, q: with_version(make_episode(s, q).encode(), 99), ("envelope.v",), False),
     "obs_dim_12": (lambda s, q: make_episode(s, q, obs_dim=12).encode(), ("episode.obs",), True),
     "float64": (
         lambda s, q: as_dtype(make_episode(s, q), "obs", np.float64).encode(),
@@ -237,7 +237,7 @@ EPISODE_CASES: dict[str, Case] = {
 METRICS_CASES: dict[str, tuple[Callable[[], bytes], tuple[str, ...]]] = {
     "truncated": (lambda: truncated(make_metrics().encode()), ("payload",)),
     "garbage": (lambda: GARBAGE, ("payload", "envelope")),
-    "version2": (lambda: with_version(make_metrics().encode(), 2), ("envelope.v",)),
+    "version99": (lambda: with_version(make_metrics().encode(), 99), ("envelope.v",)),
     "obs_dim_12": (lambda: make_metrics(obs_dim=12).encode(), ("episode_metrics.obs_mean",)),
     "float32": (
         lambda: as_dtype(make_metrics(), "obs_mean", np.float32).encode(),
@@ -417,7 +417,7 @@ def _query_cases(valid: Message) -> dict[str, tuple[bytes | None, tuple[str, ...
         "no_payload": (None, ("payload",)),
         "truncated": (truncated(raw) if len(raw) > 1 else b"\x85", ("payload",)),
         "garbage": (GARBAGE, ("payload", "envelope")),
-        "version2": (with_version(raw, 2), ("envelope.v",)),
+        "version99": (with_version(raw, 99), ("envelope.v",)),
         "oversized": (_pad(raw), ("payload",)),
         "unknown_kind": (with_kind(raw, "bogus"), ("envelope.k",)),
         "wrong_kind": (make_metrics().encode(), ("envelope.k",)),

@@ -22,6 +22,7 @@ from shared.keys import Keys
 from shared.messages import Ack, PriorityUpdate, RunSpec, SampleBatch, SampleRequest, decode_message
 from shared.spec import run_spec
 from tests.integration.conftest import (
+    TEST_INCARNATION,
     alive,
     client_session,
     make_episode,
@@ -53,7 +54,7 @@ def bus(make_cfg: Callable[..., RunConfig]) -> Iterator[Bus]:
 
 def _sender(b: Bus, name: str, **kw: Any) -> AckedSender:
     args = {"timeout_s": 1.0, "max_unacked": 16, "max_attempts": 5, **kw}
-    return AckedSender(b.session, name, b.keys.ack(name), **args)
+    return AckedSender(b.session, name, b.keys, **args)
 
 
 def test_acked_sender_delivers_every_fragment(bus: Bus) -> None:
@@ -66,7 +67,9 @@ def test_acked_sender_delivers_every_fragment(bus: Bus) -> None:
                 sender.wait_capacity(stop)
                 seq = sender.next_seq()
                 sender.send(
-                    seq, make_fragment(sender.sender_id, seq, rows=rows).encode(), bus.keys.shard_insert(0)
+                    seq,
+                    make_fragment(sender.sender_id, seq, rows=rows, incarnation=sender.incarnation).encode(),
+                    bus.keys.shard_insert(0),
                 )
                 sender.poll()
             assert sender.flush(20.0), f"still in flight: {sender.in_flight}, counts {sender.counts}"
@@ -96,7 +99,7 @@ def test_duplicate_is_stored_once_and_acked(bus: Bus) -> None:
         with lock:
             acks.append(decode_message(payload_bytes(sample), (Ack,)))
 
-    sub = bus.session.declare_subscriber(bus.keys.ack("dup"), on_ack)
+    sub = bus.session.declare_subscriber(bus.keys.ack("dup", TEST_INCARNATION), on_ack)
     pub = blocking_publisher(bus.session, bus.keys.shard_insert(0))
     try:
         with running(bus.session, bus.cfg, [ReplayService(bus.cfg, bus.spec, 0)]):
@@ -127,11 +130,16 @@ def test_unserved_key_is_resent_then_dropped(bus: Bus) -> None:
     try:
         seq = sender.next_seq()
         sender.send(
-            seq, make_fragment("lonely", seq).encode(), bus.keys.shard_insert(1)
+            seq,
+            make_fragment("lonely", seq, incarnation=sender.incarnation).encode(),
+            bus.keys.shard_insert(1),
         )  # nobody serves shard 1
         wait_for(lambda: (sender.poll(), sender.counts["dropped"] == 1)[1], 5.0, what="message dropped")
         c = sender.counts
-        assert c == {"sent": 1, "acked": 0, "rejected": 0, "resent": 2, "dropped": 1, "bad_acks": 0}, c
+        assert c == {
+            "sent": 1, "acked": 0, "rejected": 0, "resent": 2, "moved": 0, "dropped": 1, "bad_acks": 0,
+            "duplicate_stores": 0,
+        }, c  # fmt: skip
         assert sender.in_flight == 0
     finally:
         sender.close()
@@ -144,17 +152,91 @@ def test_resend_goes_to_the_rekeyed_live_shard(bus: Bus) -> None:
             seq = sender.next_seq()
             sender.send(
                 seq,
-                make_fragment("rekeyed", seq, rows=5).encode(),
+                make_fragment("rekeyed", seq, rows=5, incarnation=sender.incarnation).encode(),
                 bus.keys.shard_insert(1),  # a shard that is not running
-                rekey=lambda: bus.keys.shard_insert(0),
+                rekey=lambda _old: bus.keys.shard_insert(0),
             )
             assert sender.flush(10.0), sender.counts
         finally:
             sender.close()
-        assert sender.counts["acked"] == 1 and sender.counts["resent"] >= 1 and sender.counts["dropped"] == 0
+        c = sender.counts
+        assert c["acked"] == 1 and c["resent"] >= 1 and c["moved"] >= 1 and c["dropped"] == 0, c
         wait_stat(
             bus.session, bus.keys, "replay", "0", lambda d: d["shard"]["size"] == 5, what="rekeyed rows"
         )
+
+
+def _send_all(sender: AckedSender, key: str, n: int, rows: int) -> None:
+    stop = threading.Event()
+    for _ in range(n):
+        sender.wait_capacity(stop)
+        seq = sender.next_seq()
+        sender.send(
+            seq, make_fragment(sender.sender_id, seq, rows=rows, incarnation=sender.incarnation).encode(), key
+        )
+        sender.poll()
+    assert sender.flush(20.0), sender.counts
+
+
+def test_a_restarted_sender_is_stored_in_full(bus: Bus) -> None:
+    """Issue 7: a worker restarts with seqs from 1; its new life is a new incarnation, never a duplicate."""
+    with running(bus.session, bus.cfg, [ReplayService(bus.cfg, bus.spec, 0)]):
+        lives = [_sender(bus, "actor.w0") for _ in range(2)]
+        for life in lives:  # one after the other, the same sender id, the same seqs 1..40
+            try:
+                _send_all(life, bus.keys.shard_insert(0), 40, rows=5)
+            finally:
+                life.close()
+        assert lives[0].incarnation != lives[1].incarnation
+        data = wait_stat(
+            bus.session,
+            bus.keys,
+            "replay",
+            "0",
+            lambda d: d["shard"]["size"] == 2 * 40 * 5,
+            what="both lives",
+        )
+        assert data["fragments_inserted"] == 80 and data.get("duplicates", 0) == 0, data
+        assert all(life.counts["acked"] == 40 and life.counts["bad_acks"] == 0 for life in lives)
+
+
+def test_a_moved_message_stored_twice_is_counted(bus: Bus) -> None:
+    """A resend moves to another shard only once the first is gone; were both to store it, the sender
+    counts it (duplicate_stores), because the first receiver's late ack names a different receiver."""
+    live = LiveSet(bus.session, bus.keys, "replay")
+    token = bus.session.liveliness().declare_token(bus.keys.alive("replay", "1"))  # a shard that never acks
+    got: list[bytes] = []
+    sub = bus.session.declare_subscriber(bus.keys.shard_insert(1), lambda s: got.append(payload_bytes(s)))
+    try:
+        with running(bus.session, bus.cfg, [ReplayService(bus.cfg, bus.spec, 0)]):
+            wait_for(lambda: live.members() == ["0", "1"], 10.0, what="both shards alive")
+
+            def rekey(old: str) -> str:
+                return old if "1" in live.members() else bus.keys.shard_insert(0)
+
+            sender = _sender(bus, "mover", timeout_s=0.3, max_attempts=20)
+            try:
+                seq = sender.next_seq()
+                payload = make_fragment("mover", seq, rows=3, incarnation=sender.incarnation).encode()
+                sender.send(seq, payload, bus.keys.shard_insert(1), rekey=rekey)
+                wait_for(lambda: (sender.poll(), len(got) >= 3)[1], 10.0, what="resends to the live shard 1")
+                assert sender.counts["moved"] == 0  # shard 1 is alive: resends stay with it
+                token.undeclare()
+                token = None
+                assert sender.flush(10.0), sender.counts
+                assert sender.counts["moved"] == 1 and sender.counts["acked"] == 1
+                # Shard 1 was slow, not gone: its ack arrives after shard 0 stored the message too.
+                late = Ack(receiver="replay/1", incarnation=sender.incarnation, accepted=[seq]).encode()
+                bus.session.put(sender.ack_key, late)
+                wait_for(lambda: (sender.poll(), sender.counts["duplicate_stores"] == 1)[1], 5.0,
+                         what="the double store counted")  # fmt: skip
+            finally:
+                sender.close()
+    finally:
+        sub.undeclare()
+        live.close()
+        if token is not None:
+            token.undeclare()
 
 
 def test_liveset_sees_a_shard_join_and_leave(bus: Bus) -> None:
@@ -227,14 +309,16 @@ def test_episode_beyond_pool_capacity_is_refused_on_every_resend(make_cfg: Calla
     cfg = make_cfg("pool.capacity_transitions=8")
     spec, keys = run_spec(cfg), Keys(cfg.run_id)
     with client_session(cfg) as session:
-        sender = AckedSender(
-            session, "big-ep", keys.ack("big-ep"), timeout_s=0.3, max_unacked=4, max_attempts=3
-        )
+        sender = AckedSender(session, "big-ep", keys, timeout_s=0.3, max_unacked=4, max_attempts=3)
         try:
             with running(session, cfg, [PoolService(cfg, spec)]):
                 for steps in (20, 20, 5):  # the second is the same episode under a new seq
                     seq = sender.next_seq()
-                    sender.send(seq, make_episode("big-ep", seq, steps=steps).encode(), keys.pool_episodes)
+                    sender.send(
+                        seq,
+                        make_episode("big-ep", seq, steps=steps, incarnation=sender.incarnation).encode(),
+                        keys.pool_episodes,
+                    )
                 assert sender.flush(10.0), sender.counts
                 data = stats(session, keys, "pool", "0")
         finally:

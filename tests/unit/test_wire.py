@@ -15,7 +15,7 @@ from shared.messages import (
     peek_sender,
 )
 from shared.transitions import empty_columns
-from shared.wire import WireError, decode_array, encode_array
+from shared.wire import WIRE_VERSION, WireError, decode_array, encode_array
 
 pytestmark = pytest.mark.unit
 SPEC = RunSpec(obs_dim=13, act_dim=6, max_fragment_rows=200, max_sample_batch=1024)
@@ -24,10 +24,12 @@ SPEC = RunSpec(obs_dim=13, act_dim=6, max_fragment_rows=200, max_sample_batch=10
 def _fragment(rows: int = 5, **cols) -> ExperienceFragment:
     c = empty_columns(13, 6, rows)
     c.update(cols)
-    return ExperienceFragment(sender="a.w0", seq=3, worker=0, policy_version=1, columns=c)
+    return ExperienceFragment(
+        sender="a.w0", incarnation="0123456789abcdef", seq=3, worker=0, policy_version=1, columns=c
+    )
 
 
-def _raw(kind: str, body: dict, v=1) -> bytes:
+def _raw(kind: str, body: dict, v=WIRE_VERSION) -> bytes:
     return msgpack.packb({"v": v, "k": kind, "b": body}, use_bin_type=True)
 
 
@@ -55,9 +57,9 @@ def test_fragment_round_trip():
     [
         (b"\x93\x01", "not valid msgpack"),
         (msgpack.packb([1, 2, 3]), "envelope: expected a map"),
-        (_raw("experience", {}, v=2), "version 2 is not supported"),
+        (_raw("experience", {}, v=1), "version 1 is not supported"),
         (_raw("experience", {}, v=True), "version True is not supported"),
-        (_raw("experience", {}, v=1.0), "version 1.0 is not supported"),
+        (_raw("experience", {}, v=2.0), "version 2.0 is not supported"),
         (_raw("no_such_kind", {}), "unknown kind 'no_such_kind'"),
         (_raw("sample_request", {"batch_size": 8}), "not accepted here"),
     ],
@@ -101,6 +103,9 @@ def test_extra_fields_are_rejected():
 
 
 def test_peek_sender_reads_only_safe_senders():
-    assert peek_sender(_fragment().encode()) == ("a.w0", 3)
-    assert peek_sender(_raw("experience", {"sender": "../x/*", "seq": 1})) == (None, -1)
-    assert peek_sender(b"garbage") == (None, -1)
+    assert peek_sender(_fragment().encode()) == ("a.w0", "0123456789abcdef", 3)
+    bad_sender = {"sender": "../x/*", "incarnation": "0123456789abcdef", "seq": 1}
+    assert peek_sender(_raw("experience", bad_sender)) == (None, None, -1)
+    bad_incarnation = {"sender": "a.w0", "incarnation": "**", "seq": 1}
+    assert peek_sender(_raw("experience", bad_incarnation)) == (None, None, -1)
+    assert peek_sender(b"garbage") == (None, None, -1)
