@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from services.replay.sumtree import SumTree
+from services.replay.sumtree import SumTree, _all_finite
 from shared.transitions import (
     COLUMNS,
     SOURCE_AGENT,
@@ -184,9 +184,8 @@ class ReplayShard:
             columns = {k: v[n - ring :] for k, v in columns.items()}
             self.inserted["agent"] += n - ring
             n = ring
-        slots = self._zone_capacity + (self._agent_ptr + np.arange(n, dtype=np.int64)) % ring
+        self._write_ring(self._zone_capacity, ring, self._agent_ptr, n, columns, SOURCE_AGENT)
         self._agent_ptr = (self._agent_ptr + n) % ring
-        self._write(slots, columns, SOURCE_AGENT)
 
     def add_demo_episode(self, columns: dict[str, np.ndarray], source: int = SOURCE_POOL) -> None:
         """One whole demo episode (DER refresh) into the zone FIFO, evicting its oldest unpinned rows."""
@@ -204,20 +203,37 @@ class ReplayShard:
                 f"(zone {self._zone_capacity}, pinned {self._zone_pinned})"
             )
         self._demos_loaded = True
-        slots = self._zone_pinned + (self._zone_ptr + np.arange(n, dtype=np.int64)) % writable
+        self._write_ring(self._zone_pinned, writable, self._zone_ptr, n, columns, int(source))
         self._zone_ptr = (self._zone_ptr + n) % writable
-        self._write(slots, columns, int(source))
         self.refreshes += 1
 
-    def _write(self, slots: np.ndarray, columns: dict[str, np.ndarray], source: int) -> None:
+    def _write_ring(
+        self, base: int, length: int, ptr: int, n: int, columns: dict[str, np.ndarray], source: int
+    ) -> None:
+        """Rows into ring slots base + (ptr + i) % length, i < n <= length: one or two slice writes."""
+        first = min(n, length - ptr)
+        if first == n:
+            self._write(slice(base + ptr, base + ptr + n), columns, source)
+        else:
+            self._write(slice(base + ptr, base + length), {k: v[:first] for k, v in columns.items()}, source)
+            self._write(slice(base, base + n - first), {k: v[first:] for k, v in columns.items()}, source)
+
+    def _write(self, slots: np.ndarray | slice, columns: dict[str, np.ndarray], source: int) -> None:
+        """Store rows at slots (an index array, or a slice for a contiguous run: plain copies)."""
+        run = isinstance(slots, slice)
+        n = slots.stop - slots.start if run else slots.size
         for k in COLUMNS:
             self._data[k][slots] = columns[k]
-        self._size += int(np.count_nonzero(self.uid[slots] == EMPTY_UID))
+        if self._size < self.capacity:  # a full shard stays full: no slot is ever emptied
+            self._size += int(np.count_nonzero(self.uid[slots] == EMPTY_UID))
         self.source[slots] = source
-        self.uid[slots] = np.arange(self._next_uid, self._next_uid + slots.size, dtype=np.int64)
-        self._next_uid += slots.size
-        self._tree.update(slots, np.full(slots.size, self.max_priority**self.alpha))
-        self.inserted[SOURCE_NAMES[source]] += slots.size
+        self.uid[slots] = np.arange(self._next_uid, self._next_uid + n, dtype=np.int64)
+        self._next_uid += n
+        if run:
+            self._tree._fill(slots.start, slots.stop, self.max_priority**self.alpha)
+        else:
+            self._tree.update(slots, np.full(n, self.max_priority**self.alpha))
+        self.inserted[SOURCE_NAMES[source]] += n
 
     def _check_columns(self, columns: dict[str, np.ndarray], what: str) -> tuple[dict[str, np.ndarray], int]:
         missing = [k for k in COLUMNS if k not in columns]
@@ -229,11 +245,19 @@ class ReplayShard:
             v = np.asarray(columns[k], dtype=np.float32)
             expected = (n, *self._shapes[k])
             if v.shape != expected:
+                self._raise_non_finite(out, what)  # an earlier column's NaN is named first
                 raise ValueError(f"{what}: column {k!r} has shape {v.shape}, expected {expected}")
+            out[k] = v
+        # One compiled pass over all columns (numpy's isfinite().all() costs ~3 us per column).
+        if not _all_finite(tuple(out.values())):
+            self._raise_non_finite(out, what)
+        return out, n
+
+    @staticmethod
+    def _raise_non_finite(columns: dict[str, np.ndarray], what: str) -> None:
+        for k, v in columns.items():
             if not np.isfinite(v).all():
                 raise ValueError(f"{what}: column {k!r} holds NaN or inf")
-            out[k] = v
-        return out, n
 
     # ---------------------------------------------------------------------------------------- sampling
     def sample(self, batch_size: int, rng: np.random.Generator | None = None) -> dict[str, np.ndarray]:
@@ -246,20 +270,15 @@ class ReplayShard:
         if self._size == 0:
             raise ValueError("cannot sample from an empty replay shard")
         rng = self.rng if rng is None else rng
-        total = self._tree.total()
-        segment = total / batch_size
-        prefix = (np.arange(batch_size) + rng.random(batch_size)) * segment
-        idx = self._tree.find_prefixsum(prefix)
-        leaf = self._tree.values(idx)
-        probabilities = leaf / total
-        # (N P(i))^-b / (N P_min)^-b = (leaf_i / leaf_min)^-b
-        weights = (leaf / self._tree.min()) ** (-self.beta)
-        batch = {k: self._data[k][idx] for k in COLUMNS}
+        # Prefix i = (i + u_i) * total / batch_size; weight (N P(i))^-b / (N P_min)^-b = (leaf / leaf_min)^-b.
+        idx, probabilities, weights = self._tree._sample(rng.random(batch_size), self.beta)
+        # take(axis=0) rather than fancy indexing: 4-6x faster row gathers for 2-D columns.
+        batch = {k: self._data[k].take(idx, axis=0) for k in COLUMNS}
         batch.update(
             indices=idx,
-            uids=self.uid[idx],
-            weights=weights.astype(np.float32),
-            source=self.source[idx],
+            uids=self.uid.take(idx),
+            weights=weights,
+            source=self.source.take(idx),
             probabilities=probabilities,
         )
         return batch
@@ -275,18 +294,16 @@ class ReplayShard:
             )
         if idx.size == 0:
             return 0
-        if idx.min() < 0 or idx.max() >= self.capacity:
+        # One compiled pass: validate, keep the live rows (uid still there), set (p + eps) ** alpha.
+        status, applied, pmax = self._tree._update_live(self.uid, idx, uid, prio, self.eps, self.alpha)
+        if status == 1:
             raise ValueError(f"update_priorities: indices must lie in [0, {self.capacity})")
-        if not np.isfinite(prio).all():
-            raise ValueError("update_priorities: priorities hold NaN or inf")
-        if prio.min() < 0:
+        if status == 2:
+            if not np.isfinite(prio).all():
+                raise ValueError("update_priorities: priorities hold NaN or inf")
             raise ValueError(f"update_priorities: priorities must be >= 0, got {prio.min()}")
-        live = (self.uid[idx] == uid) & (uid != EMPTY_UID)
-        applied = int(np.count_nonzero(live))
         if applied:
-            p = prio[live] + self.eps
-            self._tree.update(idx[live], p**self.alpha)
-            self.max_priority = max(self.max_priority, float(p.max()))
+            self.max_priority = max(self.max_priority, pmax)
         return applied
 
     def set_beta(self, beta: float) -> None:

@@ -269,6 +269,54 @@ def test_bad_priority_updates_raise_and_apply_nothing() -> None:
     assert shard.max_priority == 1.0
 
 
+@pytest.mark.parametrize("alpha", [0.5, 1.0, 0.7])  # sqrt, identity and pow in the compiled update
+def test_priority_update_last_duplicate_wins_among_live_rows(alpha: float) -> None:
+    eps = 1e-6
+    shard = _shard(capacity=12, demo_capacity=2, alpha=alpha, eps=eps)
+    shard.add(_cols(10))
+    slots = np.array([3, 5, 3, 7, 5, 3])
+    uids = shard.uid[slots].copy()
+    shard.add(_cols(1, tag=100))  # overwrites slot 2 only: all of slots stay live
+    uids[3] = -1  # an empty-slot uid never applies
+    prio = np.array([1.0, 2.0, 3.0, 4.0, 5.0, 6.0], dtype=np.float32)
+    assert shard.update_priorities(slots, uids, prio) == 5
+    np.testing.assert_allclose(
+        shard._tree.values(np.array([3, 5, 7])), [(6 + eps) ** alpha, (5 + eps) ** alpha, 1.0]
+    )
+    assert shard.max_priority == pytest.approx(6.0 + eps)
+
+
+def test_sample_is_the_stratified_search_of_the_tree() -> None:
+    shard = _shard(alpha=1.0)
+    shard.add(_cols(60))
+    b = shard.sample(60)
+    shard.update_priorities(b["indices"], b["uids"], np.random.default_rng(1).random(60) * 3)
+    out = shard.sample(32, rng=np.random.default_rng(5))
+    tree = shard._tree
+    prefix = (np.arange(32) + np.random.default_rng(5).random(32)) * tree.total() / 32
+    idx = tree.find_prefixsum(prefix)
+    np.testing.assert_array_equal(out["indices"], idx)
+    assert (np.diff(idx) >= 0).all()  # one draw per segment, in order
+    for k in COLUMNS:
+        np.testing.assert_array_equal(out[k], shard._data[k][idx])
+        assert out[k].flags.c_contiguous
+    np.testing.assert_array_equal(out["uids"], shard.uid[idx])
+    np.testing.assert_array_equal(out["source"], shard.source[idx])
+
+
+def test_insert_across_the_ring_end_gets_consecutive_uids_and_max_priority() -> None:
+    shard = _shard(capacity=20, demo_capacity=5)
+    shard.add(_cols(12))
+    b = shard.sample(12)
+    shard.update_priorities(b["indices"], b["uids"], np.full(12, 3.0))
+    shard.add(_cols(6, tag=100))  # 3 slots before the ring end (17..19), 3 after it (5..7)
+    wrapped = np.r_[17:20, 5:8]
+    np.testing.assert_array_equal(shard._data["reward"][wrapped], 100 + np.arange(6))
+    np.testing.assert_array_equal(shard.uid[wrapped], 12 + np.arange(6))
+    np.testing.assert_allclose(shard._tree.values(wrapped), (3.0 + 1e-6) ** 0.5)
+    assert shard.size == 15 and shard._tree.total() == pytest.approx(15 * (3.0 + 1e-6) ** 0.5)
+
+
 # --------------------------------------------------------------------------------------- bad inputs
 @pytest.mark.parametrize(
     ("kw", "match"),

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 import pytest
 
-from services.replay.sumtree import SumTree
+from services.replay import sumtree
+from services.replay.sumtree import FANOUT, SumTree
 
 pytestmark = pytest.mark.unit
 
@@ -14,7 +16,8 @@ def _naive_find(values: np.ndarray, prefix: np.ndarray) -> np.ndarray:
     return np.searchsorted(np.cumsum(values), prefix, side="right")
 
 
-@pytest.mark.parametrize("capacity", [1, 2, 3, 7, 8, 100, 1000])
+# 1 to 5 levels; exact powers of FANOUT and one past them (a last block with one node).
+@pytest.mark.parametrize("capacity", [1, 2, 3, 7, 8, 9, 64, 65, 100, 512, 513, 1000, 4097])
 def test_total_values_min_and_prefix_match_reference(capacity: int) -> None:
     rng = np.random.default_rng(capacity)
     tree = SumTree(capacity)
@@ -114,3 +117,44 @@ def test_min_recovers_after_zeroing() -> None:
     assert tree.min() == 2.0
     tree.update(np.arange(5), np.zeros(5))
     assert tree.min() == np.inf
+
+
+def test_fill_sets_a_contiguous_run_and_validates() -> None:
+    tree = SumTree(20)
+    tree.update(np.arange(20), np.arange(20, dtype=np.float64))
+    tree._fill(5, 12, 2.5)
+    ref = np.arange(20, dtype=np.float64)
+    ref[5:12] = 2.5
+    np.testing.assert_array_equal(tree.values(np.arange(20)), ref)
+    assert tree.total() == pytest.approx(ref.sum(), rel=1e-15) and tree.min() == 1.0
+    tree._fill(0, 20, 0.0)
+    assert tree.total() == 0.0 and tree.min() == np.inf
+    for args in ((-1, 3, 1.0), (3, 21, 1.0), (5, 4, 1.0), (0, 1, -1.0), (0, 1, np.nan), (0, 1, np.inf)):
+        with pytest.raises(ValueError):
+            tree._fill(*args)
+    assert tree.total() == 0.0
+
+
+def test_wide_tree_layout() -> None:
+    """Every level's rows are 64-byte aligned blocks of FANOUT sums then FANOUT minima."""
+    tree = SumTree(FANOUT**3 + 1)
+    assert tree._nodes.shape[1] == 2 * FANOUT and tree._nodes.ctypes.data % 64 == 0
+    assert len(tree._level_row) == 5  # 513 leaves -> 65 -> 9 -> 2 -> 1
+    tree.update(np.array([FANOUT**3]), np.array([4.0]))  # the lone leaf of the last block
+    assert tree.total() == 4.0 and tree.min() == 4.0
+    assert tree.find_prefixsum(np.array([0.0, 3.9, 4.0, -1.0])).tolist() == [FANOUT**3] * 4
+
+
+def test_jit_without_a_writable_cache_dir_still_compiles(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A read-only install with no writable cache dir: numba refuses cache=True, _jit compiles uncached."""
+    from numba.core import config
+
+    monkeypatch.setattr(config, "CACHE_LOCATOR_CLASSES", "UserProvidedCacheLocator")
+    monkeypatch.setattr(config, "CACHE_DIR", "/dev/null/numba-cache")  # under a file: not even root can
+
+    def triple(x):
+        return 3 * x
+
+    with pytest.raises(RuntimeError, match="cannot cache"):
+        numba.njit(cache=True)(triple)
+    assert sumtree._jit(triple)(7) == 21
