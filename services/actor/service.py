@@ -25,22 +25,25 @@ class ActorService(Service):
         self.use_threads = use_threads
         self.log_level = log_level
         self._ctx = mp.get_context("spawn")  # ZENOH.md: never fork once a session exists
-        self._stop_workers: Any = threading.Event() if use_threads else self._ctx.Event()
+        # One stop event per worker life: a worker killed while inside the event's lock (it checks the event
+        # every step) would leave a shared one locked for good, and stopping the others would hang.
+        self._stops: dict[int, Any] = {}
         self._workers: dict[int, Any] = {}
         self._started_at: dict[int, float] = {}
         self.restarts = 0
         self._last_check = 0.0
 
     def _start_worker(self, i: int) -> None:
+        stop = self._stops[i] = threading.Event() if self.use_threads else self._ctx.Event()
         if self.use_threads:
             w = threading.Thread(
-                target=ActorWorker(self.cfg, self.instance, i).run, args=(self._stop_workers,),
+                target=ActorWorker(self.cfg, self.instance, i).run, args=(stop,),
                 name=f"actor-{self.instance}-w{i}", daemon=True,
             )  # fmt: skip
         else:
             w = self._ctx.Process(
                 target=worker_process_main,
-                args=(self.cfg.model_dump_json(), self.instance, i, self._stop_workers, self.log_level),
+                args=(self.cfg.model_dump_json(), self.instance, i, stop, self.log_level),
                 name=f"der-actor-{self.instance}-w{i}",
             )
         w.start()
@@ -70,7 +73,9 @@ class ActorService(Service):
         super().close()
 
     def _stop_workers_and_join(self) -> None:
-        self._stop_workers.set()
+        for i, w in self._workers.items():
+            if w.is_alive():
+                self._stops[i].set()
         deadline = time.monotonic() + 4.0
         for w in self._workers.values():
             w.join(timeout=max(0.1, deadline - time.monotonic()))
