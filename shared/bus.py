@@ -33,9 +33,16 @@ def zenoh_config(bus: BusConfig, listen: list[str], connect: list[str]) -> zenoh
     c.insert_json5("connect/endpoints", json.dumps(connect))
     c.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast))
     c.insert_json5("transport/link/tx/lease", str(bus.lease_ms))
-    # Zenoh reassembles messages up to 1 GiB by default; refuse at the link what no service would accept
-    # (the envelope and Zenoh framing fit in the headroom).
-    c.insert_json5("transport/link/rx/max_message_size", str(bus.max_payload_bytes + ZENOH_HEADROOM_BYTES))
+    # Zenoh accepts messages up to 1 GiB by default. Refuse at the session what no service would accept:
+    # max_message_size for the network links, and the low-pass filter, which alone also covers shared
+    # memory between processes on one host (ZENOH.md). Zenoh drops those silently, so the session's limit
+    # is twice the service's: a message up to that still reaches the service, which rejects and counts it
+    # (and tells an acknowledged sender); only one beyond it is dropped unseen, before it costs memory.
+    limit = 2 * bus.max_payload_bytes + ZENOH_HEADROOM_BYTES
+    c.insert_json5("transport/link/rx/max_message_size", str(limit))
+    size_filter = {"id": "der-max-payload", "flows": ["ingress"], "messages": ["put", "query", "reply"],
+                   "key_exprs": ["**"], "size_limit": limit}  # fmt: skip
+    c.insert_json5("low_pass_filter", json.dumps([size_filter]))
     return c
 
 
@@ -221,8 +228,8 @@ class AckedSender:
         self._moved_acked: OrderedDict[int, str] = OrderedDict()
         self._seq = 0
         self.counts = {
-            "sent": 0, "acked": 0, "rejected": 0, "resent": 0, "moved": 0, "dropped": 0, "bad_acks": 0,
-            "duplicate_stores": 0,
+            "sent": 0, "acked": 0, "rejected": 0, "resent": 0, "moved": 0, "deferred": 0, "dropped": 0,
+            "bad_acks": 0, "duplicate_stores": 0,
         }  # fmt: skip
         self.ack_key = keys.ack(sender_id, self.incarnation)
         self._sub = session.declare_subscriber(self.ack_key, lambda s: self._acks.append(payload_bytes(s)))
@@ -263,6 +270,15 @@ class AckedSender:
                 self.counts["duplicate_stores"] += 1
                 log.warning("%s: message %d was stored by both %s and %s", self.sender_id, seq,
                             self._moved_acked.pop(seq), ack.receiver)  # fmt: skip
+        if ack.deferred:
+            # The receiver is rate-limited: resend these after retry_after_ms, without spending an attempt.
+            resend_at = time.monotonic() + ack.retry_after_ms / 1000.0 - self._timeout_s
+            for seq in ack.deferred:
+                entry = self._pending.get(seq)
+                if entry is not None:
+                    entry[2] = resend_at
+                    self._pending.move_to_end(seq)
+                    self.counts["deferred"] += 1
         for seq, reason in ack.rejected:
             if self._pending.pop(seq, None) is not None:
                 self.counts["rejected"] += 1
@@ -285,7 +301,7 @@ class AckedSender:
         for seq, entry in list(self._pending.items()):
             payload, key, sent_at, attempts, rekey, moved = entry
             if now - sent_at < self._timeout_s:
-                break  # ordered by send time
+                break  # ordered by send time (deferred ones are moved to the end)
             del self._pending[seq]
             if attempts >= self._max_attempts:
                 self.counts["dropped"] += 1
@@ -360,6 +376,11 @@ class Dedup:
         if len(order) > self._per_sender:
             seen.discard(order.popleft())
         return False
+
+    def contains(self, sender: str, incarnation: str, seq: int) -> bool:
+        """True when (sender, incarnation, seq) was recorded (nothing is recorded by asking)."""
+        entry = self._seen.get((sender, incarnation))
+        return entry is not None and seq in entry[0]
 
     def __len__(self) -> int:
         return len(self._seen)

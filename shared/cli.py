@@ -72,7 +72,9 @@ class Launcher:
 
     A service has started once its liveliness token is seen. One that exits before that failed to
     start: the run stops (StartFailure). One that crashes after it started is restarted, up to
-    MAX_RESTARTS times; the learner is never restarted (its exit ends the run).
+    MAX_RESTARTS times: a shard or the pool with --restore (its checkpoint and write-ahead log bring back
+    everything it had acknowledged), the learner with --resume (its newest checkpoint). A learner that
+    exits 0 has met its stop rule: that ends the run.
     """
 
     MAX_RESTARTS = 3
@@ -107,21 +109,29 @@ class Launcher:
     def log_path(self, name: str) -> Path:
         return self.run_dir / "logs" / f"{name}.log"
 
-    def start(self) -> None:
+    def start(self, resume: bool = False) -> None:
+        """Start every service; with `resume`, shards and the pool restore, the learner resumes."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
         (self.run_dir / "logs").mkdir(exist_ok=True)
         config_path = self.run_dir / "config.yaml"
         config_path.write_text(config_to_yaml(self.cfg))
         self.commands = self.service_commands(config_path)
         for name in self.commands:
-            self._spawn(name)
+            self._spawn(name, restore=resume and (name == "learner" or name in self.restorable))
 
-    def _spawn(self, name: str) -> None:
+    @property
+    def restorable(self) -> list[str]:
+        """Services that keep durable state (restarted with --restore)."""
+        return [n for n in self.commands if n == "pool" or n.startswith("replay-")]
+
+    def _spawn(self, name: str, restore: bool = False) -> None:
         log = open(self.log_path(name), "ab")  # noqa: SIM115 - owned by the child
         self.log_offset[name] = log.tell()
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        flag = "--resume" if name == "learner" else "--restore"
+        cmd = [*self.commands[name], *([flag] if restore else [])]
         self.procs[name] = subprocess.Popen(
-            self.commands[name], stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env
+            cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env
         )
         log.close()
         self.started[name] = False
@@ -154,18 +164,20 @@ class Launcher:
             why = self.exit_reason(name)
             if not self.started[name]:
                 raise StartFailure(name, f"failed to start (exit code {code}): {why}", self.log_path(name))
-            if name == "learner":
-                continue  # its exit ends the run; cmd_run reports it
+            if name == "learner" and code == 0:
+                continue  # it stopped by its stop rule: the run ends (cmd_run sees its Done)
             n = self.restarts.get(name, 0)
             if n >= self.MAX_RESTARTS:
                 raise StartFailure(
                     name, f"crashed again after {n} restarts (exit code {code}): {why}", self.log_path(name)
                 )
             self.restarts[name] = n + 1
+            restore = name == "learner" or (self.cfg.persist.enabled and name in self.restorable)
             events.append(
                 f"{name} crashed (exit code {code}: {why}); restarting ({n + 1}/{self.MAX_RESTARTS})"
+                + (" from its checkpoint" if restore else "")
             )
-            self._spawn(name)
+            self._spawn(name, restore=restore)
         return events
 
     def stop(self) -> None:
@@ -201,8 +213,33 @@ def _progress_line(row: dict[str, Any]) -> str:
     )
 
 
+def _resume_config(args: argparse.Namespace) -> RunConfig:
+    run_dir = Path(args.resume)
+    if args.config or args.out:
+        print("error: der run --resume RUN_DIR takes the run's own config and directory; "
+              "leave out CONFIG and --out", file=sys.stderr)  # fmt: skip
+        raise SystemExit(2)
+    if not (run_dir / "config.yaml").is_file():
+        print(f"error: --resume: {run_dir} has no config.yaml, so it is not a der run directory",
+              file=sys.stderr)  # fmt: skip
+        raise SystemExit(2)
+    overrides = [*args.set, f"out_dir={run_dir.resolve().parent}", f"run_id={run_dir.name}"]
+    try:
+        return load_config(str(run_dir / "config.yaml"), overrides)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
 def cmd_run(args: argparse.Namespace) -> int:
-    cfg = _load(args)
+    if args.resume:
+        cfg = _resume_config(args)
+    elif not args.config:
+        print("error: der run needs a CONFIG (e.g. configs/point-insertion.yaml) or --resume RUN_DIR",
+              file=sys.stderr)  # fmt: skip
+        return 2
+    else:
+        cfg = _load(args)
     from shared.preflight import PreflightError, check_run
 
     try:
@@ -274,7 +311,9 @@ def _train(cfg: RunConfig, args: argparse.Namespace, findings: list[str]) -> int
     t0 = time.monotonic()
     hard_limit = (cfg.stop.time_s or float("inf")) + 120.0
     try:
-        launcher.start()
+        launcher.start(resume=bool(args.resume))
+        if args.resume:
+            print(f"resuming run {cfg.run_id}: shards and pool restore, the learner resumes", flush=True)
         print(f"starting {len(launcher.procs)} services (logs in {cfg.run_dir / 'logs'})", flush=True)
         up = False
         while not done and not stop_requested.is_set():
@@ -402,7 +441,13 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="train on this machine: every service as a local process over Zenoh")
-    run.add_argument("config", help="run config YAML, e.g. configs/point-insertion.yaml")
+    run.add_argument("config", nargs="?", help="run config YAML, e.g. configs/point-insertion.yaml")
+    run.add_argument(
+        "--resume", metavar="RUN_DIR",
+        help="continue a run from its directory (e.g. runs/20261213-101500-ab12): its config.yaml, the "
+        "shards' and pool's checkpoints and logs, the learner's newest checkpoint; --set may change "
+        "the stop rules (e.g. --set stop.time_s=1200)",
+    )  # fmt: skip
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
     run.add_argument("--out", help="parent folder of the run directory (default: runs/)")
     run.add_argument("--log-level", default="INFO", help="log level of the services (their logs: RUN/logs/)")

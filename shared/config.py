@@ -50,6 +50,17 @@ class ReplayConfig(Section):
         "none", description="how human demos are preloaded into the shards (paper Sec. 3.2)"
     )
     protect_human_demos: bool = Field(False, description="DER on: never evict human demos from the zone")
+    samples_per_insert: float | None = Field(
+        None, gt=0.0,
+        description="rate control (Reverb's samples per insert): each shard keeps trained samples per agent "
+        "transition inserted near this, deferring inserts (actors slow down) or refusing samples (the "
+        "learner waits) beyond the tolerance; None: off",
+    )  # fmt: skip
+    rate_tolerance: float | None = Field(
+        None, gt=0.0,
+        description="samples the ratio may drift either way; None: 2 x (train batch + SPI x fragment), the "
+        "least that can never deadlock doubled",
+    )  # fmt: skip
 
     @property
     def shard_capacity(self) -> int:
@@ -88,6 +99,31 @@ class DERConfig(Section):
 class PoolConfig(Section):
     capacity_episodes: int = Field(1000, ge=1, description="successful episodes held (oldest dropped first)")
     capacity_transitions: int = Field(1_000_000, ge=1, description="transitions held over all episodes")
+    capacity_bytes: int = Field(
+        1024 * 1024 * 1024, ge=1024, description="bytes of stored episodes (their wire size) held at most"
+    )
+
+
+class PersistConfig(Section):
+    """Durable state of the shards and the pool (shared/persist.py; docs/architecture.md, Durability)."""
+
+    enabled: bool = Field(
+        True, description="write-ahead log + checkpoints under <run_dir>/state/ (off: state is in RAM only)"
+    )
+    checkpoint_every_s: float | None = Field(
+        300.0, gt=0.0,
+        description="seconds between periodic checkpoints (None: only at stop and on a checkpoint query); "
+        "it bounds the WAL a restart replays, not what a crash loses (the WAL keeps that)",
+    )  # fmt: skip
+    checkpoint_wal_bytes: int = Field(
+        256 * 1024 * 1024, ge=1024, description="checkpoint early once the current WAL segment reaches this"
+    )
+    keep: int = Field(2, ge=1, le=100, description="checkpoints kept (the newest; older are deleted)")
+    wal_fsync_s: float = Field(
+        1.0, ge=0.0,
+        description="fsync the WAL this often: the most acknowledged data a host crash (not a process "
+        "crash, which loses none) can lose",
+    )  # fmt: skip
 
 
 class ActorConfig(Section):
@@ -179,6 +215,7 @@ class RunConfig(Section):
     demos: DemosConfig = Field(default_factory=DemosConfig)
     der: DERConfig = Field(default_factory=DERConfig)
     pool: PoolConfig = Field(default_factory=PoolConfig)
+    persist: PersistConfig = Field(default_factory=PersistConfig)
     actor: ActorConfig = Field(default_factory=ActorConfig)
     learner: LearnerConfig = Field(default_factory=LearnerConfig)
     stop: StopConfig = Field(default_factory=StopConfig)

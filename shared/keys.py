@@ -67,6 +67,10 @@ class Keys:
         """Acks for one incarnation of a sender: a restarted sender never hears its previous life's."""
         return f"{self.base}/ack/{check_token(sender, 'sender')}/{check_token(incarnation, 'incarnation')}"
 
+    def checkpoint(self, role: str, instance: str) -> str:
+        """Checkpoint queryable of a shard or the pool."""
+        return f"{self.base}/{role}/{check_token(instance, 'instance')}/checkpoint"
+
     def stats(self, role: str, instance: str) -> str:
         """Stats queryable of one service instance."""
         return f"{self.base}/{role}/{check_token(instance, 'instance')}/stats"

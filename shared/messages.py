@@ -183,6 +183,9 @@ class Ack(Message):
     incarnation: str = Field(pattern=INCARNATION_PATTERN)
     accepted: list[int]
     rejected: list[tuple[int, str]] = []
+    # Not stored: the receiver is rate-limited (replay.samples_per_insert); resend after retry_after_ms.
+    deferred: list[int] = []
+    retry_after_ms: int = Field(0, ge=0, le=60_000)
 
 
 # ---- episodes: actor -> pool, and pool -> shard -----------------------------------------------------
@@ -228,6 +231,7 @@ class Empty(Message):
 
     KIND: ClassVar[str] = "empty"
     reason: str = ""
+    retry_after_ms: int = Field(0, ge=0, le=60_000)  # > 0: ask again after this long (rate-limited)
 
 
 # ---- metrics: actor -> learner ----------------------------------------------------------------------
@@ -351,6 +355,22 @@ class Stats(Message):
     role: str
     instance: str
     data: dict[str, Any]
+
+
+class CheckpointRequest(Message):
+    """Query to a shard or the pool: write a checkpoint now and answer when it is on disk."""
+
+    KIND: ClassVar[str] = "checkpoint_request"
+
+
+class CheckpointInfo(Message):
+    """Reply to a CheckpointRequest: the file written, its generation, size and write time."""
+
+    KIND: ClassVar[str] = "checkpoint_info"
+    path: str
+    generation: int
+    bytes: int
+    seconds: float
 
 
 class Progress(Message):

@@ -8,6 +8,7 @@ with the reason, not minutes later in a service's log (issue 6); `der run --chec
 from __future__ import annotations
 
 import re
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -130,6 +131,34 @@ def replay_bytes(cfg: RunConfig, info: EnvInfo) -> int:
     return cfg.replay.shard_capacity * per_row
 
 
+def state_disk_bytes(cfg: RunConfig, info: EnvInfo) -> tuple[int, int]:
+    """(one full checkpoint, the most a shard keeps on disk): `persist.keep` checkpoints of a full shard
+    (columns, slot, uid, source, priority per row) and the WAL segments from the oldest on."""
+    p = cfg.persist
+    ckpt = cfg.replay.shard_capacity * (4 * (2 * info.obs_dim + info.act_dim + 3) + 8 + 8 + 1 + 8)
+    return ckpt, p.keep * ckpt + (p.keep + 1) * p.checkpoint_wal_bytes
+
+
+def check_disk(cfg: RunConfig, info: EnvInfo, shards: int) -> str:
+    """Disk the shards' durable state may take under the run directory, against what is free there."""
+    one, most = state_disk_bytes(cfg, info)
+    where = cfg.run_dir
+    while not where.exists() and where != where.parent:
+        where = where.parent
+    free = shutil.disk_usage(where).free
+    if one * shards > free:
+        raise PreflightError(
+            "persist.enabled",
+            f"one checkpoint of {shards} full shard(s) takes {one * shards / 2**30:.1f} GiB; {where} has "
+            f"{free / 2**30:.1f} GiB free (free space, or set persist.enabled=false)",
+        )
+    line = (f"persist: up to {most * shards / 2**30:.1f} GiB of checkpoints and logs for {shards} full "
+            f"shard(s) under {cfg.run_dir / 'state'}")  # fmt: skip
+    if most * shards > free:
+        line += f"; warning: only {free / 2**30:.1f} GiB free there"
+    return line
+
+
 def available_memory_bytes() -> int | None:
     """MemAvailable of /proc/meminfo (None where there is none)."""
     try:
@@ -172,6 +201,17 @@ def check_run(
             )
         lines.append(f"replay: {len(shard_ids)} shard(s) of {r.shard_capacity:,} transitions "
                      f"({replay_bytes(cfg, info) / 2**20:.0f} MiB each)")  # fmt: skip
+        if cfg.persist.enabled:
+            lines.append(check_disk(cfg, info, len(shard_ids)))
+        if r.samples_per_insert is not None:
+            from services.replay.service import rate_limiter
+
+            try:
+                rl = rate_limiter(cfg)
+            except ValueError as e:
+                raise PreflightError("replay.rate_tolerance", str(e)) from None
+            lines.append(f"rate: {rl.spi:g} samples per insert per shard, tolerance {rl.tolerance:g} "
+                         f"samples, from {rl.min_size:,} transitions")  # fmt: skip
     if "learner" in roles and cfg.learner.learning_starts > r.capacity_total:
         raise PreflightError(
             "learner.learning_starts",

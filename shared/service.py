@@ -161,8 +161,11 @@ class Service:
     def reply(self, query: zenoh.Query, msg: Message | bytes) -> None:
         query.reply(query.key_expr, msg if isinstance(msg, bytes) else msg.encode())
 
-    def reply_message(self, reply: Any, expect: type[Message], what: str) -> Message | None:
-        """The `expect` message of a query reply, or None after counting `<what>_empty` / `<what>_errors`."""
+    def reply_message(
+        self, reply: Any, expect: type[Message], what: str, keep_empty: bool = False
+    ) -> Message | None:
+        """The `expect` message of a query reply, or None after counting `<what>_empty` / `<what>_errors`
+        (with `keep_empty`, an Empty reply is returned after counting it)."""
         if reply.ok is None:
             self.counters[f"{what}_errors"] += 1
             self.log.debug("%s query failed: %s", what, payload_bytes(reply.err))
@@ -172,7 +175,7 @@ class Service:
         )
         if isinstance(msg, Empty):
             self.counters[f"{what}_empty"] += 1
-            return None
+            return msg if keep_empty else None
         if isinstance(msg, ErrorReply):
             self.counters[f"{what}_errors"] += 1
             self.log.warning("%s refused: %s: %s", what, msg.field, msg.reason)
@@ -185,9 +188,8 @@ class Service:
     # ---- acknowledgements (shared by the shard and the pool) ---------------------------------------
     MAX_ACK_PUBLISHERS = 1024
 
-    def ack(
-        self, sender: str, incarnation: str, accepted: list[int], rejected: list[tuple[int, str]]
-    ) -> None:
+    def ack(self, sender: str, incarnation: str, accepted: list[int], rejected: list[tuple[int, str]],
+            deferred: list[int] | None = None, retry_after_ms: int = 0) -> None:  # fmt: skip
         """Answer one sender incarnation on its ack key (publishers kept for the most recent ones)."""
         pubs = self._ack_pubs
         pub = pubs.pop((sender, incarnation), None)
@@ -198,7 +200,7 @@ class Service:
         pubs[(sender, incarnation)] = pub  # re-insert: dicts keep insertion order, so this marks it recent
         msg = Ack(
             receiver=f"{self.role}/{self.instance}", incarnation=incarnation, accepted=accepted,
-            rejected=rejected,
+            rejected=rejected, deferred=deferred or [], retry_after_ms=retry_after_ms,
         )  # fmt: skip
         pub.put(msg.encode())
 
@@ -244,6 +246,15 @@ def base_parser(prog: str, description: str) -> argparse.ArgumentParser:
         "then exit without starting",
     )  # fmt: skip
     return p
+
+
+def add_restore_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--restore", action="store_true",
+        help="resume from this service's state under <out_dir>/<run_id>/state/: the newest checkpoint that "
+        "verifies plus the write-ahead log after it (a fresh start when there is none). Without it, "
+        "existing state is never overwritten: the service refuses to start",
+    )  # fmt: skip
 
 
 def config_from_args(args: argparse.Namespace) -> RunConfig:

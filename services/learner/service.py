@@ -1,10 +1,8 @@
-"""Learner service: samples shards with several queries in flight, trains DDPG, sends priorities,
-serves versioned weights, closes iterations (progress.csv), checkpoints, and decides when to stop."""
+"""Learner service: samples shards with several queries in flight, trains DDPG, sends priorities and
+serves versioned weights. Iterations and stop rules are in progress.py, its files in checkpoint.py."""
 
 from __future__ import annotations
 
-import csv
-import json
 import random
 import time
 from pathlib import Path
@@ -14,11 +12,14 @@ import numpy as np
 import torch
 import zenoh
 
+from services.learner.checkpoint import VersionLease, load_resume_state, save_checkpoint, write_summary
 from services.learner.ddpg import DDPG, DDPGConfig
+from services.learner.progress import IterationLog
 from shared.bus import LiveSet, blocking_publisher, payload_bytes
 from shared.config import RunConfig, config_to_yaml
 from shared.messages import (
     Done,
+    Empty,
     EpisodeMetrics,
     Message,
     NotModified,
@@ -40,23 +41,12 @@ from shared.wire import WireError
 STATS_POLL_S = 2.0
 
 
-def progress_columns(num_shards: int) -> list[str]:
-    cols = [
-        "iteration", "time_s", "env_steps", "episodes", "episodes_this_iter", "success_rate",
-        "episode_reward_mean", "episode_len_mean", "learner_updates", "samples_trained", "samples_per_s",
-        "updates_per_s", "critic_loss", "actor_loss", "mean_q", "weights_version", "pool_episodes",
-        "pool_transitions", "zone_human_total", "zone_pool_total",
-    ]  # fmt: skip
-    for k in range(num_shards):
-        cols += [f"shard{k}_size", f"shard{k}_zone_human", f"shard{k}_zone_pool", f"shard{k}_zone_agent"]
-    return cols
-
-
 class LearnerService(Service):
     role = "learner"
 
-    def __init__(self, cfg: RunConfig, spec: RunSpec, instance: str = "0"):
+    def __init__(self, cfg: RunConfig, spec: RunSpec, instance: str = "0", resume: bool = False):
         super().__init__(cfg, instance, spec)
+        self.resume = resume
         lc = cfg.learner
         torch.set_num_threads(lc.torch_threads)
         self.ddpg = DDPG(
@@ -82,26 +72,32 @@ class LearnerService(Service):
         self.training = False
         self.env_steps = 0
         self.episodes = 0
-        self.iteration = 0
-        self.window: list[tuple[float, int, bool]] = []
         self.last_metrics: dict[str, float] = {}
         self.shard_stats: dict[int, dict[str, Any]] = {}
         self.pool_stats: dict[str, Any] = {}
-        self.best_success = 0.0
-        self.last_success = 0.0
         self.finished: str | None = None
         self.run_dir = cfg.run_dir
+        self.iterations = IterationLog(cfg, self.run_dir / "progress.csv")
+        self.versions = VersionLease(self.run_dir / "checkpoints" / "weights_version")
+        self.resumed: dict[str, Any] | None = None
+        self._elapsed0 = 0.0  # training time of earlier lives (resume)
         self._prio_pubs: dict[int, Any] = {}
-        self._csv_file: Any = None
-        self._csv: Any = None
+        self._hold_until = 0.0  # no sample requests before this (a shard said it is rate-limited)
+
+    @property
+    def iteration(self) -> int:
+        return self.iterations.iteration
 
     # ---- lifecycle ---------------------------------------------------------------------------------
     def setup(self) -> None:
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        (self.run_dir / "config.yaml").write_text(config_to_yaml(self.cfg))
-        self._csv_file = open(self.run_dir / "progress.csv", "w", newline="")  # noqa: SIM115 - closed in finish
-        self._csv = csv.DictWriter(self._csv_file, fieldnames=progress_columns(self.cfg.replay.num_shards))
-        self._csv.writeheader()
+        if self.resume and self._resume():
+            self.iterations.open(resume_at=self.iteration)
+        else:
+            if self.resume:
+                self.log.info("nothing to resume in %s; starting fresh", self.run_dir / "checkpoints")
+            (self.run_dir / "config.yaml").write_text(config_to_yaml(self.cfg))
+            self.iterations.open()
         self.shards = LiveSet(self.session, self.keys, "replay")
         self.declare(self.shards)
         self.subscribe(self.keys.episode_metrics, "metrics")
@@ -110,17 +106,37 @@ class LearnerService(Service):
         self.done_pub = self.declare(blocking_publisher(self.session, self.keys.done))
         self._publish_weights()
         now = time.monotonic()
-        self.t0 = self.iter_start = self._last_poll = now
-        self._iter_updates0 = 0
-        self._iter_samples0 = 0
+        self.iter_start = self._last_poll = now
+        self.t0 = now - self._elapsed0  # time_s and the time budget count training time over all lives
+        self._iter_updates0 = self.ddpg.updates
+        self._iter_samples0 = self.ddpg.samples_trained
+
+    def _resume(self) -> bool:
+        """Load the newest learner checkpoint of the run; False when there is none."""
+        found = load_resume_state(self.run_dir)
+        if found is None:
+            return False
+        path, state, refused = found
+        self.ddpg.load_state_dict(state["ddpg"])
+        self.norm = RunningMeanStd.from_dict(state["normalizer"])
+        c = state["counters"]
+        self.env_steps, self.episodes = int(c["env_steps"]), int(c["episodes"])
+        self.iterations.load_state(state["iterations"])
+        self._elapsed0 = float(c["elapsed_s"])
+        self.version = self.versions.start_after(int(c["weights_version"]))
+        self.rng.setstate(state["rng"]["python"])
+        torch.set_rng_state(state["rng"]["torch"])
+        self.resumed = {"checkpoint": str(path), "iteration": self.iteration, "updates": self.ddpg.updates,
+                        "weights_version_from": self.version + 1, "refused": refused}  # fmt: skip
+        self.log.info("resumed from %s: %s", path.name, self.resumed)
+        return True
 
     def finish(self) -> None:
         reason = self.finished or "stopped"
-        self.checkpoint(final=True)
+        self.checkpoint("final")
         self._write_summary(reason)
         self.done_pub.put(Done(reason=reason, run_dir=str(self.run_dir)).encode())
-        if self._csv_file is not None:
-            self._csv_file.close()
+        self.iterations.close_file()
 
     def should_stop(self) -> bool:
         return self.finished is not None
@@ -128,6 +144,7 @@ class LearnerService(Service):
     # ---- weights -----------------------------------------------------------------------------------
     def _publish_weights(self) -> None:
         self.version += 1
+        self.versions.reserve(self.version)
         self.weights_bytes = Weights(
             version=self.version,
             arrays=self.ddpg.actor_weights(),
@@ -154,7 +171,7 @@ class LearnerService(Service):
                 raise WireError("episode_metrics.obs_m2", str(e)) from None
         self.env_steps += m.length
         self.episodes += 1
-        self.window.append((m.episode_return, m.length, m.success))
+        self.iterations.add_episode(m.episode_return, m.length, m.success)
 
     # ---- sampling and training ---------------------------------------------------------------------
     def _ratio_ok(self) -> bool:
@@ -182,7 +199,12 @@ class LearnerService(Service):
         self.in_flight -= 1
 
     def on_batch(self, reply: Any) -> None:
-        msg = self.reply_message(reply, SampleBatch, "sample")
+        msg = self.reply_message(reply, SampleBatch, "sample", keep_empty=True)
+        if isinstance(msg, Empty):
+            if msg.retry_after_ms:  # a rate-limited shard: ask again a little later, never spin
+                self.counters["sample_rate_limited"] += 1
+                self._hold_until = max(self._hold_until, time.monotonic() + msg.retry_after_ms / 1000.0)
+            return
         if msg is None:
             return
         cols = dict(msg.columns)
@@ -241,7 +263,11 @@ class LearnerService(Service):
             self.training = True
             self.log.info("learning starts: %d transitions in replay", self.replay_size())
         if self.training:
-            while self.in_flight < self.cfg.learner.requests_in_flight and self._ratio_ok():
+            while (
+                self.in_flight < self.cfg.learner.requests_in_flight
+                and self._ratio_ok()
+                and now >= self._hold_until
+            ):
                 if not self._request_batch():
                     break
                 worked = True
@@ -251,87 +277,34 @@ class LearnerService(Service):
         return worked
 
     def close_iteration(self, now: float) -> None:
-        self.iteration += 1
-        dt = max(now - self.iter_start, 1e-9)
-        returns = [w[0] for w in self.window]
-        successes = [w[2] for w in self.window]
-        success_rate = float(np.mean(successes)) if successes else 0.0
-        row: dict[str, Any] = {
-            "iteration": self.iteration,
-            "time_s": round(now - self.t0, 3),
-            "env_steps": self.env_steps,
-            "episodes": self.episodes,
-            "episodes_this_iter": len(self.window),
-            "success_rate": round(success_rate, 4),
-            "episode_reward_mean": round(float(np.mean(returns)), 4) if returns else "",
-            "episode_len_mean": round(float(np.mean([w[1] for w in self.window])), 2) if self.window else "",
-            "learner_updates": self.ddpg.updates,
-            "samples_trained": self.ddpg.samples_trained,
-            "samples_per_s": round((self.ddpg.samples_trained - self._iter_samples0) / dt, 1),
-            "updates_per_s": round((self.ddpg.updates - self._iter_updates0) / dt, 2),
-            "critic_loss": round(self.last_metrics.get("critic_loss", float("nan")), 6),
-            "actor_loss": round(self.last_metrics.get("actor_loss", float("nan")), 6),
-            "mean_q": round(self.last_metrics.get("mean_q", float("nan")), 4),
+        state = {
+            "time_s": now - self.t0, "dt": now - self.iter_start, "env_steps": self.env_steps,
+            "episodes": self.episodes, "updates": self.ddpg.updates, "samples": self.ddpg.samples_trained,
+            "updates0": self._iter_updates0, "samples0": self._iter_samples0, "metrics": self.last_metrics,
             "weights_version": self.version,
-            "pool_episodes": self.pool_stats.get("episodes", 0),
-            "pool_transitions": self.pool_stats.get("transitions", 0),
-        }
-        human = pool = 0
-        for k in range(self.cfg.replay.num_shards):
-            shard = self.shard_stats.get(k, {}).get("shard", {})
-            zone = shard.get("zone_by_source", {})
-            row[f"shard{k}_size"] = shard.get("size", 0)
-            row[f"shard{k}_zone_human"] = zone.get("human_demo", 0)
-            row[f"shard{k}_zone_pool"] = zone.get("pool_demo", 0)
-            row[f"shard{k}_zone_agent"] = zone.get("agent", 0)
-            human += zone.get("human_demo", 0)
-            pool += zone.get("pool_demo", 0)
-        row["zone_human_total"], row["zone_pool_total"] = human, pool
-        self._csv.writerow(row)
-        self._csv_file.flush()
+        }  # fmt: skip
+        row = self.iterations.close(state, self.shard_stats, self.pool_stats)
         self.progress_pub.put(Progress(row=row).encode())
-        self.last_success = success_rate
-        if len(self.window) >= self.cfg.stop.min_episodes:
-            self.best_success = max(self.best_success, success_rate)
-        self.window = []
         self.iter_start = now
         self._iter_updates0, self._iter_samples0 = self.ddpg.updates, self.ddpg.samples_trained
+        self.checkpoint("latest")  # every iteration: a resumed learner repeats at most one
         if self.iteration % self.cfg.learner.checkpoint_every_iters == 0:
-            self.checkpoint()
-        self._check_stop(row, now)
-
-    def _check_stop(self, row: dict[str, Any], now: float) -> None:
-        st = self.cfg.stop
-        enough = row["episodes_this_iter"] >= st.min_episodes
-        if st.success_rate is not None and enough and row["success_rate"] >= st.success_rate:
-            self.finished = f"success_rate {row['success_rate']:.3f} >= {st.success_rate}"
-        if self.finished is None and st.iterations is not None and self.iteration >= st.iterations:
-            self.finished = f"reached {st.iterations} iterations"
-        if self.finished is None and st.time_s is not None and now - self.t0 >= st.time_s:
-            self.finished = f"time budget {st.time_s:g} s spent"
+            self.checkpoint(f"iter_{self.iteration:05d}")
+        self.finished = self.iterations.stop_reason(row, now - self.t0)
         if self.finished:
             self.log.info("stopping: %s", self.finished)
 
     # ---- checkpoints and summary -------------------------------------------------------------------
-    def checkpoint(self, final: bool = False) -> Path:
-        ckpt_dir = self.run_dir / "checkpoints"
-        ckpt_dir.mkdir(parents=True, exist_ok=True)
-        state = {
-            "ddpg": self.ddpg.state_dict(),
-            "normalizer": self.norm.to_dict(),
-            "counters": {
-                "iteration": self.iteration,
-                "env_steps": self.env_steps,
-                "episodes": self.episodes,
-                "weights_version": self.version,
-            },
-            "config": self.cfg.model_dump(mode="json"),
+    def checkpoint(self, name: str) -> Path:
+        counters = {
+            "iteration": self.iteration, "env_steps": self.env_steps, "episodes": self.episodes,
+            "weights_version": self.version, "elapsed_s": time.monotonic() - self.t0,
+        }  # fmt: skip
+        extra = {
+            "iterations": self.iterations.state(),
+            "rng": {"python": self.rng.getstate(), "torch": torch.get_rng_state()},
         }
-        path = ckpt_dir / ("final.pt" if final else f"iter_{self.iteration:05d}.pt")
-        tmp = path.with_suffix(".tmp")
-        torch.save(state, tmp)
-        tmp.replace(path)  # atomic: a crash never leaves a half-written checkpoint
-        return path
+        return save_checkpoint(self.run_dir, name, self.ddpg, self.norm, counters, self.cfg, extra)
 
     def _write_summary(self, reason: str) -> None:
         summary = {
@@ -342,8 +315,8 @@ class LearnerService(Service):
             "episodes": self.episodes,
             "learner_updates": self.ddpg.updates,
             "samples_trained": self.ddpg.samples_trained,
-            "final_success_rate": self.last_success,
-            "best_success_rate": self.best_success,
+            "final_success_rate": self.iterations.last_success,
+            "best_success_rate": self.iterations.best_success,
             "time_s": round(time.monotonic() - self.t0, 2),
             "der_enabled": self.cfg.der.enabled,
             "structure": self.cfg.replay.structure,
@@ -352,7 +325,7 @@ class LearnerService(Service):
             "checkpoint": str(self.run_dir / "checkpoints" / "final.pt"),
             "counters": dict(self.counters),
         }
-        (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+        write_summary(self.run_dir, summary)
 
     def stats(self) -> dict[str, Any]:
         return {
@@ -363,4 +336,5 @@ class LearnerService(Service):
             "weights_version": self.version,
             "training": self.training,
             "in_flight": self.in_flight,
+            "resumed": self.resumed,
         }

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from shared.service import base_parser, service_main
+from shared.service import add_restore_flag, base_parser, service_main
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -12,11 +12,13 @@ def main(argv: list[str] | None = None) -> int:
         "der-pool", "Run the success pool: whole successful episodes, served at random to shards."
     )
 
+    add_restore_flag(p)
+
     def build(cfg, args):
         from services.pool.service import PoolService
         from shared.spec import run_spec
 
-        return PoolService(cfg, run_spec(cfg))
+        return PoolService(cfg, run_spec(cfg), restore=args.restore)
 
     return service_main(p, argv, "pool", build)
 

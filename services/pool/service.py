@@ -2,49 +2,125 @@
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 from services.pool.store import EpisodeStore
 from shared.bus import Dedup
-from shared.messages import Empty, EpisodeRecord, EpisodeRequest, Message
+from shared.durable import Durability
+from shared.messages import CheckpointInfo, CheckpointRequest, Empty, EpisodeRecord, EpisodeRequest, Message
+from shared.persist import iter_records
 from shared.service import Service
 from shared.wire import WireError
+
+WAL_EPISODE = b"E"
 
 
 class PoolService(Service):
     role = "pool"
 
-    def __init__(self, cfg: Any, spec: Any, instance: str = "0"):
+    def __init__(self, cfg: Any, spec: Any, instance: str = "0", restore: bool = False):
         super().__init__(cfg, instance, spec)
         self.store = EpisodeStore(
-            cfg.pool.capacity_episodes, cfg.pool.capacity_transitions, seed=cfg.seed + 7
-        )
+            cfg.pool.capacity_episodes, cfg.pool.capacity_transitions, seed=cfg.seed + 7,
+            capacity_bytes=cfg.pool.capacity_bytes,
+        )  # fmt: skip
         self.dedup = Dedup()
+        self.durable = (
+            Durability(cfg, f"pool-{instance}", self._snapshot, self.log) if cfg.persist.enabled else None
+        )
+        restored = self.durable.start(restore) if self.durable is not None else None
+        if restored is not None:
+            self._restore(restored)
 
     def setup(self) -> None:
         self.subscribe(self.keys.pool_episodes, "episode")
         self.queryable(self.keys.pool_sample, "sample")
+        self.queryable(self.keys.checkpoint(self.role, self.instance), "checkpoint")
 
+    # ---- durability --------------------------------------------------------------------------------
+    def _snapshot(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        meta, arrays = self.store.state_dict()
+        state = {
+            "service": "pool", "run_id": self.cfg.run_id, "instance": self.instance, "store": meta,
+            "dedup": self.dedup.state(), "counters": dict(self.counters),
+        }  # fmt: skip
+        return state, {f"store.{k}": v for k, v in arrays.items()}
+
+    def _restore(self, r: Any) -> None:
+        if r.meta is not None:
+            if r.meta.get("service") != "pool":
+                raise ValueError(f"checkpoint of {r.meta.get('service')}, not of the pool")
+            self.store.load_state_dict(
+                r.meta["store"], {k[6:]: v for k, v in r.arrays.items() if k.startswith("store.")}
+            )
+            self.dedup = Dedup.from_state(r.meta["dedup"])
+            self.counters.update(r.meta["counters"])
+        eps = bad = 0
+        for tag, payload in iter_records(r.wal_records):
+            try:
+                if tag != WAL_EPISODE:
+                    raise WireError("wal.tag", f"unknown record tag {tag!r}")
+                ep = self.decode(payload, EpisodeRecord)
+                if not self.dedup.seen(ep.sender, ep.incarnation, ep.seq):
+                    self.store.add(payload, int(ep.reward.shape[0]))
+                    self.counters["episodes_received"] += 1
+                    eps += 1
+            except (WireError, ValueError) as e:
+                bad += 1
+                self.log.error("restore: skipped a WAL record: %s", e)
+        self.durable.restored.update(wal_episodes=eps, wal_bad_records=bad, episodes=len(self.store))
+        self.log.info("restored: %s", self.durable.restored)
+
+    def on_checkpoint(self, payload: bytes, query: Any) -> Message:
+        self.decode(payload, CheckpointRequest)
+        if self.durable is None:
+            raise WireError("persist.enabled", "persistence is off in this run")
+        self.durable.checkpoint(wait=True)
+        return CheckpointInfo(**self.durable.dir.last_checkpoint)
+
+    def tick(self) -> bool:
+        return self.durable.tick(time.monotonic()) if self.durable is not None else False
+
+    def finish(self) -> None:
+        if self.durable is not None:
+            self.durable.checkpoint(wait=True)
+
+    def close(self) -> None:
+        try:
+            super().close()
+        finally:
+            if self.durable is not None:
+                self.durable.close()
+
+    # ---- episodes ----------------------------------------------------------------------------------
     def on_episode(self, payload: bytes) -> None:
         ep = self.decode_acked(payload, EpisodeRecord)
         if not ep.success:
             # Checked before de-duplication: a resent unsuccessful episode is refused again, never acked.
-            self.ack(
-                ep.sender,
-                ep.incarnation,
-                [],
-                [(ep.seq, "episode.success: only successful episodes enter the pool")],
-            )
+            reason = "episode.success: only successful episodes enter the pool"
+            self.ack(ep.sender, ep.incarnation, [], [(ep.seq, reason)])
             self.counters["rejected.unsuccessful"] += 1
             return
         steps = int(ep.reward.shape[0])
-        if steps > self.store.capacity_transitions:
-            # Refused before de-duplication, so a resend is not acked as a stored duplicate.
-            err = WireError("episode.reward", f"{steps} steps exceed pool.capacity_transitions")
-            self.ack(ep.sender, ep.incarnation, [], [(ep.seq, str(err))])
-            raise err
+        for field, size, limit in (
+            ("episode.reward", steps, self.store.capacity_transitions),
+            ("episode", len(payload), self.store.capacity_bytes),
+        ):
+            if size > limit:
+                # Refused before de-duplication, so a resend is not acked as a stored duplicate.
+                what = (
+                    "steps exceed pool.capacity_transitions"
+                    if field == "episode.reward"
+                    else "bytes exceed pool.capacity_bytes"
+                )
+                err = WireError(field, f"{size} {what} ({limit})")
+                self.ack(ep.sender, ep.incarnation, [], [(ep.seq, str(err))])
+                raise err
         if not self.dedup.seen(ep.sender, ep.incarnation, ep.seq):
             self.store.add(payload, steps)
+            if self.durable is not None:
+                self.durable.log_record(WAL_EPISODE, payload)  # before the ack below
             self.counters["episodes_received"] += 1
         else:
             self.counters["duplicates"] += 1
@@ -58,4 +134,8 @@ class PoolService(Service):
         return Empty(reason="pool is empty") if stored is None else stored
 
     def stats(self) -> dict[str, Any]:
-        return {**super().stats(), **self.store.stats()}
+        data = {**super().stats(), **self.store.stats()}
+        data["senders"] = {f"{k[0]}/{k[1]}": n for k, n in self.dedup.stored.items()}
+        if self.durable is not None:
+            data["persist"] = self.durable.stats()
+        return data

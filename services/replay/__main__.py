@@ -4,18 +4,19 @@ from __future__ import annotations
 
 import sys
 
-from shared.service import base_parser, service_main
+from shared.service import add_restore_flag, base_parser, service_main
 
 
 def main(argv: list[str] | None = None) -> int:
     p = base_parser("der-replay", "Run one replay shard of a der run (prioritized replay + DER demo zone).")
     p.add_argument("--shard-id", type=int, required=True, help="this shard's index, 0..replay.num_shards-1")
+    add_restore_flag(p)
 
     def build(cfg, args):
         from services.replay.service import ReplayService
         from shared.spec import run_spec
 
-        return ReplayService(cfg, run_spec(cfg), args.shard_id)
+        return ReplayService(cfg, run_spec(cfg), args.shard_id, restore=args.restore)
 
     return service_main(p, argv, "replay", build, shard_ids=lambda args: [args.shard_id])
 

@@ -12,6 +12,7 @@ demo slots, see FACTS.md) and a fresh uid, so a priority update for an overwritt
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
 import numpy as np
@@ -344,6 +345,100 @@ class ReplayShard:
             "refreshes": self.refreshes,
             "max_priority": self.max_priority,
         }
+
+    # ------------------------------------------------------------------------------------ checkpoints
+    STATE_FORMAT = 1
+
+    def state_dict(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        """(meta, arrays) of the whole state, as copies: only occupied slots are stored (with their slot,
+        uid, source and leaf priority), so a part-filled shard checkpoints small. Inverse: load_state_dict.
+        """
+        live = np.flatnonzero(self.uid != EMPTY_UID)
+        arrays = {f"col.{k}": self._data[k][live] for k in COLUMNS}
+        arrays.update(
+            slots=live, uid=self.uid[live], source=self.source[live], priority=self._tree.values(live).copy()
+        )
+        meta = {
+            "format": self.STATE_FORMAT,
+            **self._identity(),
+            "beta": self.beta,
+            "max_priority": self.max_priority,
+            "next_uid": int(self._next_uid),
+            "zone_capacity": self._zone_capacity,
+            "zone_pinned": self._zone_pinned,
+            "zone_ptr": self._zone_ptr,
+            "agent_ptr": self._agent_ptr,
+            "demos_loaded": self._demos_loaded,
+            "human_episodes_dropped": self.human_episodes_dropped,
+            "refreshes": self.refreshes,
+            "inserted": dict(self.inserted),
+            # PCG64's state holds 128-bit integers, which msgpack cannot: keep it as JSON text.
+            "rng": json.dumps(self.rng.bit_generator.state),
+        }
+        return meta, arrays
+
+    def _identity(self) -> dict[str, Any]:
+        return {
+            "capacity": self.capacity, "obs_dim": self.obs_dim, "act_dim": self.act_dim,
+            "der_enabled": self.der_enabled, "protect_human_demos": self.protect_human_demos,
+            "alpha": self.alpha, "eps": self.eps,
+        }  # fmt: skip
+
+    def load_state_dict(self, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
+        """Restore a state_dict into this fresh shard; ValueError naming the field if it does not fit."""
+        if self._size or self._demos_loaded:
+            raise ValueError("load_state_dict needs a fresh shard (nothing loaded or added yet)")
+        if meta.get("format") != self.STATE_FORMAT:
+            raise ValueError(
+                f"shard state format {meta.get('format')!r}, this build reads {self.STATE_FORMAT}"
+            )
+        for key, mine in self._identity().items():
+            if meta.get(key) != mine:
+                raise ValueError(
+                    f"shard state has {key}={meta.get(key)!r}, this shard is configured with {mine!r}"
+                )
+        slots = np.asarray(arrays["slots"], dtype=np.int64)
+        n = slots.size
+        if n and (slots.min() < 0 or slots.max() >= self.capacity or np.unique(slots).size != n):
+            raise ValueError(f"shard state: slots must be distinct and lie in [0, {self.capacity})")
+        for k, shape in self._shapes.items():
+            a = arrays[f"col.{k}"]
+            if a.shape != (n, *shape) or a.dtype != np.float32:
+                raise ValueError(
+                    f"shard state: column {k!r} is {a.dtype}{a.shape}, expected float32{(n, *shape)}"
+                )
+        for k, dtype in (("uid", np.int64), ("source", np.uint8), ("priority", np.float64)):
+            if arrays[k].shape != (n,) or arrays[k].dtype != dtype:
+                raise ValueError(
+                    f"shard state: {k} is {arrays[k].dtype}{arrays[k].shape}, expected {n} {dtype}"
+                )
+        zone = int(meta["zone_capacity"])
+        if not 0 <= zone <= self.capacity // 2 or not 0 <= int(meta["zone_pinned"]) <= zone:
+            raise ValueError(
+                f"shard state: zone_capacity {zone} / zone_pinned {meta['zone_pinned']} out of range"
+            )
+        for k in COLUMNS:
+            self._data[k][slots] = arrays[f"col.{k}"]
+        self.uid[slots] = arrays["uid"]
+        self.source[slots] = arrays["source"]
+        self._tree.update(slots, arrays["priority"])
+        self._size = n
+        self.set_beta(float(meta["beta"]))
+        self.max_priority = float(meta["max_priority"])
+        self._next_uid = int(meta["next_uid"])
+        self._zone_capacity = zone
+        self._zone_pinned = int(meta["zone_pinned"])
+        self._zone_ptr = int(meta["zone_ptr"])
+        self._agent_ptr = int(meta["agent_ptr"])
+        self._demos_loaded = bool(meta["demos_loaded"])
+        self.human_episodes_dropped = int(meta["human_episodes_dropped"])
+        self.refreshes = int(meta["refreshes"])
+        self.inserted = {name: int(meta["inserted"].get(name, 0)) for name in SOURCE_NAMES.values()}
+        self.rng.bit_generator.state = json.loads(meta["rng"])
+
+    def priority_sum(self) -> float:
+        """Sum of all leaf priorities (p^alpha): what proportional sampling normalises by."""
+        return self._tree.total()
 
 
 class RefreshSchedule:

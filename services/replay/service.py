@@ -9,10 +9,14 @@ import zenoh
 
 from services.actor.rollout import nstep_episode
 from services.replay.buffer import RefreshSchedule, ReplayShard
+from services.replay.rate import RateLimiter
 from services.replay.structures import demos_for_shard
-from shared.bus import Dedup
+from shared.bus import Dedup, payload_bytes
 from shared.config import RunConfig
+from shared.durable import Durability
 from shared.messages import (
+    CheckpointInfo,
+    CheckpointRequest,
     Empty,
     EpisodeRecord,
     EpisodeRequest,
@@ -23,16 +27,33 @@ from shared.messages import (
     SampleBatch,
     SampleRequest,
 )
+from shared.persist import iter_records
 from shared.service import Service
 from shared.spec import human_demos
 from shared.transitions import SOURCE_POOL
 from shared.wire import WireError
 
+WAL_FRAGMENT, WAL_EPISODE = b"F", b"E"
+
+
+def rate_limiter(cfg: RunConfig) -> RateLimiter | None:
+    """The shard's samples-per-insert limiter (replay.samples_per_insert), or None when it is off."""
+    r = cfg.replay
+    if r.samples_per_insert is None:
+        return None
+    batch, frag = cfg.learner.train_batch_size, cfg.actor.sample_batch_size
+    tolerance = (
+        r.rate_tolerance if r.rate_tolerance is not None else 2 * (batch + r.samples_per_insert * frag)
+    )
+    return RateLimiter(
+        r.samples_per_insert, tolerance, cfg.learner.learning_starts // r.num_shards, batch, frag
+    )
+
 
 class ReplayService(Service):
     role = "replay"
 
-    def __init__(self, cfg: RunConfig, spec: RunSpec, shard_id: int):
+    def __init__(self, cfg: RunConfig, spec: RunSpec, shard_id: int, restore: bool = False):
         super().__init__(cfg, str(shard_id), spec)
         if not 0 <= shard_id < cfg.replay.num_shards:
             raise ValueError(f"shard id {shard_id} not in 0..{cfg.replay.num_shards - 1} (replay.num_shards)")
@@ -47,7 +68,88 @@ class ReplayService(Service):
         )
         self._refresh_in_flight = False
         self._refresh_got = 0
-        self.demo_ids = self._preload_demos()
+        self.rate = rate_limiter(cfg)
+        self.durable = (
+            Durability(cfg, f"replay-{shard_id}", self._snapshot, self.log) if cfg.persist.enabled else None
+        )
+        restored = self.durable.start(restore) if self.durable is not None else None
+        if restored is None:
+            self.demo_ids = self._preload_demos()
+        else:
+            self._restore(restored)
+
+    # ---- durability --------------------------------------------------------------------------------
+    def _snapshot(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        meta, arrays = self.shard.state_dict()
+        state = {
+            "service": "replay", "run_id": self.cfg.run_id, "shard_id": self.shard_id, "shard": meta,
+            "dedup": self.dedup.state(), "demo_ids": list(self.demo_ids), "counters": dict(self.counters),
+            "rate": self.rate.state() if self.rate is not None else None,
+        }  # fmt: skip
+        return state, {f"shard.{k}": v for k, v in arrays.items()}
+
+    def _restore(self, r: Any) -> None:
+        """The newest good checkpoint, then every WAL record after it, through the insert paths."""
+        if r.meta is not None:
+            if r.meta.get("service") != "replay" or r.meta.get("shard_id") != self.shard_id:
+                raise ValueError(
+                    f"checkpoint of {r.meta.get('service')} {r.meta.get('shard_id')}, not this shard"
+                )
+            self.shard.load_state_dict(
+                r.meta["shard"], {k[6:]: v for k, v in r.arrays.items() if k.startswith("shard.")}
+            )
+            self.dedup = Dedup.from_state(r.meta["dedup"])
+            self.demo_ids = list(r.meta["demo_ids"])
+            self.counters.update(r.meta["counters"])
+            if self.rate is not None and r.meta.get("rate"):
+                self.rate.load_state(r.meta["rate"])
+        else:
+            self.demo_ids = self._preload_demos()
+        frags = rows = eps = bad = 0  # what the WAL added
+        for tag, payload in iter_records(r.wal_records):
+            try:
+                if tag == WAL_FRAGMENT:
+                    frag = self.decode(payload, ExperienceFragment)
+                    if self._store_fragment(frag):
+                        frags += 1
+                        rows += int(frag.columns["reward"].shape[0])
+                        if self.rate is not None:
+                            self.rate.inserted += int(frag.columns["reward"].shape[0])
+                elif tag == WAL_EPISODE:
+                    self._store_episode(self.decode(payload, EpisodeRecord))
+                    eps += 1
+                else:
+                    raise WireError("wal.tag", f"unknown record tag {tag!r}")
+            except (WireError, ValueError) as e:
+                bad += 1
+                self.log.error("restore: skipped a WAL record: %s", e)
+        self.counters["fragments_inserted"] += frags
+        self.counters["refreshes"] += eps
+        st = self.shard.stats()
+        self.durable.restored.update(
+            wal_fragments=frags, wal_fragment_rows=rows, wal_episodes=eps, wal_bad_records=bad,
+            size=st["size"], agent_size=st["agent_size"], inserted_agent=st["inserted"]["agent"],
+            zone_by_source=st["zone_by_source"], priority_sum=self.shard.priority_sum(),
+        )  # fmt: skip
+        self.log.info("restored: %s", self.durable.restored)
+
+    def on_checkpoint(self, payload: bytes, query: zenoh.Query) -> Message:
+        self.decode(payload, CheckpointRequest)
+        if self.durable is None:
+            raise WireError("persist.enabled", "persistence is off in this run")
+        self.durable.checkpoint(wait=True)
+        return CheckpointInfo(**self.durable.dir.last_checkpoint)
+
+    def finish(self) -> None:
+        if self.durable is not None:
+            self.durable.checkpoint(wait=True)
+
+    def close(self) -> None:
+        try:
+            super().close()
+        finally:
+            if self.durable is not None:
+                self.durable.close()
 
     def _preload_demos(self) -> list[int]:
         r = self.cfg.replay
@@ -68,22 +170,47 @@ class ReplayService(Service):
         self.subscribe(self.keys.shard_insert(self.shard_id), "insert")
         self.subscribe(self._priority_sub_key, "priorities")
         self.queryable(self.keys.shard_sample(self.shard_id), "sample")
+        self.queryable(self.keys.checkpoint(self.role, self.instance), "checkpoint")
 
     # ---- inserts (acknowledged) --------------------------------------------------------------------
+    RATE_RETRY_MS = 50  # a deferred insert is resent after this long
+
     def on_insert(self, payload: bytes) -> None:
         frag = self.decode_acked(payload, ExperienceFragment)
-        if self.dedup.seen(frag.sender, frag.incarnation, frag.seq):
-            self.counters["duplicates"] += 1
-        else:
-            self.shard.add(frag.columns)
+        rows = int(frag.columns["reward"].shape[0])
+        if (
+            self.rate is not None
+            and not self.dedup.contains(frag.sender, frag.incarnation, frag.seq)
+            and not self.rate.try_insert(rows)
+        ):
+            self.counters["inserts_deferred"] += 1
+            self.ack(
+                frag.sender, frag.incarnation, [], [], deferred=[frag.seq], retry_after_ms=self.RATE_RETRY_MS
+            )
+            return
+        if self._store_fragment(frag, payload):
             self.counters["fragments_inserted"] += 1
+        else:
+            self.counters["duplicates"] += 1
         self.ack(frag.sender, frag.incarnation, [frag.seq], [])
+
+    def _store_fragment(self, frag: ExperienceFragment, payload: bytes | None = None) -> bool:
+        """Store a fragment unless it is a duplicate; with `payload`, also log it (the caller acks after)."""
+        if self.dedup.seen(frag.sender, frag.incarnation, frag.seq):
+            return False
+        self.shard.add(frag.columns)
+        if payload is not None and self.durable is not None:
+            self.durable.log_record(WAL_FRAGMENT, payload)
+        return True
 
     # ---- sampling and priorities -------------------------------------------------------------------
     def on_sample(self, payload: bytes, query: zenoh.Query) -> Message:
         req = self.decode(payload, SampleRequest)
         if self.shard.size == 0:
             return Empty(reason="shard is empty")
+        if self.rate is not None and not self.rate.try_sample(req.batch_size):
+            self.counters["samples_refused"] += 1
+            return Empty(reason="rate limited: samples per insert", retry_after_ms=self.RATE_RETRY_MS)
         s = self.shard.sample(req.batch_size)
         self.counters["batches_sampled"] += 1
         return SampleBatch(
@@ -108,6 +235,10 @@ class ReplayService(Service):
 
     # ---- DER refresh from the pool -----------------------------------------------------------------
     def tick(self) -> bool:
+        worked = self.durable.tick(time.monotonic()) if self.durable is not None else False
+        return self._maybe_refresh() or worked
+
+    def _maybe_refresh(self) -> bool:
         if self.schedule is None or self._refresh_in_flight:
             return False
         inserted = self.shard.inserted["agent"]
@@ -141,14 +272,24 @@ class ReplayService(Service):
         msg = self.reply_message(reply, EpisodeRecord, "refresh")
         if msg is None:
             return
+        self._store_episode(msg)
+        if self.durable is not None:  # after: an episode the zone refused is never logged
+            self.durable.log_record(WAL_EPISODE, payload_bytes(reply.ok))
+        self._refresh_got += 1
+        self.counters["refreshes"] += 1
+
+    def _store_episode(self, msg: EpisodeRecord) -> None:
         a = self.cfg.actor
         cols = nstep_episode(msg.obs, msg.action, msg.reward, msg.terminated, a.n_step, a.gamma)
         self.shard.add_demo_episode(cols, source=SOURCE_POOL)
-        self._refresh_got += 1
-        self.counters["refreshes"] += 1
 
     def stats(self) -> dict[str, Any]:
         data = super().stats()
         data["shard"] = self.shard.stats()
         data["human_demo_ids"] = self.demo_ids
+        data["senders"] = {f"{k[0]}/{k[1]}": n for k, n in self.dedup.stored.items()}
+        if self.durable is not None:
+            data["persist"] = self.durable.stats()
+        if self.rate is not None:
+            data["rate"] = self.rate.stats()
         return data

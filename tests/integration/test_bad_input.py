@@ -246,7 +246,7 @@ METRICS_CASES: dict[str, tuple[Callable[[], bytes], tuple[str, ...]]] = {
     "nan": (lambda: poisoned(make_metrics(), "obs_m2", np.nan).encode(), ("episode_metrics.obs_m2",)),
     "inf_return": (lambda: make_metrics(episode_return=np.inf).encode(), ("episode_metrics.episode_return",)),
     "negative_m2": (lambda: poisoned(make_metrics(), "obs_m2", -1.0).encode(), ("episode_metrics.obs_m2",)),
-    "oversized": (lambda: make_metrics(obs_dim=30_000).encode(), ("payload",)),
+    "oversized": (lambda: make_metrics(obs_dim=15_000).encode(), ("payload",)),
     "unknown_kind": (lambda: with_kind(make_metrics().encode(), "bogus"), ("envelope.k",)),
 }
 

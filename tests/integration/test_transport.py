@@ -196,7 +196,9 @@ def test_a_restarted_sender_is_stored_in_full(bus: Bus) -> None:
             lambda d: d["shard"]["size"] == 2 * 40 * 5,
             what="both lives",
         )
-        assert data["fragments_inserted"] == 80 and data.get("duplicates", 0) == 0, data
+        # Every fragment of both lives stored once; a duplicate can only be a resend (a slow ack).
+        assert data["fragments_inserted"] == 80, data
+        assert data.get("duplicates", 0) <= sum(life.counts["resent"] for life in lives), data
         assert all(life.counts["acked"] == 40 and life.counts["bad_acks"] == 0 for life in lives)
 
 
@@ -347,3 +349,45 @@ def test_services_stop_within_5s(bus: Bus) -> None:
                 what=f"{svc.role} token gone",
             )
     assert (bus.cfg.run_dir / "summary.json").is_file()
+
+
+def test_rate_control_defers_inserts_until_the_learner_samples(make_cfg: Callable[..., RunConfig]) -> None:
+    """replay.samples_per_insert: an actor far ahead of the learner is slowed (its inserts deferred, not
+    lost), a learner far ahead is refused for a moment; the ratio stays within the tolerance."""
+    cfg = make_cfg("replay.num_shards=1", "replay.samples_per_insert=1.0", "replay.rate_tolerance=300",
+                   "learner.learning_starts=100", "learner.train_batch_size=100",
+                   "actor.sample_batch_size=50")  # fmt: skip
+    spec = run_spec(cfg)
+    keys = Keys(cfg.run_id)
+    with client_session(cfg) as session, running(session, cfg, [ReplayService(cfg, spec, 0)]):
+        sender = AckedSender(session, "fast", keys, timeout_s=1.0, max_unacked=64, max_attempts=5)
+        try:
+            for _ in range(20):  # 1,000 rows: far beyond min_size 100 + tolerance 300
+                seq = sender.next_seq()
+                frag = make_fragment("fast", seq, rows=50, incarnation=sender.incarnation)
+                sender.send(seq, frag.encode(), keys.shard_insert(0))
+            wait_for(
+                lambda: (sender.poll(), sender.counts["deferred"] > 0)[1], 10.0, what="a deferred insert"
+            )
+            assert stats(session, keys, "replay", "0")["shard"]["size"] <= 100 + 300 + 50
+            assert sender.counts["acked"] < 20 and sender.counts["dropped"] == 0
+            samples = 0
+            while sender.in_flight:  # the learner's samples let the rest in, a little at a time
+                reply = query_one(session, keys.shard_sample(0), SampleRequest(batch_size=100))
+                samples += isinstance(reply, SampleBatch)
+                sender.poll()
+                time.sleep(0.02)
+            assert sender.counts["acked"] == 20 and sender.counts["dropped"] == 0, sender.counts
+            data = stats(session, keys, "replay", "0")
+            assert data["shard"]["size"] == 1000 and data["inserts_deferred"] > 0
+            rate = data["rate"]
+            assert abs(1.0 * (rate["inserted"] - 100) - rate["sampled"]) <= 300
+            # And the other way round: with nothing new inserted, sampling is refused past the tolerance.
+            while isinstance(
+                query_one(session, keys.shard_sample(0), SampleRequest(batch_size=100)), SampleBatch
+            ):
+                pass
+            refused = query_one(session, keys.shard_sample(0), SampleRequest(batch_size=100))
+            assert refused.retry_after_ms > 0 and "rate limited" in refused.reason
+        finally:
+            sender.close()

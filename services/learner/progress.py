@@ -1,0 +1,164 @@
+"""The learner's iterations: episode results of the current one, progress.csv rows, the stop rules.
+
+Pure Python/numpy (no Zenoh, no torch): the service hands in its counters and the shards' and pool's
+latest stats; this module turns them into one row per iteration and decides when the run is done.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shared.config import RunConfig
+
+
+def progress_columns(num_shards: int) -> list[str]:
+    cols = [
+        "iteration", "time_s", "env_steps", "episodes", "episodes_this_iter", "success_rate",
+        "episode_reward_mean", "episode_len_mean", "learner_updates", "samples_trained", "samples_per_s",
+        "updates_per_s", "critic_loss", "actor_loss", "mean_q", "weights_version", "pool_episodes",
+        "pool_transitions", "zone_human_total", "zone_pool_total", "samples_per_insert", "inserts_deferred",
+        "samples_refused",
+    ]  # fmt: skip
+    for k in range(num_shards):
+        cols += [f"shard{k}_size", f"shard{k}_zone_human", f"shard{k}_zone_pool", f"shard{k}_zone_agent"]
+    return cols
+
+
+class IterationLog:
+    """Collects episodes between two closes; `close` writes a progress.csv row and returns it."""
+
+    def __init__(self, cfg: RunConfig, path: Path):
+        self.cfg = cfg
+        self.path = path
+        self.columns = progress_columns(cfg.replay.num_shards)
+        self.iteration = 0
+        self.window: list[tuple[float, int, bool]] = []
+        self.best_success = 0.0
+        self.last_success = 0.0
+        self._file: Any = None
+        self._csv: Any = None
+
+    def open(self, resume_at: int | None = None) -> int:
+        """Start progress.csv, or with `resume_at` (the iteration of the checkpoint resumed from) keep
+        its rows up to that iteration, each once, and append after them. Returns the rows kept.
+
+        Rows after the checkpoint (closed after it, lost with the learner that died) are dropped: the
+        resumed learner closes those iterations again from the checkpoint's state.
+        """
+        kept: list[dict[str, str]] = []
+        if resume_at is not None and self.path.is_file():
+            with open(self.path, newline="") as f:
+                reader = csv.DictReader(f)
+                if reader.fieldnames is not None and list(reader.fieldnames) != self.columns:
+                    raise ValueError(
+                        f"{self.path}: its columns differ from this run's (replay.num_shards changed?); "
+                        "resume with the run's own config"
+                    )
+                seen: set[int] = set()
+                for row in reader:
+                    it = int(row["iteration"])
+                    if it <= resume_at and it not in seen:
+                        seen.add(it)
+                        kept.append(row)
+        tmp = self.path.with_suffix(".csv.tmp")
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=self.columns)
+            w.writeheader()
+            w.writerows(kept)
+        tmp.replace(self.path)
+        self._file = open(self.path, "a", newline="")  # noqa: SIM115 - closed in close_file
+        self._csv = csv.DictWriter(self._file, fieldnames=self.columns)
+        return len(kept)
+
+    def state(self) -> dict[str, Any]:
+        return {
+            "iteration": self.iteration,
+            "best_success": self.best_success,
+            "last_success": self.last_success,
+        }
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        self.iteration = int(state["iteration"])
+        self.best_success = float(state["best_success"])
+        self.last_success = float(state["last_success"])
+
+    def add_episode(self, episode_return: float, length: int, success: bool) -> None:
+        self.window.append((episode_return, length, success))
+
+    def close(self, state: dict[str, Any], shard_stats: dict[int, dict[str, Any]],
+              pool_stats: dict[str, Any]) -> dict[str, Any]:  # fmt: skip
+        """Close the iteration: `state` has time_s, dt, env_steps, episodes, updates, samples (and the
+        iteration's start values updates0 / samples0), metrics and weights_version."""
+        self.iteration += 1
+        dt = max(state["dt"], 1e-9)
+        returns = [w[0] for w in self.window]
+        success_rate = float(np.mean([w[2] for w in self.window])) if self.window else 0.0
+        metrics = state["metrics"]
+        row: dict[str, Any] = {
+            "iteration": self.iteration,
+            "time_s": round(state["time_s"], 3),
+            "env_steps": state["env_steps"],
+            "episodes": state["episodes"],
+            "episodes_this_iter": len(self.window),
+            "success_rate": round(success_rate, 4),
+            "episode_reward_mean": round(float(np.mean(returns)), 4) if returns else "",
+            "episode_len_mean": round(float(np.mean([w[1] for w in self.window])), 2) if self.window else "",
+            "learner_updates": state["updates"],
+            "samples_trained": state["samples"],
+            "samples_per_s": round((state["samples"] - state["samples0"]) / dt, 1),
+            "updates_per_s": round((state["updates"] - state["updates0"]) / dt, 2),
+            "critic_loss": round(metrics.get("critic_loss", float("nan")), 6),
+            "actor_loss": round(metrics.get("actor_loss", float("nan")), 6),
+            "mean_q": round(metrics.get("mean_q", float("nan")), 4),
+            "weights_version": state["weights_version"],
+            "pool_episodes": pool_stats.get("episodes", 0),
+            "pool_transitions": pool_stats.get("transitions", 0),
+        }
+        human = pool = 0
+        for k in range(self.cfg.replay.num_shards):
+            shard = shard_stats.get(k, {}).get("shard", {})
+            zone = shard.get("zone_by_source", {})
+            row[f"shard{k}_size"] = shard.get("size", 0)
+            row[f"shard{k}_zone_human"] = zone.get("human_demo", 0)
+            row[f"shard{k}_zone_pool"] = zone.get("pool_demo", 0)
+            row[f"shard{k}_zone_agent"] = zone.get("agent", 0)
+            human += zone.get("human_demo", 0)
+            pool += zone.get("pool_demo", 0)
+        row["zone_human_total"], row["zone_pool_total"] = human, pool
+        # The ratio rate control holds (replay.samples_per_insert): trained samples per agent transition
+        # inserted, over the run; and how often the shards held either side back.
+        inserted = sum(
+            int(v.get("shard", {}).get("inserted", {}).get("agent", 0)) for v in shard_stats.values()
+        )
+        row["samples_per_insert"] = round(state["samples"] / inserted, 4) if inserted else ""
+        row["inserts_deferred"] = sum(int(v.get("inserts_deferred", 0)) for v in shard_stats.values())
+        row["samples_refused"] = sum(int(v.get("samples_refused", 0)) for v in shard_stats.values())
+        if self._csv is not None:
+            self._csv.writerow(row)
+            self._file.flush()
+        self.last_success = success_rate
+        if len(self.window) >= self.cfg.stop.min_episodes:
+            self.best_success = max(self.best_success, success_rate)
+        self.window = []
+        return row
+
+    def stop_reason(self, row: dict[str, Any], elapsed_s: float) -> str | None:
+        """The stop rule this row meets (success rate, iterations, time budget), or None."""
+        st = self.cfg.stop
+        enough = row["episodes_this_iter"] >= st.min_episodes
+        if st.success_rate is not None and enough and row["success_rate"] >= st.success_rate:
+            return f"success_rate {row['success_rate']:.3f} >= {st.success_rate}"
+        if st.iterations is not None and self.iteration >= st.iterations:
+            return f"reached {st.iterations} iterations"
+        if st.time_s is not None and elapsed_s >= st.time_s:
+            return f"time budget {st.time_s:g} s spent"
+        return None
+
+    def close_file(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None

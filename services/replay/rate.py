@@ -1,0 +1,85 @@
+"""Samples-per-insert rate control of one shard (Reverb's SampleToInsertRatio, with an error buffer); pure.
+
+Keeps `spi * (inserted - min_size) - sampled` within [-tolerance, +tolerance]: an insert that would push
+it above is deferred (the actor is told to resend later, so it slows down), a sample that would push it
+below is refused for now (the learner waits a little). Before `min_size` agent transitions are in the
+shard, inserts are never held back and samples are left to the learner's own `learning_starts`.
+
+Never deadlocked: with tolerance >= batch + spi * fragment (checked at construction for the run's sizes),
+whenever an insert of a fragment is refused a sample of a batch is allowed, and the other way round.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class RateLimiter:
+    def __init__(self, samples_per_insert: float, tolerance: float, min_size: int, batch: int, fragment: int):
+        if not (np.isfinite(samples_per_insert) and samples_per_insert > 0):
+            raise ValueError(f"samples_per_insert must be finite and > 0, got {samples_per_insert!r}")
+        need = batch + samples_per_insert * fragment
+        if not (np.isfinite(tolerance) and tolerance >= need):
+            raise ValueError(
+                f"rate tolerance {tolerance!r} must be >= train_batch_size + samples_per_insert * "
+                f"sample_batch_size = {need:g}, or inserts and samples could both wait for each other"
+            )
+        if min_size < 0:
+            raise ValueError(f"min_size must be >= 0, got {min_size}")
+        self.spi = float(samples_per_insert)
+        self.tolerance = float(tolerance)
+        self.min_size = int(min_size)
+        self.inserted = 0
+        self.sampled = 0
+        self.deferred_inserts = 0
+        self.refused_samples = 0
+
+    def _diff(self, inserted: int, sampled: int) -> float:
+        return self.spi * (inserted - self.min_size) - sampled
+
+    def can_insert(self, n: int) -> bool:
+        if self.inserted + n <= self.min_size:
+            return True
+        return self._diff(self.inserted + n, self.sampled) <= self.tolerance
+
+    def can_sample(self, n: int) -> bool:
+        if self.inserted < self.min_size:
+            return True  # still filling: the learner's learning_starts decides
+        return self._diff(self.inserted, self.sampled + n) >= -self.tolerance
+
+    def try_insert(self, n: int) -> bool:
+        """Count an insert of n transitions if allowed now; False (counted) when it must wait."""
+        if not self.can_insert(n):
+            self.deferred_inserts += 1
+            return False
+        self.inserted += n
+        return True
+
+    def try_sample(self, n: int) -> bool:
+        """Count a sample of n transitions if allowed now. While the shard is still filling, samples
+        (of human demos, say) are allowed and not counted: the ratio is over agent data from min_size."""
+        if self.inserted < self.min_size:
+            return True
+        if not self.can_sample(n):
+            self.refused_samples += 1
+            return False
+        self.sampled += n
+        return True
+
+    def stats(self) -> dict[str, float]:
+        return {
+            "samples_per_insert_target": self.spi,
+            "samples_per_insert": round(self.sampled / max(self.inserted - self.min_size, 1), 4),
+            "inserted": self.inserted,
+            "sampled": self.sampled,
+            "deferred_inserts": self.deferred_inserts,
+            "refused_samples": self.refused_samples,
+        }
+
+    def state(self) -> dict[str, int]:
+        return {"inserted": self.inserted, "sampled": self.sampled, "deferred_inserts": self.deferred_inserts,
+                "refused_samples": self.refused_samples}  # fmt: skip
+
+    def load_state(self, state: dict[str, int]) -> None:
+        for k in ("inserted", "sampled", "deferred_inserts", "refused_samples"):
+            setattr(self, k, int(state[k]))

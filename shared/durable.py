@@ -1,0 +1,92 @@
+"""When and where a service persists: its state directory, the WAL before every ack, periodic checkpoints.
+
+Used by the replay shards and the pool; the file formats and the guarantees are in shared/persist.py.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shared.config import RunConfig
+from shared.persist import Restored, StateDir, tagged
+
+Snapshot = Callable[[], tuple[dict[str, Any], dict[str, np.ndarray]]]
+
+
+def state_dir(cfg: RunConfig, name: str) -> Path:
+    """Where service `name` ("replay-0", "pool-0") of a run keeps its checkpoints and WAL."""
+    return cfg.run_dir / "state" / name
+
+
+class Durability:
+    """One service's persistence: `start(restore)`, `log` before acking, `tick` for fsync and checkpoints."""
+
+    def __init__(self, cfg: RunConfig, name: str, snapshot: Snapshot, log: logging.Logger):
+        p = cfg.persist
+        self.cfg = p
+        self.name = name
+        self.snapshot = snapshot
+        self.log = log
+        self.dir = StateDir(state_dir(cfg, name), name, keep=p.keep, fsync_s=p.wal_fsync_s)
+        self._last_checkpoint = time.monotonic()
+        self.restored: dict[str, Any] | None = None
+
+    def start(self, restore: bool) -> Restored | None:
+        """Restore (when asked and there is state) or begin a fresh, empty state directory.
+
+        Without `restore`, existing state is never overwritten: FileExistsError says to restore it.
+        """
+        if restore and self.dir.has_state():
+            r = self.dir.restore()
+            self.restored = r.summary()
+            return r
+        if restore:
+            self.log.info("nothing to restore in %s; starting fresh", self.dir.dir)
+        self.dir.start_fresh()
+        return None
+
+    def log_record(self, tag: bytes, payload: bytes) -> None:
+        self.dir.log(tagged(tag, payload))
+
+    def tick(self, now: float) -> bool:
+        """fsync the WAL when due; start a periodic (or WAL-size) checkpoint when due. True if it did."""
+        self.dir.maybe_sync(now)
+        if self.dir.busy:
+            return False
+        every = self.cfg.checkpoint_every_s
+        due = (every is not None and now - self._last_checkpoint >= every) or (
+            self.dir.wal_bytes >= self.cfg.checkpoint_wal_bytes
+        )
+        if not due:
+            return False
+        self.checkpoint(wait=False)
+        return True
+
+    def checkpoint(self, wait: bool) -> Path:
+        meta, arrays = self.snapshot()
+        self._last_checkpoint = time.monotonic()
+        path = self.dir.checkpoint(meta, arrays, wait=wait)
+        if wait:
+            self.log.info("checkpoint %s written (%s)", path.name, self.dir.last_checkpoint)
+        return path
+
+    def stats(self) -> dict[str, Any]:
+        d = self.dir
+        return {
+            "dir": str(d.dir),
+            "wal_generation": d.generation,
+            "wal_bytes": d.wal_bytes,
+            "checkpoints_written": d.checkpoints_written,
+            "checkpoint_errors": d.checkpoint_errors,
+            "last_checkpoint": d.last_checkpoint,
+            "restored": self.restored,
+        }
+
+    def close(self) -> None:
+        self.dir.close()

@@ -1,0 +1,408 @@
+"""Durable state for the replay shards and the pool: checksummed checkpoints plus a write-ahead log.
+
+What "nothing acknowledged is lost" means here (docs/architecture.md, "Durability"):
+- A service appends every message it accepts to its write-ahead log (WAL) *before* it acknowledges
+  it. The write goes to the OS straight away (no user-space buffer), so a `kill -9` of the service
+  loses nothing it acknowledged; `fsync` runs every `persist.wal_fsync_s`, so a host crash (power
+  loss) loses at most that window of acknowledged data.
+- A checkpoint is the whole state at one moment, written atomically (temp file, fsync, rename, fsync
+  of the directory) with a BLAKE2b checksum over every byte. Checkpoint N is taken together with the
+  start of WAL segment N: segment N holds exactly what was accepted after checkpoint N.
+- Restoring loads the newest checkpoint that verifies and replays every WAL segment from its
+  generation on, in order. A corrupt or truncated checkpoint is refused with its reason and the
+  previous good one is used (its WAL segments are still kept). A torn last WAL record (the process
+  died mid-append, before the ack) is cut off and counted.
+
+Pure file I/O on numpy arrays and msgpack metadata; no Zenoh.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import re
+import struct
+import threading
+import zlib
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+
+MAGIC = b"DERCKPT\x01"
+_HEAD = struct.Struct("<8sQ")  # magic, header length
+_DIGEST = 32  # BLAKE2b-256 over everything before it
+_WAL_FRAME = struct.Struct("<II")  # record length, CRC32 of the record
+MAX_WAL_RECORD = 1 << 30
+_NAME = re.compile(r"^(?P<stem>[A-Za-z0-9_.\-]+)-(?P<gen>\d{6,})\.(?P<ext>ckpt|wal)$")
+
+log = logging.getLogger("der.persist")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be used; `reason` says why (truncated, corrupt, incompatible)."""
+
+    def __init__(self, path: Path | str, reason: str):
+        super().__init__(f"{path}: {reason}")
+        self.path = Path(path)
+        self.reason = reason
+
+
+# ---- checkpoint files ------------------------------------------------------------------------------
+def fsync_dir(directory: Path) -> None:
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_checkpoint(path: Path, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> int:
+    """Write `meta` (msgpack-able) and `arrays` to `path` atomically; returns the file's size in bytes.
+
+    Layout: magic, header length, header (msgpack: meta, total size and an array table of name, dtype,
+    shape, offset, length), the arrays' raw bytes, then a BLAKE2b-256 digest of everything before it.
+    """
+    path = Path(path)
+    table, offset = [], 0
+    arrays = {k: np.ascontiguousarray(v) for k, v in arrays.items()}
+    for name, a in arrays.items():
+        table.append({"name": name, "dtype": a.dtype.str, "shape": list(a.shape), "offset": offset,
+                      "nbytes": a.nbytes})  # fmt: skip
+        offset += a.nbytes
+    header_wo_total = {"meta": meta, "arrays": table, "total": 0}
+    # The total size is in the header; its msgpack length depends on the value, so fix it by iterating.
+    total = 0
+    for _ in range(3):
+        header = msgpack.packb({**header_wo_total, "total": total}, use_bin_type=True)
+        new_total = _HEAD.size + len(header) + offset + _DIGEST
+        if new_total == total:
+            break
+        total = new_total
+    header = msgpack.packb({**header_wo_total, "total": total}, use_bin_type=True)
+    tmp = path.with_name(path.name + ".tmp")
+    h = hashlib.blake2b(digest_size=_DIGEST)
+    with open(tmp, "wb") as f:
+        for chunk in (_HEAD.pack(MAGIC, len(header)), header):
+            f.write(chunk)
+            h.update(chunk)
+        for a in arrays.values():
+            mv = memoryview(a).cast("B") if a.nbytes else b""
+            f.write(mv)
+            h.update(mv)
+        f.write(h.digest())
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    fsync_dir(path.parent)
+    return total
+
+
+def read_checkpoint(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """(meta, arrays) of a checkpoint file; CheckpointError if it is truncated, corrupt or not one."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise CheckpointError(path, f"cannot be read ({e.strerror or e})") from None
+    if len(data) < _HEAD.size + _DIGEST:
+        raise CheckpointError(path, f"truncated: {len(data)} bytes, not even a header")
+    magic, header_len = _HEAD.unpack_from(data)
+    if magic != MAGIC:
+        raise CheckpointError(path, f"not a der checkpoint (magic {magic!r}, expected {MAGIC!r})")
+    if _HEAD.size + header_len + _DIGEST > len(data):
+        raise CheckpointError(path, f"truncated: {len(data)} bytes, the header alone needs {header_len}")
+    try:
+        header = msgpack.unpackb(data[_HEAD.size : _HEAD.size + header_len], raw=False)
+        total = int(header["total"])
+        table = header["arrays"]
+        meta = header["meta"]
+    except Exception as e:  # garbage where the header should be
+        raise CheckpointError(path, f"corrupt header ({type(e).__name__}: {e})") from None
+    if len(data) < total:
+        raise CheckpointError(path, f"truncated: {len(data)} of {total} bytes")
+    if len(data) > total:
+        raise CheckpointError(path, f"corrupt: {len(data) - total} bytes beyond the recorded end ({total})")
+    body = memoryview(data)[: total - _DIGEST]
+    if hashlib.blake2b(body, digest_size=_DIGEST).digest() != data[total - _DIGEST :]:
+        raise CheckpointError(path, "corrupt: checksum mismatch (BLAKE2b-256)")
+    start = _HEAD.size + header_len
+    arrays = {}
+    for entry in table:
+        count = int(np.prod(entry["shape"], dtype=np.int64))
+        a = np.frombuffer(
+            data, dtype=np.dtype(entry["dtype"]), count=count, offset=start + int(entry["offset"])
+        )
+        arrays[entry["name"]] = a.reshape(entry["shape"]).copy()
+    return meta, arrays
+
+
+# ---- write-ahead log -------------------------------------------------------------------------------
+class WalWriter:
+    """Appends framed records (length, CRC32, bytes) to one segment with unbuffered writes."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        self.bytes = os.fstat(self._fd).st_size
+        self.records = 0
+        self._dirty = False
+        fsync_dir(self.path.parent)  # the segment's name survives a crash
+
+    def append(self, record: bytes) -> None:
+        if len(record) > MAX_WAL_RECORD:
+            raise ValueError(f"WAL record of {len(record)} bytes exceeds {MAX_WAL_RECORD}")
+        frame = _WAL_FRAME.pack(len(record), zlib.crc32(record)) + record
+        written = os.write(self._fd, frame)
+        while written < len(frame):  # os.write may write less (signals, full pipes); finish the frame
+            written += os.write(self._fd, frame[written:])
+        self.bytes += len(frame)
+        self.records += 1
+        self._dirty = True
+
+    def sync(self) -> None:
+        if self._dirty:
+            os.fsync(self._fd)
+            self._dirty = False
+
+    def close(self) -> None:
+        if self._fd >= 0:
+            self.sync()
+            os.close(self._fd)
+            self._fd = -1
+
+
+@dataclass
+class WalScan:
+    """What reading one segment found: its records, and the bytes of a torn or corrupt tail."""
+
+    records: list[bytes] = field(default_factory=list)
+    torn_bytes: int = 0
+    reason: str = ""
+
+
+def read_wal(path: Path) -> WalScan:
+    """Every whole, CRC-checked record of a segment, in order; stops at the first torn or bad one."""
+    data = Path(path).read_bytes()
+    scan, pos = WalScan(), 0
+    while pos < len(data):
+        if pos + _WAL_FRAME.size > len(data):
+            scan.reason = "torn frame header"
+            break
+        n, crc = _WAL_FRAME.unpack_from(data, pos)
+        if n > MAX_WAL_RECORD or pos + _WAL_FRAME.size + n > len(data):
+            scan.reason = f"torn record ({n} bytes announced)"
+            break
+        rec = data[pos + _WAL_FRAME.size : pos + _WAL_FRAME.size + n]
+        if zlib.crc32(rec) != crc:
+            scan.reason = "CRC mismatch"
+            break
+        scan.records.append(rec)
+        pos += _WAL_FRAME.size + n
+    scan.torn_bytes = len(data) - pos
+    return scan
+
+
+# ---- a service's state directory ---------------------------------------------------------------------
+@dataclass
+class Restored:
+    """The outcome of `StateDir.restore`: what was loaded, what was refused, what the WAL added."""
+
+    generation: int  # of the checkpoint loaded; -1: none (the state starts fresh)
+    meta: dict[str, Any] | None
+    arrays: dict[str, np.ndarray] | None
+    refused: list[tuple[str, str]]  # (file, reason) of checkpoints that failed verification
+    wal_records: list[bytes]
+    wal_torn_bytes: int
+    wal_segments: list[str]
+    missing_wal: list[int]  # generations whose segment should exist but does not
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "generation": self.generation,
+            "refused": [f"{Path(f).name}: {r}" for f, r in self.refused],
+            "wal_records": len(self.wal_records),
+            "wal_torn_bytes": self.wal_torn_bytes,
+            "wal_segments": self.wal_segments,
+            "missing_wal": self.missing_wal,
+        }
+
+
+class StateDir:
+    """Checkpoints `<stem>-<gen>.ckpt` and WAL segments `<stem>-<gen>.wal` of one service instance.
+
+    `log(record)` before acknowledging; `checkpoint(meta, arrays)` snapshots (the caller passes copies)
+    and writes in a background thread while new records go to the next segment; `restore()` on start.
+    Keeps the newest `keep` checkpoints and every WAL segment from the oldest kept one on.
+    """
+
+    def __init__(self, directory: Path, stem: str, keep: int = 2, fsync_s: float = 1.0):
+        if keep < 1:
+            raise ValueError(f"keep must be >= 1, got {keep}")
+        self.dir = Path(directory)
+        self.stem = stem
+        self.keep = keep
+        self.fsync_s = fsync_s
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.generation = -1  # of the WAL segment being written
+        self._wal: WalWriter | None = None
+        self._writer: threading.Thread | None = None
+        self._last_sync = 0.0
+        self.last_checkpoint: dict[str, Any] = {}
+        self.checkpoints_written = 0
+        self.checkpoint_errors = 0
+
+    def path(self, gen: int, ext: str) -> Path:
+        return self.dir / f"{self.stem}-{gen:06d}.{ext}"
+
+    def files(self, ext: str) -> dict[int, Path]:
+        out = {}
+        for p in self.dir.iterdir():
+            m = _NAME.match(p.name)
+            if m and m["stem"] == self.stem and m["ext"] == ext:
+                out[int(m["gen"])] = p
+        return dict(sorted(out.items()))
+
+    def has_state(self) -> bool:
+        return bool(self.files("ckpt") or self.files("wal"))
+
+    # ---- start ---------------------------------------------------------------------------------------
+    def restore(self) -> Restored:
+        """Load the newest good checkpoint and the WAL after it; then open a fresh segment for writing."""
+        refused: list[tuple[str, str]] = []
+        gen, meta, arrays = -1, None, None
+        for g, p in reversed(self.files("ckpt").items()):
+            try:
+                meta, arrays = read_checkpoint(p)
+                gen = g
+                break
+            except CheckpointError as e:
+                refused.append((str(p), e.reason))
+                log.warning("refused checkpoint %s", e)
+        wal_files = self.files("wal")
+        records: list[bytes] = []
+        torn = 0
+        used, missing = [], []
+        first = max(gen, 0)
+        for g in range(first, max(wal_files, default=first - 1) + 1):
+            p = wal_files.get(g)
+            if p is None:
+                missing.append(g)
+                continue
+            scan = read_wal(p)
+            records.extend(scan.records)
+            used.append(p.name)
+            if scan.torn_bytes:
+                torn += scan.torn_bytes
+                log.warning("%s: cut %d bytes at the end (%s)", p.name, scan.torn_bytes, scan.reason)
+        if gen < 0 and wal_files and min(wal_files) > 0:
+            missing = sorted(set(missing) | set(range(0, min(wal_files))))
+        # New writes go to a segment after everything found, so nothing on disk is appended to twice.
+        self.generation = max([gen, *wal_files, *self.files("ckpt")], default=-1) + 1
+        self._open_segment(self.generation)
+        return Restored(gen, meta, arrays, refused, records, torn, used, missing)
+
+    def start_fresh(self) -> None:
+        """Begin without restoring: the directory must hold no state of this stem (never overwrite)."""
+        if self.has_state():
+            raise FileExistsError(
+                f"{self.dir} already holds state of {self.stem} (checkpoints or WAL); restore it "
+                f"(--restore), or choose another out_dir / run_id"
+            )
+        self.generation = 0
+        self._open_segment(0)
+
+    def _open_segment(self, gen: int) -> None:
+        if self._wal is not None:
+            self._wal.close()
+        self._wal = WalWriter(self.path(gen, "wal"))
+
+    # ---- serving ---------------------------------------------------------------------------------------
+    def log(self, record: bytes) -> None:
+        """Append one accepted message; call before acknowledging it."""
+        assert self._wal is not None, "restore() or start_fresh() first"
+        self._wal.append(record)
+
+    @property
+    def wal_bytes(self) -> int:
+        return self._wal.bytes if self._wal is not None else 0
+
+    def maybe_sync(self, now: float) -> None:
+        if self._wal is not None and now - self._last_sync >= self.fsync_s:
+            self._wal.sync()
+            self._last_sync = now
+
+    @property
+    def busy(self) -> bool:
+        return self._writer is not None and self._writer.is_alive()
+
+    def checkpoint(self, meta: dict[str, Any], arrays: dict[str, np.ndarray], wait: bool = False) -> Path:
+        """Checkpoint the state as of now (`arrays` must be copies the caller no longer changes).
+
+        The next WAL segment starts now; the file is written in a background thread (or before
+        returning, with `wait`). Returns the path the checkpoint will have.
+        """
+        self.wait()
+        gen = self.generation + 1
+        self.generation = gen
+        self._open_segment(gen)  # records from now on belong after this checkpoint
+        path = self.path(gen, "ckpt")
+        self._writer = threading.Thread(target=self._write, args=(path, gen, meta, arrays), daemon=True,
+                                        name=f"checkpoint-{self.stem}")  # fmt: skip
+        self._writer.start()
+        if wait:
+            self.wait()
+        return path
+
+    def _write(self, path: Path, gen: int, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
+        import time
+
+        t0 = time.monotonic()
+        try:
+            size = write_checkpoint(path, meta, arrays)
+        except Exception as e:  # a full disk must not kill the service; the WAL still holds everything
+            self.checkpoint_errors += 1
+            log.error("checkpoint %s failed: %s", path, e)
+            return
+        self.checkpoints_written += 1
+        self.last_checkpoint = {"path": str(path), "generation": gen, "bytes": size,
+                                "seconds": round(time.monotonic() - t0, 3)}  # fmt: skip
+        self._prune()
+
+    def _prune(self) -> None:
+        ckpts = self.files("ckpt")
+        kept = list(ckpts)[-self.keep :]
+        for g, p in ckpts.items():
+            if g not in kept:
+                p.unlink(missing_ok=True)
+        oldest = kept[0] if kept else 0
+        for g, p in self.files("wal").items():
+            if g < oldest:
+                p.unlink(missing_ok=True)
+
+    def wait(self) -> None:
+        if self._writer is not None:
+            self._writer.join()
+            self._writer = None
+
+    def close(self) -> None:
+        self.wait()
+        if self._wal is not None:
+            self._wal.close()
+            self._wal = None
+
+
+def iter_records(records: list[bytes]) -> Iterator[tuple[bytes, bytes]]:
+    """(type tag, payload) of WAL records written as tag byte + payload by `tagged`."""
+    for r in records:
+        yield r[:1], r[1:]
+
+
+def tagged(tag: bytes, payload: bytes) -> bytes:
+    if len(tag) != 1:
+        raise ValueError("a WAL record tag is one byte")
+    return tag + payload

@@ -1,0 +1,114 @@
+"""Issue 7, resume: a learner killed mid-run is resumed by `der run` (versions continue, progress.csv
+keeps every earlier row once), and `der run --resume RUN_DIR` continues a finished run."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.system.conftest import REPO, free_port, script, start, terminate, wait_for
+
+pytestmark = pytest.mark.system
+
+CONFIG = str(REPO / "configs" / "point-insertion.yaml")
+QUICK = ["--set", "learner.min_iter_time_s=3", "--set", "learner.learning_starts=500",
+         "--set", "stop.success_rate=null"]  # fmt: skip
+
+
+def _rows(run_dir: Path) -> list[dict[str, str]]:
+    path = run_dir / "progress.csv"
+    return list(csv.DictReader(path.read_text().splitlines())) if path.is_file() else []
+
+
+def _pid_of(needle: str, run_id: str) -> int:
+    for p in os.listdir("/proc"):
+        if p.isdigit():
+            try:
+                cmd = Path(f"/proc/{p}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if needle in cmd and run_id in cmd:
+                return int(p)
+    raise AssertionError(f"no process running {needle} for run {run_id}")
+
+
+def _check_rows(rows: list[dict[str, str]]) -> None:
+    assert [int(r["iteration"]) for r in rows] == list(range(1, len(rows) + 1)), (
+        "each iteration once, in order"
+    )
+    for key in ("weights_version", "env_steps", "learner_updates"):
+        values = [int(r[key]) for r in rows]
+        assert values == sorted(values), f"{key} went backwards: {values}"
+
+
+def test_a_killed_learner_is_resumed_and_the_run_goes_on(tmp_path: Path) -> None:
+    run = start([script("der"), "run", CONFIG, "--out", str(tmp_path), "--set", "run_id=lkill",
+                 "--set", f"bus.hub=tcp/127.0.0.1:{free_port()}", "--set", "stop.time_s=40", *QUICK],
+                tmp_path / "der.log")  # fmt: skip
+    run_dir = tmp_path / "lkill"
+    try:
+        wait_for(lambda: len(_rows(run_dir)) >= 3 and int(_rows(run_dir)[-1]["learner_updates"]) > 0, 120,
+                 "three iterations with training")  # fmt: skip
+        os.kill(_pid_of("services.learner", "lkill"), signal.SIGKILL)
+        killed_at = len(_rows(run_dir))
+        before = _rows(run_dir)
+        assert run.wait(timeout=180) == 0, (tmp_path / "der.log").read_text()[-3000:]
+    finally:
+        terminate(run)
+    out = (tmp_path / "der.log").read_text()
+    assert "learner crashed (exit code -9: killed by SIGKILL); restarting (1/3) from its checkpoint" in out, (
+        out
+    )
+    assert "time budget 40 s spent" in out
+    learner_log = (run_dir / "logs" / "learner.log").read_text()
+    assert "resumed from latest.pt" in learner_log
+    rows = _rows(run_dir)
+    _check_rows(rows)
+    assert len(rows) > killed_at
+    # The rows up to the checkpoint are the very rows written before the kill; the rest came after.
+    kept = max(k for k in range(len(before) + 1) if rows[:k] == before[:k])
+    assert kept >= killed_at - 1  # at most the one row closed after the last checkpoint is redone
+    resumed_at = kept
+    old_versions = [int(r["weights_version"]) for r in before]
+    new_versions = [int(r["weights_version"]) for r in rows[resumed_at:]]
+    assert min(new_versions) > max(old_versions), "a resumed learner reused weights versions"
+
+
+def test_der_run_resume_continues_a_finished_run(tmp_path: Path) -> None:
+    port = free_port()
+    first = subprocess.run(
+        [script("der"), "run", CONFIG, "--out", str(tmp_path), "--set", "run_id=again",
+         "--set", f"bus.hub=tcp/127.0.0.1:{port}", "--set", "stop.iterations=2", *QUICK],
+        cwd=REPO, capture_output=True, text=True, timeout=180, stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+    assert first.returncode == 0, first.stdout[-2000:] + first.stderr[-2000:]
+    run_dir = tmp_path / "again"
+    assert [r["iteration"] for r in _rows(run_dir)] == ["1", "2"]
+    time.sleep(1)
+    second = subprocess.run(
+        [script("der"), "run", "--resume", str(run_dir), "--set", "stop.iterations=4"],
+        cwd=REPO, capture_output=True, text=True, timeout=180, stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+    assert second.returncode == 0, second.stdout[-2000:] + second.stderr[-2000:]
+    assert "resuming run again" in second.stdout and "reached 4 iterations" in second.stdout
+    rows = _rows(run_dir)
+    _check_rows(rows)
+    assert len(rows) == 4
+    assert "resumed from final.pt" in (run_dir / "logs" / "learner.log").read_text()
+    for shard in ("replay-0", "replay-1"):
+        assert "restored:" in (run_dir / "logs" / f"{shard}.log").read_text()
+
+
+def test_resume_refuses_what_is_not_a_run_directory(tmp_path: Path) -> None:
+    out = subprocess.run([script("der"), "run", "--resume", str(tmp_path)], cwd=REPO, capture_output=True,
+                         text=True, timeout=60, stdin=subprocess.DEVNULL)  # fmt: skip
+    assert out.returncode == 2 and "has no config.yaml" in out.stderr
+    out = subprocess.run([script("der"), "run"], cwd=REPO, capture_output=True, text=True, timeout=60,
+                         stdin=subprocess.DEVNULL)  # fmt: skip
+    assert out.returncode == 2 and "needs a CONFIG" in out.stderr

@@ -1,0 +1,56 @@
+"""The learner's iteration log: progress.csv rows from counters and shard stats, and the stop rules."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+
+from services.learner.progress import IterationLog, progress_columns
+from shared.config import load_config
+
+pytestmark = pytest.mark.unit
+
+
+def _state(**kw) -> dict:
+    base = {"time_s": 10.0, "dt": 10.0, "env_steps": 1000, "episodes": 10, "updates": 500, "samples": 128000,
+            "updates0": 0, "samples0": 0, "metrics": {"critic_loss": 0.5}, "weights_version": 3}  # fmt: skip
+    return {**base, **kw}
+
+
+def test_rows_follow_the_columns_and_the_window(tmp_path) -> None:
+    cfg = load_config(None, ["stop.min_episodes=2", "replay.num_shards=2"])
+    log = IterationLog(cfg, tmp_path / "progress.csv")
+    log.open()
+    for ret, ok in ((1.0, True), (3.0, False), (2.0, True), (0.0, True)):
+        log.add_episode(ret, 50, ok)
+    shards = {0: {"shard": {"size": 7, "zone_by_source": {"human_demo": 2, "pool_demo": 1, "agent": 0}}}}
+    row = log.close(_state(), shards, {"episodes": 4, "transitions": 200})
+    assert row["success_rate"] == 0.75 and row["episode_reward_mean"] == 1.5
+    assert row["updates_per_s"] == 50.0 and row["samples_per_s"] == 12800.0
+    assert row["shard0_size"] == 7 and row["shard1_size"] == 0 and row["zone_human_total"] == 2
+    assert log.best_success == 0.75 and log.window == []
+    log.close(_state(time_s=20.0), shards, {})  # an empty iteration: success 0, best kept
+    log.close_file()
+    rows = list(csv.DictReader((tmp_path / "progress.csv").open()))
+    assert [r["iteration"] for r in rows] == ["1", "2"]
+    assert list(rows[0]) == progress_columns(2)
+    assert log.best_success == 0.75 and log.last_success == 0.0
+
+
+@pytest.mark.parametrize(
+    ("sets", "episodes", "elapsed", "expect"),
+    [
+        (["stop.success_rate=0.5", "stop.min_episodes=2"], [True, True], 1.0, "success_rate 1.000 >= 0.5"),
+        (["stop.success_rate=0.5", "stop.min_episodes=3"], [True, True], 1.0, None),  # too few episodes
+        (["stop.success_rate=null", "stop.iterations=1"], [], 1.0, "reached 1 iterations"),
+        (["stop.success_rate=null", "stop.time_s=5"], [], 6.0, "time budget 5 s spent"),
+        (["stop.success_rate=null", "stop.time_s=5"], [], 4.0, None),
+    ],
+)
+def test_stop_rules(tmp_path, sets, episodes, elapsed, expect) -> None:
+    log = IterationLog(load_config(None, sets), tmp_path / "p.csv")
+    for ok in episodes:
+        log.add_episode(0.0, 10, ok)
+    row = log.close(_state(), {}, {})
+    assert log.stop_reason(row, elapsed) == expect
