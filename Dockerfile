@@ -10,6 +10,8 @@ COPY services ./services
 COPY configs ./configs
 COPY demos ./demos
 RUN pip install .
+# Fill numba's on-disk cache of the replay shard's compiled paths now, so no container compiles at start.
+RUN python -c "from services.replay.buffer import warm_up; print(f'replay paths compiled in {warm_up():.1f} s')"
 # Unprivileged runtime user; runs/ is where the learner writes.
 RUN useradd --create-home der && mkdir -p /app/runs && chown der /app/runs
 USER der

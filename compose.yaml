@@ -2,6 +2,8 @@
 # Every container is its own host on the compose network. The pool listens on the well-known Zenoh
 # endpoint pool:7447; every other service connects to it and, through Zenoh gossip, to each other.
 # Multi-host operation (routers, TLS, several actor hosts) is completed in its own issue.
+# A container that fails is restarted (restart: on-failure) and picks up its state from ./runs/compose:
+# shards and pool with --restore, the learner with --resume. To start the run over, remove runs/compose.
 x-service: &service
   image: der:latest
   build: .
@@ -16,7 +18,7 @@ services:
   pool:
     <<: *service
     command: >-
-      der-pool configs/point-insertion.yaml --run-id compose --set bus.hub=null
+      der-pool configs/point-insertion.yaml --run-id compose --set bus.hub=null --restore
       --listen tcp/0.0.0.0:7447
     healthcheck:
       test: ["CMD", "der", "status", "--run-id", "compose", "--hub", "tcp/127.0.0.1:7447"]
@@ -27,21 +29,21 @@ services:
   replay-0:
     <<: *service
     command: >-
-      der-replay configs/point-insertion.yaml --run-id compose --shard-id 0 --set bus.hub=null
+      der-replay configs/point-insertion.yaml --run-id compose --shard-id 0 --set bus.hub=null --restore
       --listen tcp/0.0.0.0:0 --connect tcp/pool:7447
     depends_on: [pool]
 
   replay-1:
     <<: *service
     command: >-
-      der-replay configs/point-insertion.yaml --run-id compose --shard-id 1 --set bus.hub=null
+      der-replay configs/point-insertion.yaml --run-id compose --shard-id 1 --set bus.hub=null --restore
       --listen tcp/0.0.0.0:0 --connect tcp/pool:7447
     depends_on: [pool]
 
   learner:
     <<: *service
     command: >-
-      der-learner configs/point-insertion.yaml --run-id compose --set bus.hub=null
+      der-learner configs/point-insertion.yaml --run-id compose --set bus.hub=null --resume
       --listen tcp/0.0.0.0:0 --connect tcp/pool:7447
     depends_on: [pool]
 

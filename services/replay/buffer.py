@@ -493,6 +493,29 @@ class RefreshSchedule:
         self.retry_at = float(now_s) + float(delay_s)
 
 
+def warm_up() -> float:
+    """Compile (or load from numba's on-disk cache) every compiled path a shard uses; returns seconds.
+
+    A shard service calls it before it declares itself alive: with an empty cache the first add, sample
+    and update would otherwise take several seconds each while actors wait for acks and resend.
+    """
+    import time
+
+    from shared.transitions import empty_columns
+
+    t0 = time.perf_counter()
+    shard = ReplayShard(capacity=64, obs_dim=2, act_dim=1, demo_capacity=8, der_enabled=True, seed=0)
+    cols = empty_columns(2, 1, 4)
+    shard.load_human_demos([cols])
+    shard.add(cols)
+    shard.add_demo_episode(cols)
+    batch = shard.sample(4)
+    shard.update_priorities(batch["indices"], batch["uids"], np.ones(4, dtype=np.float32))
+    fresh = ReplayShard(capacity=64, obs_dim=2, act_dim=1, demo_capacity=8, der_enabled=True, seed=0)
+    fresh.load_state_dict(*shard.state_dict())
+    return time.perf_counter() - t0
+
+
 def _check_int(name: str, value: object, *, low: int, high: int | None = None) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise ValueError(f"{name} must be an integer, got {value!r}")

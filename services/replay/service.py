@@ -8,7 +8,7 @@ from typing import Any
 import zenoh
 
 from services.actor.rollout import nstep_episode
-from services.replay.buffer import RefreshSchedule, ReplayShard
+from services.replay.buffer import RefreshSchedule, ReplayShard, warm_up
 from services.replay.rate import RateLimiter
 from services.replay.structures import demos_for_shard
 from shared.bus import Dedup, payload_bytes
@@ -58,6 +58,8 @@ class ReplayService(Service):
         if not 0 <= shard_id < cfg.replay.num_shards:
             raise ValueError(f"shard id {shard_id} not in 0..{cfg.replay.num_shards - 1} (replay.num_shards)")
         self.shard_id = shard_id
+        # Before the token: an empty numba cache would otherwise stall the first inserts for seconds.
+        self.log.info("compiled replay paths ready in %.2f s", warm_up())
         self.shard = ReplayShard.for_run(cfg, spec.obs_dim, spec.act_dim, shard_id)
         self.dedup = Dedup()
         self._priority_sub_key = self.keys.shard_priorities(shard_id)
