@@ -116,8 +116,9 @@ class PersistConfig(Section):
         "it bounds the WAL a restart replays, not what a crash loses (the WAL keeps that)",
     )  # fmt: skip
     checkpoint_wal_bytes: int = Field(
-        256 * 1024 * 1024, ge=1024, description="checkpoint early once the current WAL segment reaches this"
-    )
+        128 * 1024 * 1024, ge=1024,
+        description="checkpoint early once the current WAL segment reaches this (bounds restore time)",
+    )  # fmt: skip
     keep: int = Field(2, ge=1, le=100, description="checkpoints kept (the newest; older are deleted)")
     wal_fsync_s: float = Field(
         1.0, ge=0.0,

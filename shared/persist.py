@@ -185,49 +185,70 @@ class WalScan:
     reason: str = ""
 
 
+def iter_wal(path: Path, scan: WalScan | None = None) -> Iterator[bytes]:
+    """Every whole, CRC-checked record of a segment, in order, read as a stream (a restore never holds a
+    whole segment in memory); stops at the first torn or bad record and notes it in `scan`."""
+    scan = scan if scan is not None else WalScan()
+    size = Path(path).stat().st_size
+    pos = 0
+    with open(path, "rb") as f:
+        while pos < size:
+            head = f.read(_WAL_FRAME.size)
+            if len(head) < _WAL_FRAME.size:
+                scan.reason = "torn frame header"
+                break
+            n, crc = _WAL_FRAME.unpack(head)
+            if n > MAX_WAL_RECORD or pos + _WAL_FRAME.size + n > size:
+                scan.reason = f"torn record ({n} bytes announced)"
+                break
+            rec = f.read(n)
+            if len(rec) < n or zlib.crc32(rec) != crc:
+                scan.reason = "CRC mismatch"
+                break
+            pos += _WAL_FRAME.size + n
+            yield rec
+    scan.torn_bytes = size - pos
+
+
 def read_wal(path: Path) -> WalScan:
-    """Every whole, CRC-checked record of a segment, in order; stops at the first torn or bad one."""
-    data = Path(path).read_bytes()
-    scan, pos = WalScan(), 0
-    while pos < len(data):
-        if pos + _WAL_FRAME.size > len(data):
-            scan.reason = "torn frame header"
-            break
-        n, crc = _WAL_FRAME.unpack_from(data, pos)
-        if n > MAX_WAL_RECORD or pos + _WAL_FRAME.size + n > len(data):
-            scan.reason = f"torn record ({n} bytes announced)"
-            break
-        rec = data[pos + _WAL_FRAME.size : pos + _WAL_FRAME.size + n]
-        if zlib.crc32(rec) != crc:
-            scan.reason = "CRC mismatch"
-            break
-        scan.records.append(rec)
-        pos += _WAL_FRAME.size + n
-    scan.torn_bytes = len(data) - pos
+    """Every whole, CRC-checked record of a segment as a list (see iter_wal)."""
+    scan = WalScan()
+    scan.records = list(iter_wal(path, scan))
     return scan
 
 
 # ---- a service's state directory ---------------------------------------------------------------------
 @dataclass
 class Restored:
-    """The outcome of `StateDir.restore`: what was loaded, what was refused, what the WAL added."""
+    """The outcome of `StateDir.restore`: the checkpoint loaded, what was refused, the WAL to replay."""
 
     generation: int  # of the checkpoint loaded; -1: none (the state starts fresh)
     meta: dict[str, Any] | None
     arrays: dict[str, np.ndarray] | None
     refused: list[tuple[str, str]]  # (file, reason) of checkpoints that failed verification
-    wal_records: list[bytes]
-    wal_torn_bytes: int
-    wal_segments: list[str]
+    segments: list[Path]  # WAL segments after the checkpoint, in order
     missing_wal: list[int]  # generations whose segment should exist but does not
+    wal_records: int = 0  # counted while records() runs
+    wal_torn_bytes: int = 0
+
+    def records(self) -> Iterator[bytes]:
+        """The WAL records after the checkpoint, segment by segment, streamed; torn tails cut, counted."""
+        for p in self.segments:
+            scan = WalScan()
+            for rec in iter_wal(p, scan):
+                self.wal_records += 1
+                yield rec
+            if scan.torn_bytes:
+                self.wal_torn_bytes += scan.torn_bytes
+                log.warning("%s: cut %d bytes at the end (%s)", p.name, scan.torn_bytes, scan.reason)
 
     def summary(self) -> dict[str, Any]:
         return {
             "generation": self.generation,
             "refused": [f"{Path(f).name}: {r}" for f, r in self.refused],
-            "wal_records": len(self.wal_records),
+            "wal_records": self.wal_records,
             "wal_torn_bytes": self.wal_torn_bytes,
-            "wal_segments": self.wal_segments,
+            "wal_segments": [p.name for p in self.segments],
             "missing_wal": self.missing_wal,
         }
 
@@ -272,7 +293,8 @@ class StateDir:
 
     # ---- start ---------------------------------------------------------------------------------------
     def restore(self) -> Restored:
-        """Load the newest good checkpoint and the WAL after it; then open a fresh segment for writing."""
+        """Load the newest good checkpoint and find the WAL after it (Restored.records() streams it); then
+        open a fresh segment for writing."""
         refused: list[tuple[str, str]] = []
         gen, meta, arrays = -1, None, None
         for g, p in reversed(self.files("ckpt").items()):
@@ -284,27 +306,19 @@ class StateDir:
                 refused.append((str(p), e.reason))
                 log.warning("refused checkpoint %s", e)
         wal_files = self.files("wal")
-        records: list[bytes] = []
-        torn = 0
         used, missing = [], []
         first = max(gen, 0)
         for g in range(first, max(wal_files, default=first - 1) + 1):
-            p = wal_files.get(g)
-            if p is None:
+            if g in wal_files:
+                used.append(wal_files[g])
+            else:
                 missing.append(g)
-                continue
-            scan = read_wal(p)
-            records.extend(scan.records)
-            used.append(p.name)
-            if scan.torn_bytes:
-                torn += scan.torn_bytes
-                log.warning("%s: cut %d bytes at the end (%s)", p.name, scan.torn_bytes, scan.reason)
         if gen < 0 and wal_files and min(wal_files) > 0:
             missing = sorted(set(missing) | set(range(0, min(wal_files))))
         # New writes go to a segment after everything found, so nothing on disk is appended to twice.
         self.generation = max([gen, *wal_files, *self.files("ckpt")], default=-1) + 1
         self._open_segment(self.generation)
-        return Restored(gen, meta, arrays, refused, records, torn, used, missing)
+        return Restored(gen, meta, arrays, refused, used, missing)
 
     def start_fresh(self) -> None:
         """Begin without restoring: the directory must hold no state of this stem (never overwrite)."""

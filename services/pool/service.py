@@ -57,7 +57,7 @@ class PoolService(Service):
             self.dedup = Dedup.from_state(r.meta["dedup"])
             self.counters.update(r.meta["counters"])
         eps = bad = 0
-        for tag, payload in iter_records(r.wal_records):
+        for tag, payload in iter_records(r.records()):
             try:
                 if tag != WAL_EPISODE:
                     raise WireError("wal.tag", f"unknown record tag {tag!r}")
@@ -69,6 +69,7 @@ class PoolService(Service):
             except (WireError, ValueError) as e:
                 bad += 1
                 self.log.error("restore: skipped a WAL record: %s", e)
+        self.durable.restored.update(r.summary())  # the WAL counts are known now
         self.durable.restored.update(wal_episodes=eps, wal_bad_records=bad, episodes=len(self.store))
         self.log.info("restored: %s", self.durable.restored)
 

@@ -108,7 +108,7 @@ class ReplayService(Service):
         else:
             self.demo_ids = self._preload_demos()
         frags = rows = eps = bad = 0  # what the WAL added
-        for tag, payload in iter_records(r.wal_records):
+        for tag, payload in iter_records(r.records()):
             try:
                 if tag == WAL_FRAGMENT:
                     frag = self.decode(payload, ExperienceFragment)
@@ -128,6 +128,7 @@ class ReplayService(Service):
         self.counters["fragments_inserted"] += frags
         self.counters["refreshes"] += eps
         st = self.shard.stats()
+        self.durable.restored.update(r.summary())  # the WAL counts are known now
         self.durable.restored.update(
             wal_fragments=frags, wal_fragment_rows=rows, wal_episodes=eps, wal_bad_records=bad,
             size=st["size"], agent_size=st["agent_size"], inserted_agent=st["inserted"]["agent"],

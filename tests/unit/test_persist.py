@@ -105,7 +105,7 @@ def test_restore_is_checkpoint_plus_the_wal_after_it(tmp_path: Path) -> None:
     s.close()  # as after kill -9: nothing more is written
     r = StateDir(tmp_path, "replay-0").restore()
     assert r.generation == 1 and r.meta == {"upto": 5} and r.refused == []
-    assert r.wal_records == after and r.missing_wal == []
+    assert list(r.records()) == after and r.missing_wal == []
 
 
 def test_a_corrupt_newest_checkpoint_falls_back_to_the_previous_and_its_wal(tmp_path: Path) -> None:
@@ -121,7 +121,7 @@ def test_a_corrupt_newest_checkpoint_falls_back_to_the_previous_and_its_wal(tmp_
     r = StateDir(tmp_path, "pool-0").restore()
     assert r.generation == 1 and r.meta == {"upto": 2}
     assert [Path(f).name for f, _ in r.refused] == [newest.name] and "truncated" in r.refused[0][1]
-    assert r.wal_records == between + after  # nothing acknowledged after the good checkpoint is lost
+    assert list(r.records()) == between + after  # nothing acknowledged after the good checkpoint is lost
 
 
 def test_no_checkpoint_yet_replays_the_whole_wal_and_restarts_chain(tmp_path: Path) -> None:
@@ -131,11 +131,11 @@ def test_no_checkpoint_yet_replays_the_whole_wal_and_restarts_chain(tmp_path: Pa
     s.close()
     s2 = StateDir(tmp_path, "replay-1")
     r = s2.restore()
-    assert r.generation == -1 and r.meta is None and r.wal_records == first
+    assert r.generation == -1 and r.meta is None and list(r.records()) == first
     second = _fill(s2, 3, 2)  # a second life writes a new segment, never appends to the old one
     s2.close()
     r = StateDir(tmp_path, "replay-1").restore()
-    assert r.wal_records == first + second and len(r.wal_segments) == 2
+    assert list(r.records()) == first + second and len(r.segments) == 2
 
 
 def test_old_checkpoints_and_their_wal_are_pruned(tmp_path: Path) -> None:
@@ -169,4 +169,4 @@ def test_a_failed_checkpoint_write_is_counted_and_the_wal_kept(tmp_path: Path) -
     s.checkpoint({"x": 1}, _arrays(), wait=True)
     s.close()
     assert s.checkpoint_errors == 1 and s.checkpoints_written == 0
-    assert StateDir(tmp_path, "replay-0").restore().wal_records == recs
+    assert list(StateDir(tmp_path, "replay-0").restore().records()) == recs
