@@ -14,7 +14,10 @@ from typing import Any
 import numpy as np
 
 from shared.config import RunConfig
+from shared.messages import CheckpointInfo, CheckpointRequest, Message
 from shared.persist import Restored, StateDir, tagged
+from shared.service import Service
+from shared.wire import WireError
 
 Snapshot = Callable[[], tuple[dict[str, Any], dict[str, np.ndarray]]]
 
@@ -90,3 +93,31 @@ class Durability:
 
     def close(self) -> None:
         self.dir.close()
+
+
+class DurableService(Service):
+    """A service with a Durability (`self.durable`, None when persist.enabled is false): answers the
+    checkpoint query, checkpoints at stop, closes its state directory."""
+
+    durable: Durability | None = None
+
+    def on_checkpoint(self, payload: bytes, query: Any) -> Message:
+        self.decode(payload, CheckpointRequest)
+        if self.durable is None:
+            raise WireError("persist.enabled", "persistence is off in this run")
+        self.durable.checkpoint(wait=True)
+        return CheckpointInfo(**self.durable.dir.last_checkpoint)
+
+    def durable_tick(self) -> bool:
+        return self.durable.tick(time.monotonic()) if self.durable is not None else False
+
+    def finish(self) -> None:
+        if self.durable is not None:
+            self.durable.checkpoint(wait=True)
+
+    def close(self) -> None:
+        try:
+            super().close()
+        finally:
+            if self.durable is not None:
+                self.durable.close()

@@ -2,21 +2,19 @@
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 from services.pool.store import EpisodeStore
 from shared.bus import Dedup
-from shared.durable import Durability
-from shared.messages import CheckpointInfo, CheckpointRequest, Empty, EpisodeRecord, EpisodeRequest, Message
+from shared.durable import Durability, DurableService
+from shared.messages import Empty, EpisodeRecord, EpisodeRequest, Message
 from shared.persist import iter_records
-from shared.service import Service
 from shared.wire import WireError
 
 WAL_EPISODE = b"E"
 
 
-class PoolService(Service):
+class PoolService(DurableService):
     role = "pool"
 
     def __init__(self, cfg: Any, spec: Any, instance: str = "0", restore: bool = False):
@@ -32,6 +30,9 @@ class PoolService(Service):
         restored = self.durable.start(restore) if self.durable is not None else None
         if restored is not None:
             self._restore(restored)
+
+    def tick(self) -> bool:
+        return self.durable_tick()
 
     def setup(self) -> None:
         self.subscribe(self.keys.pool_episodes, "episode")
@@ -72,27 +73,6 @@ class PoolService(Service):
         self.durable.restored.update(r.summary())  # the WAL counts are known now
         self.durable.restored.update(wal_episodes=eps, wal_bad_records=bad, episodes=len(self.store))
         self.log.info("restored: %s", self.durable.restored)
-
-    def on_checkpoint(self, payload: bytes, query: Any) -> Message:
-        self.decode(payload, CheckpointRequest)
-        if self.durable is None:
-            raise WireError("persist.enabled", "persistence is off in this run")
-        self.durable.checkpoint(wait=True)
-        return CheckpointInfo(**self.durable.dir.last_checkpoint)
-
-    def tick(self) -> bool:
-        return self.durable.tick(time.monotonic()) if self.durable is not None else False
-
-    def finish(self) -> None:
-        if self.durable is not None:
-            self.durable.checkpoint(wait=True)
-
-    def close(self) -> None:
-        try:
-            super().close()
-        finally:
-            if self.durable is not None:
-                self.durable.close()
 
     # ---- episodes ----------------------------------------------------------------------------------
     def on_episode(self, payload: bytes) -> None:

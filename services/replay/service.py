@@ -13,10 +13,8 @@ from services.replay.rate import RateLimiter
 from services.replay.structures import demos_for_shard
 from shared.bus import Dedup, payload_bytes
 from shared.config import RunConfig
-from shared.durable import Durability
+from shared.durable import Durability, DurableService
 from shared.messages import (
-    CheckpointInfo,
-    CheckpointRequest,
     Empty,
     EpisodeRecord,
     EpisodeRequest,
@@ -28,7 +26,6 @@ from shared.messages import (
     SampleRequest,
 )
 from shared.persist import iter_records
-from shared.service import Service
 from shared.spec import human_demos
 from shared.transitions import SOURCE_POOL
 from shared.wire import WireError
@@ -50,7 +47,7 @@ def rate_limiter(cfg: RunConfig) -> RateLimiter | None:
     )
 
 
-class ReplayService(Service):
+class ReplayService(DurableService):
     role = "replay"
 
     def __init__(self, cfg: RunConfig, spec: RunSpec, shard_id: int, restore: bool = False):
@@ -136,24 +133,6 @@ class ReplayService(Service):
         )  # fmt: skip
         self.log.info("restored: %s", self.durable.restored)
 
-    def on_checkpoint(self, payload: bytes, query: zenoh.Query) -> Message:
-        self.decode(payload, CheckpointRequest)
-        if self.durable is None:
-            raise WireError("persist.enabled", "persistence is off in this run")
-        self.durable.checkpoint(wait=True)
-        return CheckpointInfo(**self.durable.dir.last_checkpoint)
-
-    def finish(self) -> None:
-        if self.durable is not None:
-            self.durable.checkpoint(wait=True)
-
-    def close(self) -> None:
-        try:
-            super().close()
-        finally:
-            if self.durable is not None:
-                self.durable.close()
-
     def _preload_demos(self) -> list[int]:
         r = self.cfg.replay
         if r.structure == "none":
@@ -238,7 +217,7 @@ class ReplayService(Service):
 
     # ---- DER refresh from the pool -----------------------------------------------------------------
     def tick(self) -> bool:
-        worked = self.durable.tick(time.monotonic()) if self.durable is not None else False
+        worked = self.durable_tick()
         return self._maybe_refresh() or worked
 
     def _maybe_refresh(self) -> bool:
