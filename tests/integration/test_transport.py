@@ -137,8 +137,8 @@ def test_unserved_key_is_resent_then_dropped(bus: Bus) -> None:
         wait_for(lambda: (sender.poll(), sender.counts["dropped"] == 1)[1], 5.0, what="message dropped")
         c = sender.counts
         assert c == {
-            "sent": 1, "acked": 0, "rejected": 0, "resent": 2, "moved": 0, "dropped": 1, "bad_acks": 0,
-            "duplicate_stores": 0,
+            "sent": 1, "acked": 0, "rejected": 0, "resent": 2, "moved": 0, "deferred": 0, "dropped": 1,
+            "bad_acks": 0, "duplicate_stores": 0,
         }, c  # fmt: skip
         assert sender.in_flight == 0
     finally:
