@@ -7,6 +7,7 @@ docs/protocol.md lists which key carries which message.
 
 from __future__ import annotations
 
+import functools
 import re
 from dataclasses import dataclass
 from typing import Annotated, Any, ClassVar
@@ -20,6 +21,7 @@ from shared.wire import (
     WireError,
     decode_array,
     decode_envelope,
+    dtype_name,
     encode,
     encode_array,
 )
@@ -59,28 +61,52 @@ class RunSpec:
 
 
 def _check_shape(a: np.ndarray, field: str, shape: tuple[int, ...], dtype: str) -> None:
-    if a.dtype.name != dtype:
-        raise WireError(field, f"dtype {a.dtype.name} != expected {dtype}")
+    name = dtype_name(a.dtype)
+    if name != dtype:
+        raise WireError(field, f"dtype {name} != expected {dtype}")
     if tuple(a.shape) != shape:
         raise WireError(field, f"shape {tuple(a.shape)} != expected {shape}")
 
 
 def _check_finite(a: np.ndarray, field: str) -> None:
-    if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+    if a.dtype.kind == "f" and not np.isfinite(a).all():  # the method: np.all() adds ~5 us of Python
         bad = int(np.size(a) - np.count_nonzero(np.isfinite(a)))
         raise WireError(field, f"{bad} non-finite values (NaN or inf)")
 
 
+_COLUMN_KEYS = frozenset(COLUMNS)
+_column_shapes = functools.lru_cache(maxsize=64)(column_shapes)
+
+
+def _raise_first_non_finite(checked: list[tuple[str, np.ndarray]], field: str) -> None:
+    for name, a in checked:
+        _check_finite(a, f"{field}.{name}")
+
+
 def check_columns(columns: dict[str, np.ndarray], spec: RunSpec, field: str = "columns") -> int:
-    """Validate transition columns against the spec; returns the row count."""
-    if set(columns) != set(COLUMNS):
+    """Validate transition columns against the spec; returns the row count.
+
+    Column by column, each one's dtype and shape, then that it is finite; the first failure is raised.
+    The finiteness of all six is checked in one numpy pass once every shape is known to be right (per
+    column it cost ~3 us of call overhead each); which column failed is worked out only on failure, so
+    the error is the one the column-by-column order gives.
+    """
+    if columns.keys() != _COLUMN_KEYS:
         raise WireError(field, f"keys {sorted(columns)} != expected {sorted(COLUMNS)}")
     rows = columns["reward"].shape[0] if columns["reward"].ndim == 1 else -1
     if not 1 <= rows <= spec.max_fragment_rows:
         raise WireError(f"{field}.reward", f"{rows} rows, allowed 1..{spec.max_fragment_rows}")
-    for name, tail in column_shapes(spec.obs_dim, spec.act_dim).items():
-        _check_shape(columns[name], f"{field}.{name}", (rows, *tail), "float32")
-        _check_finite(columns[name], f"{field}.{name}")
+    checked: list[tuple[str, np.ndarray]] = []
+    for name, tail in _column_shapes(spec.obs_dim, spec.act_dim).items():
+        a = columns[name]
+        try:
+            _check_shape(a, f"{field}.{name}", (rows, *tail), "float32")
+        except WireError:
+            _raise_first_non_finite(checked, field)  # an earlier column's NaN comes first
+            raise
+        checked.append((name, a))
+    if not np.isfinite(np.concatenate([a.reshape(-1) for _, a in checked])).all():
+        _raise_first_non_finite(checked, field)
     return rows
 
 
@@ -273,6 +299,12 @@ class SampleRequest(Message):
             )
 
 
+@functools.lru_cache(maxsize=64)
+def _batch_spec(spec: RunSpec) -> RunSpec:
+    """A batch's columns are checked as a fragment of up to max_sample_batch rows."""
+    return RunSpec(spec.obs_dim, spec.act_dim, spec.max_sample_batch)
+
+
 class SampleBatch(Message):
     """A shard's reply: transitions with their slots, uids, IS weights and sources."""
 
@@ -285,7 +317,7 @@ class SampleBatch(Message):
     columns: Columns
 
     def check(self, spec: RunSpec) -> None:
-        rows = check_columns(self.columns, RunSpec(spec.obs_dim, spec.act_dim, spec.max_sample_batch))
+        rows = check_columns(self.columns, _batch_spec(spec))
         _check_shape(self.indices, "sample_batch.indices", (rows,), "int64")
         _check_shape(self.uids, "sample_batch.uids", (rows,), "int64")
         _check_shape(self.weights, "sample_batch.weights", (rows,), "float32")

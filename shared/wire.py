@@ -16,6 +16,17 @@ import numpy as np
 WIRE_VERSION = 2
 DEFAULT_MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
 ALLOWED_DTYPES = ("float32", "float64", "int64", "int32", "uint8", "bool")
+# Native dtype objects by name and back: `np.dtype(name)` and `dtype.name` are Python-level in numpy and
+# cost more than the rest of a small array's codec (decoding a 50-row fragment took 3x as long with them).
+_DTYPES = {name: np.dtype(name) for name in ALLOWED_DTYPES}
+_NAMES = {dt: name for name, dt in _DTYPES.items()}
+_ARRAY_KEYS = frozenset(("dtype", "shape", "data"))
+
+
+def dtype_name(dt: np.dtype) -> str:
+    """`dt.name`, looked up for the native allowed dtypes (any other dtype falls back to `dt.name`)."""
+    name = _NAMES.get(dt)
+    return dt.name if name is None else name
 
 
 class WireError(ValueError):
@@ -30,24 +41,30 @@ class WireError(ValueError):
 def encode_array(a: np.ndarray) -> dict[str, Any]:
     """Column codec: dtype name, shape and the raw C-order bytes."""
     a = np.ascontiguousarray(a)
-    if a.dtype.name not in ALLOWED_DTYPES:
-        raise WireError("array.dtype", f"{a.dtype.name} not in {ALLOWED_DTYPES}")
-    return {"dtype": a.dtype.name, "shape": list(a.shape), "data": a.tobytes()}
+    name = dtype_name(a.dtype)
+    if name not in ALLOWED_DTYPES:
+        raise WireError("array.dtype", f"{name} not in {ALLOWED_DTYPES}")
+    return {"dtype": name, "shape": list(a.shape), "data": a.tobytes()}
 
 
 def decode_array(obj: Any, field: str) -> np.ndarray:
     """Inverse of encode_array, validating dtype, shape and byte length."""
-    if not isinstance(obj, dict) or set(obj) != {"dtype", "shape", "data"}:
+    if not isinstance(obj, dict) or obj.keys() != _ARRAY_KEYS:
         raise WireError(field, "expected an array {dtype, shape, data}")
     dtype, shape, data = obj["dtype"], obj["shape"], obj["data"]
     if dtype not in ALLOWED_DTYPES:
         raise WireError(f"{field}.dtype", f"{dtype!r} not in {ALLOWED_DTYPES}")
-    if not isinstance(shape, list) or not all(isinstance(s, int) and 0 <= s < 2**31 for s in shape):
+    if not isinstance(shape, list):
         raise WireError(f"{field}.shape", f"{shape!r} is not a list of non-negative ints")
+    count = 1  # exact (Python ints): a product cannot wrap round to a plausible byte count
+    for s in shape:
+        if not isinstance(s, int) or not 0 <= s < 2**31:
+            raise WireError(f"{field}.shape", f"{shape!r} is not a list of non-negative ints")
+        count *= s
     if not isinstance(data, bytes):
         raise WireError(f"{field}.data", "expected bytes")
-    dt = np.dtype(dtype)
-    expected = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+    dt = _DTYPES[dtype]
+    expected = count * dt.itemsize
     if expected != len(data):
         raise WireError(f"{field}.data", f"{len(data)} bytes, shape {shape} of {dtype} needs {expected}")
     # Copy so the array owns writable memory independent of the payload buffer.
