@@ -64,9 +64,19 @@ def _weights_only(net: nn.Module) -> list[nn.Parameter]:
     return [p for name, p in net.named_parameters() if not name.endswith("bias")]
 
 
-def _l2(weights: list[nn.Parameter]) -> torch.Tensor:
-    """sum(w**2) / 2, i.e. tf.nn.l2_loss summed over the given tensors."""
-    return 0.5 * sum(w.pow(2).sum() for w in weights)
+def _l2_value(weights: list[nn.Parameter]) -> torch.Tensor:
+    """sum(w**2) / 2, i.e. tf.nn.l2_loss summed over the given tensors: a 0-d tensor outside autograd
+    (taken before the optimiser step changes the weights in place; read with the other metrics)."""
+    with torch.no_grad():
+        flat = torch.cat([w.view(-1) for w in weights])  # 3 ops whatever the depth
+        return 0.5 * torch.vdot(flat, flat)
+
+
+def _raise_non_finite(arrays: dict[str, np.ndarray]) -> None:
+    """Names the first column holding a NaN or inf, if any."""
+    for key, arr in arrays.items():
+        if not np.isfinite(arr).all():
+            raise ValueError(f"batch: column {key!r} contains non-finite values")
 
 
 class DDPG:
@@ -108,27 +118,51 @@ class DDPG:
             "next_obs": (rows, self.obs_dim),
             "action": (rows, self.act_dim),
         }
-        out: dict[str, torch.Tensor] = {}
+        arrays: dict[str, np.ndarray] = {}
         for key in COLUMNS:
             arr = np.asarray(batch[key], dtype=np.float32)
             want = shapes.get(key, (rows,))
             if arr.shape != want:
+                _raise_non_finite(arrays)  # an earlier column's NaN is named first, as column by column
                 raise ValueError(f"batch: column {key!r} has shape {arr.shape}, expected {want}")
-            if not np.all(np.isfinite(arr)):
-                raise ValueError(f"batch: column {key!r} contains non-finite values")
-            out[key] = torch.from_numpy(arr)
+            arrays[key] = arr
         w = np.asarray(weights, dtype=np.float32)
         if w.shape != (rows,):
+            _raise_non_finite(arrays)
             raise ValueError(f"weights: shape {w.shape}, expected {(rows,)}")
-        if not np.all(np.isfinite(w)) or np.any(w < 0):
+        # One finiteness pass over the six columns and the weights (a copy of ~37 KB for 256 rows costs
+        # less than seven isfinite + all pairs); what failed is worked out only when something did.
+        if not np.isfinite(np.concatenate([*(a.reshape(-1) for a in arrays.values()), w])).all():
+            _raise_non_finite(arrays)
             raise ValueError("weights: importance weights must be finite and >= 0")
+        if (w < 0).any():
+            raise ValueError("weights: importance weights must be finite and >= 0")
+        out = {k: torch.from_numpy(a) for k, a in arrays.items()}
         out["weights"] = torch.from_numpy(w)
         return out
 
-    def _step(self, opt: torch.optim.Optimizer, params: list[nn.Parameter], loss: torch.Tensor) -> None:
-        opt.zero_grad(set_to_none=True)
+    def _step(
+        self,
+        opt: torch.optim.Optimizer,
+        params: list[nn.Parameter],
+        loss: torch.Tensor,
+        l2_weights: list[nn.Parameter],
+    ) -> None:
+        for p in params:  # opt.zero_grad(set_to_none=True) without its profiler hooks and loops (~12 us)
+            p.grad = None
         # inputs= keeps the actor loss from writing (and paying for) gradients of the critic's weights.
         loss.backward(inputs=params)
+        l2 = self.cfg.l2_reg
+        if l2 > 0:
+            # The gradient of l2 * sum(w**2) / 2 is l2 * w, added straight to each weight's gradient
+            # (before clipping, as when it was a term of the loss): the same maths, to float32 rounding,
+            # without the penalty's autograd graph (a pow, sum and add per matrix, and their backward).
+            with torch.no_grad():
+                for w in l2_weights:
+                    if w.grad is None:  # no data gradient reached it: the penalty's alone
+                        w.grad = l2 * w
+                    else:
+                        w.grad.add_(w, alpha=l2)
         if self.cfg.grad_clip is not None:
             nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
         opt.step()
@@ -151,15 +185,20 @@ class DDPG:
         q = self.critic(t["obs"], t["action"])
         td = q - y
         huber = F.huber_loss(q, y, reduction="none", delta=cfg.huber_delta)
-        critic_loss = cfg.critic_loss_coeff * (t["weights"] * huber).mean() + cfg.l2_reg * _l2(
-            self._critic_l2
-        )
-        self._step(self.critic_opt, self._critic_params, critic_loss)
+        # Each loss is its data term (differentiated) plus l2_reg * sum(w**2) / 2 over the net's weight
+        # matrices, whose gradient _step adds directly; the penalty's value is taken before the step.
+        critic_data_loss = (t["weights"] * huber).mean()
+        if cfg.critic_loss_coeff != 1.0:
+            critic_data_loss = cfg.critic_loss_coeff * critic_data_loss
+        zero = torch.zeros(())
+        critic_l2 = _l2_value(self._critic_l2) if cfg.l2_reg > 0 else zero
+        self._step(self.critic_opt, self._critic_params, critic_data_loss, self._critic_l2)
 
         # The actor is trained against the just-updated critic (one step each, critic first).
         q_pi = self.critic(t["obs"], self.actor(t["obs"]))
-        actor_loss = -cfg.actor_loss_coeff * q_pi.mean() + cfg.l2_reg * _l2(self._actor_l2)
-        self._step(self.actor_opt, self._actor_params, actor_loss)
+        actor_data_loss = -cfg.actor_loss_coeff * q_pi.mean()
+        actor_l2 = _l2_value(self._actor_l2) if cfg.l2_reg > 0 else zero
+        self._step(self.actor_opt, self._actor_params, actor_data_loss, self._actor_l2)
 
         rows = int(td.shape[0])
         before = self.samples_trained // cfg.target_update_samples
@@ -167,11 +206,15 @@ class DDPG:
         self.updates += 1
         if self.samples_trained // cfg.target_update_samples > before:
             self.update_targets()
-        td_abs = td.detach().abs().numpy().astype(np.float32)
+        td_abs = td.detach().abs().numpy()  # a fresh float32 tensor's memory: no copy needed
+        with torch.no_grad():  # every scalar metric in one read, not one .item() each
+            c_data, c_l2, a_data, a_l2, mean_q = torch.stack(
+                [critic_data_loss, critic_l2, actor_data_loss, actor_l2, q.mean()]
+            ).tolist()
         metrics = {
-            "critic_loss": float(critic_loss.detach()),
-            "actor_loss": float(actor_loss.detach()),
-            "mean_q": float(q.detach().mean()),
+            "critic_loss": c_data + cfg.l2_reg * c_l2,
+            "actor_loss": a_data + cfg.l2_reg * a_l2,
+            "mean_q": mean_q,
             "td_abs_mean": float(td_abs.mean()),
             "samples_trained": float(self.samples_trained),
             "target_updates": float(self.target_updates),
