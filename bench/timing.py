@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import statistics
 import time
 from collections.abc import Callable
@@ -36,3 +37,40 @@ def interleaved_median_rates(
         for name, fn in fns.items():
             rates[name].append(rate(fn, reps))
     return {name: statistics.median(r) for name, r in rates.items()}
+
+
+def interleaved_median_round_rates(
+    rounds_fns: dict[str, Callable[[], float]], rounds: int = 5, warmup: int = 0
+) -> dict[str, tuple[float, list[float]]]:
+    """Like interleaved_median_rates, for contenders whose one call is a whole timed round that returns
+    its own rate (units/s), e.g. a stream that is only done once every message is acknowledged.
+
+    Returns each contender's (median, every round's rate), the rounds taken in turn after `warmup`
+    untimed rounds of each.
+    """
+    for fn in rounds_fns.values():
+        for _ in range(warmup):
+            fn()
+    rates: dict[str, list[float]] = {name: [] for name in rounds_fns}
+    for _ in range(rounds):
+        for name, fn in rounds_fns.items():
+            rates[name].append(fn())
+    return {name: (statistics.median(r), r) for name, r in rates.items()}
+
+
+def bench_line(name: str, ours: float, baseline: float, unit: str, digits: int = 0) -> str:
+    """The one line every bench prints per figure."""
+    return (
+        f"bench {name}: ours={ours:.{digits}f} baseline={baseline:.{digits}f} "
+        f"ratio={ours / baseline:.3f} unit={unit}"
+    )
+
+
+def proc_cpu_s(pid: int) -> float:
+    """User + system CPU seconds a process has used so far, all its threads (Linux /proc; 0.0 elsewhere)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime

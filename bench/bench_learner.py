@@ -1,0 +1,409 @@
+"""Learner speed: our DDPG.update against a bare hand-written torch DDPG step, the same nets, one thread.
+
+1. learner_update256: `DDPG.update` (services/learner/ddpg.py) called in a loop on pre-made numpy
+   batches of 256 (obs 13, act 6, 64x64 MLPs from shared/nets.py), against a minimal torch step on
+   pre-made tensors: target Q without grad, critic Huber loss with IS weights, Adam step, actor loss
+   -mean(Q(s, pi(s))), Adam step; no validation, no L2, no target-copy bookkeeping, no metrics, no
+   priorities out. The bare loop's Adam is the fastest of torch's CPU implementations (for-loop,
+   foreach, fused), measured here first.
+2. learner_service256 (`--service`): the LearnerService end to end in a spawned process, fed over Zenoh
+   by real ReplayService shard processes filled past learning_starts, ddpg.updates/s over a fixed window
+   (read from its stats over the wire) against the same bare loop, and a cProfile breakdown of the
+   learner process (update, decoding replies, normalising, sending priorities, waiting).
+
+Each figure is the median of ROUNDS rounds taken in turn with its baseline (bench/timing.py); for the
+service, a window of it and a round of the bare loop (the learner paused with SIGSTOP, so the shards
+are idle too) alternate. Comment lines (#) give every round, the CPU each process used (from /proc) and
+the profile.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import cProfile
+import multiprocessing as mp
+import os
+import pstats
+import shutil
+import signal
+import socket
+import statistics
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+from timing import bench_line, interleaved_median_rates, proc_cpu_s
+from torch.nn import functional as F
+
+from services.learner.ddpg import DDPG, DDPGConfig
+from shared.nets import Actor, Critic
+
+OBS, ACT, HIDDEN, BATCH = 13, 6, (64, 64), 256
+ROUNDS, REPS, N_BATCHES = 7, 200, 16
+
+
+def make_batches(n: int, rows: int, seed: int = 0) -> list[tuple[dict[str, np.ndarray], np.ndarray]]:
+    """Normalised-looking float32 batches with IS weights, as the learner hands DDPG.update."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        b = {
+            "obs": rng.standard_normal((rows, OBS)),
+            "action": rng.uniform(-1, 1, (rows, ACT)),
+            "reward": rng.standard_normal(rows),
+            "next_obs": rng.standard_normal((rows, OBS)),
+            "done": (rng.random(rows) < 0.02).astype(np.float64),
+            "discount": np.full(rows, 0.99**3),
+        }
+        out.append(
+            ({k: v.astype(np.float32) for k, v in b.items()}, rng.uniform(0.2, 1, rows).astype(np.float32))
+        )
+    return out
+
+
+class BareDDPG:
+    """The minimal torch DDPG step: the same nets and learning rates, nothing else."""
+
+    def __init__(self, adam: dict[str, bool], seed: int = 0, hidden: tuple[int, ...] = HIDDEN):
+        torch.manual_seed(seed)
+        self.actor, self.critic = Actor(OBS, ACT, hidden), Critic(OBS, ACT, hidden)
+        self.actor_t = copy.deepcopy(self.actor).requires_grad_(False)
+        self.critic_t = copy.deepcopy(self.critic).requires_grad_(False)
+        self.aopt = torch.optim.Adam(self.actor.parameters(), lr=1e-3, **adam)
+        self.copt = torch.optim.Adam(self.critic.parameters(), lr=1e-3, **adam)
+
+    def step(self, t: dict[str, torch.Tensor]) -> None:
+        with torch.no_grad():
+            q_next = self.critic_t(t["next_obs"], self.actor_t(t["next_obs"]))
+            y = t["reward"] + t["discount"] * (1.0 - t["done"]) * q_next
+        q = self.critic(t["obs"], t["action"])
+        critic_loss = (t["weights"] * F.huber_loss(q, y, reduction="none", delta=1.0)).mean()
+        self.copt.zero_grad()
+        critic_loss.backward()
+        self.copt.step()
+        actor_loss = -0.1 * self.critic(t["obs"], self.actor(t["obs"])).mean()
+        self.aopt.zero_grad()
+        actor_loss.backward()
+        self.aopt.step()
+
+
+def as_tensors(batches: list[tuple[dict[str, np.ndarray], np.ndarray]]) -> list[dict[str, torch.Tensor]]:
+    return [
+        {**{k: torch.from_numpy(v) for k, v in b.items()}, "weights": torch.from_numpy(w)} for b, w in batches
+    ]
+
+
+def cycle(fn: Callable[[Any], object], items: list[Any]) -> Callable[[], None]:
+    """A no-argument call that applies fn to the next item, round robin."""
+    it = [0]
+
+    def call() -> None:
+        i = it[0]
+        it[0] = (i + 1) % len(items)
+        fn(items[i])
+
+    return call
+
+
+ADAMS = {"for-loop": {"foreach": False}, "foreach": {"foreach": True}, "fused": {"fused": True}}
+
+
+def fastest_bare(tensors: list[dict[str, torch.Tensor]], rounds: int) -> tuple[str, dict[str, float]]:
+    bares = {name: BareDDPG(kw) for name, kw in ADAMS.items()}
+    rates = interleaved_median_rates(
+        {name: cycle(b.step, tensors) for name, b in bares.items()}, reps=REPS // 2, rounds=rounds, warmup=20
+    )
+    return max(rates, key=rates.get), rates
+
+
+def update_bench(rounds: int) -> None:
+    torch.set_num_threads(1)
+    batches = make_batches(N_BATCHES, BATCH)
+    tensors = as_tensors(batches)
+    adam, adam_rates = fastest_bare(tensors, max(3, rounds // 2))
+    print(
+        f"# bare loop Adam variants (updates/s): {', '.join(f'{k} {v:.0f}' for k, v in adam_rates.items())}"
+    )
+    ours = DDPG(OBS, ACT, DDPGConfig(hidden=HIDDEN), seed=0)
+    bare = BareDDPG(ADAMS[adam])
+    rates = interleaved_median_rates(
+        {"ours": cycle(lambda b: ours.update(*b), batches), "bare": cycle(bare.step, tensors)},
+        reps=REPS, rounds=rounds, warmup=20,
+    )  # fmt: skip
+    print(bench_line("learner_update256", rates["ours"], rates["bare"], "updates/s"))
+
+
+# ---- the LearnerService end to end ------------------------------------------------------------------
+WINDOW_S = 6.0  # one timed window of the service
+LEARNING_STARTS = 20_000
+FILL_ROWS = 30_000  # over the shards, before the learner may start
+FRAG = 50
+# Where the learner's time goes: each category is the cumulative time of these functions (by file and
+# name) inside the profiled window, as a share of the main loop's (Service.run) time in that window.
+CATEGORIES = {
+    "update (DDPG.update)": [("ddpg.py", "update")],
+    "decoding replies (reply_message)": [("service.py", "reply_message")],
+    "normalising (RunningMeanStd.normalize)": [("normalize.py", "normalize")],
+    "sending priorities (_send_priorities)": [("service.py", "_send_priorities")],
+    "publishing weights (_publish_weights)": [("service.py", "_publish_weights")],
+    "requesting batches (_request_batch, mostly inside session.get)": [("service.py", "_request_batch")],
+    "waiting for replies (Inbox.get)": [("bus.py", "get")],
+}
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def local_stop(stop: Any) -> threading.Event:
+    """A threading.Event set when the multiprocessing `stop` is: a service checks its stop event on every
+    loop, and a multiprocessing Event's is_set() takes a cross-process lock (~40 us under cProfile) where
+    the real CLIs use a threading.Event."""
+    local = threading.Event()
+    threading.Thread(target=lambda: (stop.wait(), local.set()), daemon=True).start()
+    return local
+
+
+def _quiet_logs() -> None:
+    import logging
+
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+
+def serve_shard(overrides: list[str], shard_id: int, stop: Any) -> None:
+    _quiet_logs()
+    from services.replay.service import ReplayService
+    from shared.config import load_config
+    from shared.spec import run_spec
+
+    cfg = load_config(None, overrides)
+    ReplayService(cfg, run_spec(cfg), shard_id).run(local_stop(stop))
+
+
+def serve_learner(overrides: list[str], stop: Any, profile_path: str) -> None:
+    """The LearnerService; SIGUSR1 starts cProfile of its main thread, SIGUSR2 stops it and saves it."""
+    _quiet_logs()
+    from services.learner.service import LearnerService
+    from shared.config import load_config
+    from shared.spec import run_spec
+
+    cfg = load_config(None, overrides)
+    prof = cProfile.Profile()
+    began = [0.0, 0.0]
+
+    def start(*_: Any) -> None:
+        began[:] = [time.perf_counter(), time.thread_time()]
+        prof.enable()
+
+    def save(*_: Any) -> None:
+        prof.disable()
+        wall, cpu = time.perf_counter() - began[0], time.thread_time() - began[1]
+        prof.dump_stats(profile_path)
+        with open(profile_path + ".times", "w") as f:
+            f.write(f"{wall} {cpu}")
+
+    signal.signal(signal.SIGUSR1, start)
+    signal.signal(signal.SIGUSR2, save)
+    LearnerService(cfg, run_spec(cfg)).run(local_stop(stop))
+
+
+def _learner_stats(session: Any, keys: Any) -> dict[str, Any] | None:
+    from shared.bus import payload_bytes
+    from shared.messages import Stats, StatsRequest, decode_message
+
+    for r in session.get(keys.stats("learner", "0"), payload=StatsRequest().encode(), timeout=3.0):
+        if r.ok is not None:
+            msg = decode_message(payload_bytes(r.ok), (Stats,))
+            return msg.data
+    return None
+
+
+def _wait(pred: Any, timeout: float, what: str, procs: list[Any]) -> Any:
+    deadline = time.monotonic() + timeout
+    while True:
+        v = pred()
+        if v:
+            return v
+        if any(p.exitcode is not None for p in procs):
+            raise RuntimeError(f"a bench process exited while waiting for {what}")
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"timed out waiting for {what}")
+        time.sleep(0.2)
+
+
+def _fill(session: Any, keys: Any, shards: int, rows: int) -> None:
+    """FILL_ROWS transitions over the shards, acknowledged (as actor workers would send them)."""
+    from shared.bus import AckedSender
+    from shared.messages import ExperienceFragment
+
+    rng = np.random.default_rng(7)
+    sender = AckedSender(session, "filler", keys, timeout_s=5.0, max_unacked=64, max_attempts=10)
+    stop = threading.Event()
+    try:
+        for i in range(rows // FRAG):
+            cols = {
+                "obs": rng.standard_normal((FRAG, OBS)), "action": rng.uniform(-1, 1, (FRAG, ACT)),
+                "reward": rng.standard_normal(FRAG), "next_obs": rng.standard_normal((FRAG, OBS)),
+                "done": (rng.random(FRAG) < 0.02).astype(np.float64), "discount": np.full(FRAG, 0.99**3),
+            }  # fmt: skip
+            sender.wait_capacity(stop)
+            seq = sender.next_seq()
+            frag = ExperienceFragment(
+                sender="filler", incarnation=sender.incarnation, seq=seq, worker=0, policy_version=0,
+                columns={k: v.astype(np.float32) for k, v in cols.items()},
+            )  # fmt: skip
+            sender.send(seq, frag.encode(), keys.shard_insert(i % shards))
+            sender.poll()
+        if not sender.flush(120.0):
+            raise RuntimeError(f"fill: not all acknowledged: {sender.counts}")
+    finally:
+        sender.close()
+
+
+def _print_breakdown(path: str) -> None:
+    st = pstats.Stats(path)
+    cum: dict[tuple[str, str], float] = {}
+    calls: dict[tuple[str, str], int] = {}
+    for (file, _line, name), (_cc, nc, _tt, ct, _callers) in st.stats.items():
+        key = (os.path.basename(file), name)
+        if ct > cum.get(key, -1.0):
+            cum[key], calls[key] = ct, nc
+    with open(path + ".times") as f:
+        total, cpu = (float(x) for x in f.read().split())
+    print(
+        f"# learner main thread, profiled window of {total:.1f} s wall, {cpu:.1f} s of it on a CPU "
+        "(cProfile adds its own overhead):"
+    )
+    shown = 0.0
+    for label, fns in CATEGORIES.items():
+        t = sum(cum.get(f, 0.0) for f in fns)
+        n = sum(calls.get(f, 0) for f in fns)
+        shown += t
+        print(f"#   {label}: {100 * t / total:.1f}% ({n} calls, {1e3 * t / max(n, 1):.2f} ms each)")
+    rest = 100 * (total - shown) / total
+    print(f"#   the rest (dispatch, tick, stats, iteration closing, the loop): {rest:.1f}%")
+    print("# top functions by own time:")
+    st.sort_stats("tottime").print_stats(15)
+
+
+def service_bench(rounds: int, shards: int) -> None:
+    from shared.bus import open_session
+    from shared.config import load_config
+    from shared.keys import Keys
+
+    torch.set_num_threads(1)
+    tag = f"bl{os.getpid()}"
+    out = tempfile.mkdtemp(prefix="der-bench-learner-")
+    overrides = [
+        f"run_id={tag}", f"bus.hub=tcp/127.0.0.1:{_free_port()}", f"out_dir={out}",
+        f"replay.num_shards={shards}", "replay.capacity_total=200000", "der.enabled=false",
+        "persist.enabled=false", f"learner.train_batch_size={BATCH}",
+        f"learner.learning_starts={LEARNING_STARTS}",
+        "learner.hidden=[64,64]", "learner.torch_threads=1", "stop.success_rate=null",
+        "bus.lease_ms=10000",  # the learner is paused (SIGSTOP) during the bare loop's rounds
+    ]  # fmt: skip
+    cfg = load_config(None, overrides)
+    keys = Keys(cfg.run_id)
+    session = open_session(cfg.bus)  # first: holds the hub
+    ctx = mp.get_context("spawn")
+    stop = ctx.Event()
+    prof_path = os.path.join(out, "learner.prof")
+    procs = [
+        ctx.Process(target=serve_shard, args=(overrides, k, stop), name=f"shard-{k}") for k in range(shards)
+    ]
+    learner = ctx.Process(target=serve_learner, args=(overrides, stop, prof_path), name="learner")
+    batches = make_batches(N_BATCHES, BATCH, seed=3)
+    bare = BareDDPG(ADAMS["fused"])
+    bare_step = cycle(bare.step, as_tensors(batches))
+    for _ in range(20):
+        bare_step()
+    ours_r: list[float] = []
+    bare_r: list[float] = []
+    cpu: list[list[float]] = []  # per window: cores used by each process, learner CPU s, updates
+    try:
+        for p in procs:
+            p.start()
+        for k in range(shards):
+            key = keys.alive("replay", str(k))
+            _wait(lambda key=key: any(r.ok is not None for r in session.liveliness().get(key, timeout=1.0)),
+                  120, f"shard {k}", procs)  # fmt: skip
+        _fill(session, keys, shards, FILL_ROWS)
+        learner.start()
+        procs.append(learner)
+        _wait(lambda: (_learner_stats(session, keys) or {}).get("updates", 0) >= 100, 180, "training", procs)
+        for _ in range(rounds):
+            # the service over a window, everything running
+            a = _learner_stats(session, keys)
+            t0, c0 = time.monotonic(), [proc_cpu_s(p.pid) for p in procs]
+            time.sleep(WINDOW_S)
+            b = _learner_stats(session, keys)
+            t1, c1 = time.monotonic(), [proc_cpu_s(p.pid) for p in procs]
+            n = b["updates"] - a["updates"]
+            ours_r.append(n / (t1 - t0))
+            cpu.append([(y - x) / (t1 - t0) for x, y in zip(c0, c1, strict=True)] + [c1[-1] - c0[-1], n])
+            # the bare loop, the learner paused (so the shards are idle too)
+            os.kill(learner.pid, signal.SIGSTOP)
+            try:
+                n, t0 = 0, time.perf_counter()
+                while time.perf_counter() - t0 < 1.5:
+                    bare_step()
+                    n += 1
+                bare_r.append(n / (time.perf_counter() - t0))
+            finally:
+                os.kill(learner.pid, signal.SIGCONT)
+            time.sleep(1.0)  # its in-flight queries settle
+        o, bb = statistics.median(ours_r), statistics.median(bare_r)
+        print(bench_line(f"learner_service{BATCH}_{shards}shard", o, bb, "updates/s"))
+        print(f"#   service windows: {', '.join(f'{x:.0f}' for x in ours_r)}")
+        print(f"#   bare rounds: {', '.join(f'{x:.0f}' for x in bare_r)}")
+        use = [statistics.median(w[i] for w in cpu) for i in range(len(procs))]
+        per_update = statistics.median(1e6 * w[-2] / max(w[-1], 1) for w in cpu)
+        print(
+            f"#   CPU in use during the windows (cores, median): learner {use[-1]:.2f}, shards "
+            f"{', '.join(f'{u:.2f}' for u in use[:-1])}; learner CPU per update {per_update:.0f} us "
+            f"(the bare loop: {1e6 / statistics.median(bare_r):.0f} us)"
+        )
+        # one profiled window (cProfile slows it; not timed)
+        os.kill(learner.pid, signal.SIGUSR1)
+        time.sleep(WINDOW_S)
+        os.kill(learner.pid, signal.SIGUSR2)
+        _wait(lambda: os.path.exists(prof_path + ".times"), 30, "the learner's profile", procs)
+        time.sleep(0.5)
+        final = _learner_stats(session, keys)
+        print(f"# learner counters: { {k: v for k, v in final.items() if not isinstance(v, dict)} }")
+    finally:
+        stop.set()
+        for p in procs:
+            p.join(60)
+            if p.exitcode is None:
+                p.terminate()
+                p.join(10)
+        session.close()
+    try:
+        _print_breakdown(prof_path)
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rounds", type=int, default=ROUNDS)
+    ap.add_argument("--service", action="store_true", help="also the LearnerService end to end over Zenoh")
+    ap.add_argument("--shards", type=int, default=2, help="shard processes feeding the service")
+    ap.add_argument("--only-service", action="store_true", help="skip the update bench")
+    args = ap.parse_args()
+    if not args.only_service:
+        update_bench(args.rounds)
+    if args.service or args.only_service:
+        service_bench(args.rounds, args.shards)
+
+
+if __name__ == "__main__":
+    main()
