@@ -182,6 +182,15 @@ class Inbox:
         }
 
 
+def reply_handler(inbox: Inbox, tag: str, done_tag: str | None = None) -> zenoh.handlers.Callback:
+    """Handler of a query's replies: each goes into `inbox` under `tag`, then (a control item, never
+    dropped) `done_tag` when the query is over. `indirect=False`: the callback runs on Zenoh's own thread,
+    which is safe because it only enqueues; zenoh-python's default starts a Python thread per query
+    (1.4 ms per learner request against 0.1 ms, bench/bench_learner.py)."""
+    done = (lambda: inbox.put(done_tag, None, control=True)) if done_tag else None
+    return zenoh.handlers.Callback(lambda r: inbox.put(tag, r), done, indirect=False)
+
+
 def blocking_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     return session.declare_publisher(
         key,

@@ -15,7 +15,7 @@ import zenoh
 from services.learner.checkpoint import VersionLease, load_resume_state, save_checkpoint, write_summary
 from services.learner.ddpg import DDPG, DDPGConfig
 from services.learner.progress import IterationLog
-from shared.bus import LiveSet, blocking_publisher, payload_bytes
+from shared.bus import LiveSet, blocking_publisher, payload_bytes, reply_handler
 from shared.config import RunConfig, config_to_yaml
 from shared.messages import (
     Done,
@@ -186,9 +186,7 @@ class LearnerService(Service):
         inbox = self.inbox
         self.session.get(
             self.keys.shard_sample(shard),
-            handler=zenoh.handlers.Callback(
-                lambda r: inbox.put("batch", r), lambda: inbox.put("batch_done", None, control=True)
-            ),
+            handler=reply_handler(inbox, "batch", "batch_done"),
             payload=SampleRequest(batch_size=self.cfg.learner.train_batch_size).encode(),
             timeout=5.0,
         )
@@ -230,12 +228,12 @@ class LearnerService(Service):
         req = StatsRequest().encode()
         for shard in self.shards.members():
             self.session.get(
-                self.keys.stats("replay", shard), handler=lambda r: inbox.put("stats_reply", r), payload=req,
+                self.keys.stats("replay", shard), handler=reply_handler(inbox, "stats_reply"), payload=req,
                 timeout=2.0,
             )  # fmt: skip
         self.session.get(
             self.keys.stats("pool", "0"),
-            handler=lambda r: inbox.put("stats_reply", r),
+            handler=reply_handler(inbox, "stats_reply"),
             payload=req,
             timeout=2.0,
         )

@@ -11,7 +11,7 @@ from services.actor.rollout import nstep_episode
 from services.replay.buffer import RefreshSchedule, ReplayShard, warm_up
 from services.replay.rate import RateLimiter
 from services.replay.structures import demos_for_shard
-from shared.bus import Dedup, payload_bytes
+from shared.bus import Dedup, payload_bytes, reply_handler
 from shared.config import RunConfig
 from shared.durable import Durability, DurableService
 from shared.messages import (
@@ -233,9 +233,7 @@ class ReplayService(DurableService):
         inbox = self.inbox
         self.session.get(
             self.keys.pool_sample,
-            handler=zenoh.handlers.Callback(
-                lambda r: inbox.put("pool_reply", r), lambda: inbox.put("pool_done", None, control=True)
-            ),
+            handler=reply_handler(inbox, "pool_reply", "pool_done"),
             payload=EpisodeRequest().encode(),
             timeout=5.0,
         )
