@@ -129,12 +129,19 @@ class IterationLog:
             human += zone.get("human_demo", 0)
             pool += zone.get("pool_demo", 0)
         row["zone_human_total"], row["zone_pool_total"] = human, pool
-        # The ratio rate control holds (replay.samples_per_insert): trained samples per agent transition
-        # inserted, over the run; and how often the shards held either side back.
-        inserted = sum(
-            int(v.get("shard", {}).get("inserted", {}).get("agent", 0)) for v in shard_stats.values()
-        )
-        row["samples_per_insert"] = round(state["samples"] / inserted, 4) if inserted else ""
+        # Samples per agent transition inserted, and how often the shards held either side back. With rate
+        # control (replay.samples_per_insert) it is the ratio the shards hold: samples counted from each
+        # shard's min_size on; without, all trained samples over all inserted transitions.
+        rates = [v["rate"] for v in shard_stats.values() if isinstance(v.get("rate"), dict)]
+        if rates:
+            inserted = sum(max(int(r["inserted"]) - int(r["min_size"]), 0) for r in rates)
+            sampled = sum(int(r["sampled"]) for r in rates)
+        else:
+            inserted = sum(
+                int(v.get("shard", {}).get("inserted", {}).get("agent", 0)) for v in shard_stats.values()
+            )
+            sampled = state["samples"]
+        row["samples_per_insert"] = round(sampled / inserted, 4) if inserted else ""
         row["inserts_deferred"] = sum(int(v.get("inserts_deferred", 0)) for v in shard_stats.values())
         row["samples_refused"] = sum(int(v.get("samples_refused", 0)) for v in shard_stats.values())
         if self._csv is not None:

@@ -70,6 +70,7 @@ class RateLimiter:
         return {
             "samples_per_insert_target": self.spi,
             "samples_per_insert": round(self.sampled / max(self.inserted - self.min_size, 1), 4),
+            "min_size": self.min_size,
             "inserted": self.inserted,
             "sampled": self.sampled,
             "deferred_inserts": self.deferred_inserts,

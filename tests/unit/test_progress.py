@@ -54,3 +54,14 @@ def test_stop_rules(tmp_path, sets, episodes, elapsed, expect) -> None:
         log.add_episode(0.0, 10, ok)
     row = log.close(_state(), {}, {})
     assert log.stop_reason(row, elapsed) == expect
+
+
+def test_samples_per_insert_is_the_ratio_the_shards_hold_when_rate_control_is_on(tmp_path) -> None:
+    log = IterationLog(load_config(None, ["replay.num_shards=2"]), tmp_path / "p.csv")
+    rate = {"inserted": 1500, "min_size": 500, "sampled": 400}
+    shards = {k: {"shard": {"inserted": {"agent": 1500}}, "rate": rate, "samples_refused": 3} for k in (0, 1)}
+    row = log.close(_state(samples=99999), shards, {})
+    assert row["samples_per_insert"] == 0.4  # 800 counted samples over 2 x (1500 - 500) transitions
+    assert row["samples_refused"] == 6
+    plain = {k: {"shard": {"inserted": {"agent": 1000}}} for k in (0, 1)}
+    assert log.close(_state(samples=4000), plain, {})["samples_per_insert"] == 2.0  # rate control off
