@@ -4,6 +4,7 @@ workers that die, holds the actor's liveliness token and answers stats."""
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import threading
 import time
 from typing import Any
@@ -43,7 +44,7 @@ class ActorService(Service):
         else:
             w = self._ctx.Process(
                 target=worker_process_main,
-                args=(self.cfg.model_dump_json(), self.instance, i, stop, self.log_level),
+                args=(self.cfg.model_dump_json(), self.instance, i, stop, self.log_level, os.getpid()),
                 name=f"der-actor-{self.instance}-w{i}",
             )
         w.start()

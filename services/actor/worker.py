@@ -71,13 +71,16 @@ class Pacer:
 class ActorWorker:
     """The env loop of one worker; `run(stop)` until stopped, then flush and close."""
 
-    def __init__(self, cfg: RunConfig, actor_id: str, worker_index: int, in_process: bool = False):
+    def __init__(self, cfg: RunConfig, actor_id: str, worker_index: int, in_process: bool = False,
+                 parent_pid: int | None = None):  # fmt: skip
         self.cfg = cfg
         self.actor_id = actor_id
         self.worker_index = worker_index
         self.sender_id = f"{actor_id}.w{worker_index}"
         self.in_process = in_process  # a spawned worker process (watches its parent) rather than a thread
-        self._parent_pid = os.getppid()
+        # The actor's pid as the actor gave it: read here, getppid() would already be 1 (init) when the
+        # actor died while this process was still starting, and the orphan would never notice.
+        self._parent_pid = os.getppid() if parent_pid is None else parent_pid
         self.log = logging.getLogger(f"der.actor.{self.sender_id}")
         self.keys = Keys(cfg.run_id)
         self.spec = run_spec(cfg)
@@ -278,7 +281,8 @@ class ActorWorker:
             env.close()
 
 
-def worker_process_main(cfg_json: str, actor_id: str, worker_index: int, stop: Any, log_level: str) -> None:
+def worker_process_main(cfg_json: str, actor_id: str, worker_index: int, stop: Any, log_level: str,
+                        parent_pid: int | None = None) -> None:  # fmt: skip
     """Entry point of a spawned worker process."""
     import signal
 
@@ -288,7 +292,7 @@ def worker_process_main(cfg_json: str, actor_id: str, worker_index: int, stop: A
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides; it sets `stop`
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     cfg = RunConfig.model_validate_json(cfg_json)
-    ActorWorker(cfg, actor_id, worker_index, in_process=True).run(stop)
+    ActorWorker(cfg, actor_id, worker_index, in_process=True, parent_pid=parent_pid).run(stop)
 
 
 __all__ = ["ActorWorker", "worker_process_main"]
