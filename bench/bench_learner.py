@@ -27,7 +27,6 @@ import os
 import pstats
 import shutil
 import signal
-import socket
 import statistics
 import tempfile
 import threading
@@ -37,7 +36,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from timing import bench_line, interleaved_median_rates, proc_cpu_s
+from timing import bench_line, free_port, interleaved_median_rates, local_stop, proc_cpu_s, quiet_logs
 from torch.nn import functional as F
 
 from services.learner.ddpg import DDPG, DDPGConfig
@@ -156,29 +155,8 @@ CATEGORIES = {
 }
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def local_stop(stop: Any) -> threading.Event:
-    """A threading.Event set when the multiprocessing `stop` is: a service checks its stop event on every
-    loop, and a multiprocessing Event's is_set() takes a cross-process lock (~40 us under cProfile) where
-    the real CLIs use a threading.Event."""
-    local = threading.Event()
-    threading.Thread(target=lambda: (stop.wait(), local.set()), daemon=True).start()
-    return local
-
-
-def _quiet_logs() -> None:
-    import logging
-
-    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-
-
 def serve_shard(overrides: list[str], shard_id: int, stop: Any) -> None:
-    _quiet_logs()
+    quiet_logs()
     from services.replay.service import ReplayService
     from shared.config import load_config
     from shared.spec import run_spec
@@ -189,7 +167,7 @@ def serve_shard(overrides: list[str], shard_id: int, stop: Any) -> None:
 
 def serve_learner(overrides: list[str], stop: Any, profile_path: str) -> None:
     """The LearnerService; SIGUSR1 starts cProfile of its main thread, SIGUSR2 stops it and saves it."""
-    _quiet_logs()
+    quiet_logs()
     from services.learner.service import LearnerService
     from shared.config import load_config
     from shared.spec import run_spec
@@ -302,7 +280,7 @@ def service_bench(rounds: int, shards: int) -> None:
     tag = f"bl{os.getpid()}"
     out = tempfile.mkdtemp(prefix="der-bench-learner-")
     overrides = [
-        f"run_id={tag}", f"bus.hub=tcp/127.0.0.1:{_free_port()}", f"out_dir={out}",
+        f"run_id={tag}", f"bus.hub=tcp/127.0.0.1:{free_port()}", f"out_dir={out}",
         f"replay.num_shards={shards}", "replay.capacity_total=200000", "der.enabled=false",
         "persist.enabled=false", f"learner.train_batch_size={BATCH}",
         f"learner.learning_starts={LEARNING_STARTS}",

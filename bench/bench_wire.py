@@ -30,7 +30,6 @@ import os
 import pstats
 import queue
 import shutil
-import socket
 import tempfile
 import threading
 import time
@@ -38,7 +37,16 @@ from typing import Any
 
 import msgpack
 import numpy as np
-from timing import bench_line, interleaved_median_round_rates, median_rate, proc_cpu_s, rate
+from timing import (
+    bench_line,
+    free_port,
+    interleaved_median_round_rates,
+    local_stop,
+    median_rate,
+    proc_cpu_s,
+    quiet_logs,
+    rate,
+)
 
 from shared.bus import AckedSender, blocking_publisher, open_session, payload_bytes
 from shared.config import RunConfig, load_config
@@ -90,30 +98,11 @@ def codec_bench() -> None:
 
 
 # ---- processes -------------------------------------------------------------------------------------
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def local_stop(stop: Any) -> threading.Event:
-    """A threading.Event set when the multiprocessing `stop` is: a service checks its stop event on every
-    loop, and a multiprocessing Event's is_set() takes a cross-process lock (~40 us under cProfile) where
-    the real CLIs use a threading.Event."""
-    local = threading.Event()
-    threading.Thread(target=lambda: (stop.wait(), local.set()), daemon=True).start()
-    return local
-
-
-def _quiet_logs() -> None:
-    import logging
-
-    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
 
 def serve_shard(overrides: list[str], stop: Any, profile_path: str | None) -> None:
     """A ReplayService shard 0 in this (spawned) process until `stop` is set."""
-    _quiet_logs()
+    quiet_logs()
     from services.replay.service import ReplayService
     from shared.spec import run_spec
 
@@ -144,7 +133,7 @@ def serve_raw(overrides: list[str], base: str, sizes: dict[str, int], stop: Any,
     """The raw Zenoh receiver: acks each insert, answers each sample query, takes each priority update.
 
     Callbacks only enqueue (ZENOH.md); one thread answers, as a service's does."""
-    _quiet_logs()
+    quiet_logs()
     cfg = load_config(None, overrides)
     session = open_session(cfg.bus)
     q: queue.SimpleQueue[tuple[int, Any]] = queue.SimpleQueue()
@@ -370,7 +359,7 @@ def _print_profile(path: str, title: str, top: int = 25) -> None:
 def zenoh_benches(rounds: int, profile_dir: str | None) -> None:
     tag = f"bw{os.getpid()}"
     out = tempfile.mkdtemp(prefix="der-bench-wire-")
-    hub = f"tcp/127.0.0.1:{_free_port()}"
+    hub = f"tcp/127.0.0.1:{free_port()}"
     common = [f"bus.hub={hub}", f"out_dir={out}", "replay.num_shards=1", f"replay.capacity_total={CAPACITY}",
               "der.enabled=false", "bus.lease_ms=3000"]  # fmt: skip
     cfg_on = load_config(None, [f"run_id={tag}on", *common])

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import os
+import socket
 import statistics
+import threading
 import time
 from collections.abc import Callable
+from typing import Any
 
 
 def rate(fn: Callable[[], object], reps: int) -> float:
@@ -74,3 +77,25 @@ def proc_cpu_s(pid: int) -> float:
     except OSError:
         return 0.0
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
+
+
+# ---- shared by the benches that run services in spawned processes ------------------------------------
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def local_stop(stop: Any) -> threading.Event:
+    """A threading.Event set when the multiprocessing `stop` is: a service checks its stop event on every
+    loop, and a multiprocessing Event's is_set() takes a cross-process lock (~40 us under cProfile) where
+    the real CLIs use a threading.Event."""
+    local = threading.Event()
+    threading.Thread(target=lambda: (stop.wait(), local.set()), daemon=True).start()
+    return local
+
+
+def quiet_logs() -> None:
+    import logging
+
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
