@@ -36,7 +36,15 @@ from typing import Any
 
 import numpy as np
 import torch
-from timing import bench_line, free_port, interleaved_median_rates, local_stop, proc_cpu_s, quiet_logs
+from timing import (
+    bench_line,
+    free_port,
+    interleaved_median_rates,
+    join_or_terminate,
+    local_stop,
+    proc_cpu_s,
+    quiet_logs,
+)
 from torch.nn import functional as F
 
 from services.learner.ddpg import DDPG, DDPGConfig
@@ -358,11 +366,7 @@ def service_bench(rounds: int, shards: int) -> None:
         print(f"# learner counters: { {k: v for k, v in final.items() if not isinstance(v, dict)} }")
     finally:
         stop.set()
-        for p in procs:
-            p.join(60)
-            if p.exitcode is None:
-                p.terminate()
-                p.join(10)
+        join_or_terminate(procs)
         session.close()
     try:
         _print_breakdown(prof_path)

@@ -41,6 +41,7 @@ from timing import (
     bench_line,
     free_port,
     interleaved_median_round_rates,
+    join_or_terminate,
     local_stop,
     median_rate,
     proc_cpu_s,
@@ -454,11 +455,7 @@ def zenoh_benches(rounds: int, profile_dir: str | None) -> None:
         stop.set()
         for c in contenders:
             c.close()
-        for p in procs:
-            p.join(60)
-            if p.exitcode is None:
-                p.terminate()
-                p.join(10)
+        join_or_terminate(procs)
         session.close()
         shutil.rmtree(out, ignore_errors=True)
     if profile_dir:

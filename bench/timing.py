@@ -99,3 +99,12 @@ def quiet_logs() -> None:
     import logging
 
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+
+def join_or_terminate(procs: list[Any], timeout_s: float = 60.0) -> None:
+    """Join spawned processes (their stop event is already set); terminate any that overrun."""
+    for p in procs:
+        p.join(timeout_s)
+        if p.exitcode is None:
+            p.terminate()
+            p.join(10)
