@@ -15,7 +15,7 @@ from typing import Annotated, Any, ClassVar
 import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictInt, ValidationError, ValidationInfo
 
-from shared.transitions import COLUMNS, column_shapes
+from shared.transitions import COLUMNS, PackedColumns, column_shapes, pack_columns, row_width
 from shared.wire import (
     DEFAULT_MAX_PAYLOAD_BYTES,
     WireError,
@@ -39,8 +39,47 @@ def _to_columns(v: Any, info: ValidationInfo) -> dict[str, np.ndarray]:
     return {str(k): a if isinstance(a, np.ndarray) else decode_array(a, f"columns.{k}") for k, a in v.items()}
 
 
+_PACKED_KEYS = frozenset(("obs_dim", "dtype", "shape", "data"))
+
+
+def encode_packed(columns: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Transition columns on the wire: packed rows (shared.transitions) plus the obs width that splits
+    them: {obs_dim, dtype, shape: [rows, width], data}."""
+    try:
+        p = pack_columns(columns)
+    except ValueError as e:
+        raise WireError("columns", str(e)) from None
+    return {"obs_dim": p.obs_dim, **encode_array(p.block)}
+
+
+def decode_packed(obj: Any, field: str = "columns") -> PackedColumns:
+    """Inverse of encode_packed (a writable copy); the run-dependent checks are check_columns'."""
+    if not isinstance(obj, dict) or obj.keys() != _PACKED_KEYS:
+        raise WireError(field, "expected packed rows {obs_dim, dtype, shape, data}")
+    obs_dim = obj["obs_dim"]
+    if type(obs_dim) is not int or not 1 <= obs_dim < 2**31:
+        raise WireError(f"{field}.obs_dim", f"{obs_dim!r} is not a positive int")
+    block = decode_array({k: obj[k] for k in ("dtype", "shape", "data")}, field)
+    if block.ndim != 2:
+        raise WireError(field, f"shape {list(block.shape)} is not [rows, width]")
+    if block.shape[1] - 2 * obs_dim - 3 < 1:
+        raise WireError(
+            field, f"row width {block.shape[1]} leaves no action for obs_dim {obs_dim} "
+            "(width = 2 obs_dim + act_dim + 3)",
+        )  # fmt: skip
+    return PackedColumns(block, obs_dim)
+
+
+def _to_packed(v: Any, info: ValidationInfo) -> dict[str, np.ndarray]:
+    if isinstance(v, dict) and all(isinstance(a, np.ndarray) for a in v.values()):
+        return v  # built here from arrays; packed when encoded
+    return decode_packed(v, info.field_name or "columns")
+
+
 Array = Annotated[Any, BeforeValidator(_to_array)]
 Columns = Annotated[dict[str, Any], BeforeValidator(_to_columns)]
+# Transition columns: a dict of the six arrays in Python, packed rows on the wire (encode_packed).
+Packed = Annotated[dict[str, Any], BeforeValidator(_to_packed)]
 _SENDER = re.compile(r"^[A-Za-z0-9_.\-]{1,200}$")
 SENDER_PATTERN = r"^[A-Za-z0-9_.\-]{1,200}$"
 # A sender's incarnation: 16 hex digits drawn afresh at every start (shared.bus.new_incarnation), so
@@ -75,6 +114,60 @@ def _check_finite(a: np.ndarray, field: str) -> None:
 
 
 _COLUMN_KEYS = frozenset(COLUMNS)
+_ARRAY_KEYS = frozenset(("dtype", "shape", "data"))
+_DTYPES = {name: np.dtype(name) for name in ("float32", "float64", "int64", "int32", "uint8", "bool")}
+
+
+def _plain_array(obj: Any, copy: bool = False) -> np.ndarray | None:
+    """A wire array {dtype, shape, data} as a read-only view of its bytes (a writable copy with `copy`),
+    or None unless it is plainly well-formed (decode_array then says what is wrong). A view keeps the
+    payload alive."""
+    if type(obj) is not dict or obj.keys() != _ARRAY_KEYS:
+        return None
+    dt = _DTYPES.get(obj["dtype"]) if type(obj["dtype"]) is str else None
+    shape, data = obj["shape"], obj["data"]
+    if dt is None or type(shape) is not list or type(data) is not bytes:
+        return None
+    count = 1
+    for d in shape:
+        if type(d) is not int or not 0 <= d < 2**31:
+            return None
+        count *= d
+    if count * dt.itemsize != len(data):
+        return None
+    a = np.frombuffer(data, dtype=dt).reshape(shape)
+    return a.copy() if copy else a
+
+
+def _plain_packed(obj: Any, copy: bool) -> PackedColumns | None:
+    """Packed rows as PackedColumns (a read-only view of the payload unless `copy`), or None unless
+    plainly well-formed (decode_packed then says what is wrong)."""
+    if type(obj) is not dict or obj.keys() != _PACKED_KEYS:
+        return None
+    obs_dim = obj["obs_dim"]
+    if type(obs_dim) is not int or obs_dim < 1:
+        return None
+    block = _plain_array({"dtype": obj["dtype"], "shape": obj["shape"], "data": obj["data"]})
+    if block is None or block.ndim != 2 or block.shape[1] - 2 * obs_dim - 3 < 1:
+        return None
+    return PackedColumns(block.copy() if copy else block, obs_dim)
+
+
+def _construct(cls: type[BaseModel], values: dict[str, Any]) -> Any:
+    """`cls.model_construct(**values)` for values that name every field, at a fifth of its cost (pydantic's
+    own steps: the instance dict, the fields set, no extras or private attributes; no validation)."""
+    m = cls.__new__(cls)
+    object.__setattr__(m, "__dict__", values)
+    object.__setattr__(m, "__pydantic_fields_set__", set(values))
+    object.__setattr__(m, "__pydantic_extra__", None)
+    object.__setattr__(m, "__pydantic_private__", None)
+    return m
+
+
+def _plain_int(v: Any, lo: int, hi: int) -> bool:
+    return type(v) is int and lo <= v < hi
+
+
 _column_shapes = functools.lru_cache(maxsize=64)(column_shapes)
 
 
@@ -91,6 +184,15 @@ def check_columns(columns: dict[str, np.ndarray], spec: RunSpec, field: str = "c
     column it cost ~3 us of call overhead each); which column failed is worked out only on failure, so
     the error is the one the column-by-column order gives.
     """
+    if isinstance(columns, PackedColumns):  # packed rows: one shape check and one finiteness pass
+        b = columns.block
+        if (
+            b.dtype == np.float32 and columns.obs_dim == spec.obs_dim
+            and b.shape[1] == row_width(spec.obs_dim, spec.act_dim)
+            and 1 <= b.shape[0] <= spec.max_fragment_rows and np.isfinite(b).all()
+        ):  # fmt: skip
+            return int(b.shape[0])
+        # else: column by column below, to name the first column that is wrong
     if columns.keys() != _COLUMN_KEYS:
         raise WireError(field, f"keys {sorted(columns)} != expected {sorted(COLUMNS)}")
     rows = columns["reward"].shape[0] if columns["reward"].ndim == 1 else -1
@@ -116,6 +218,7 @@ class Message(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", arbitrary_types_allowed=True)
     KIND: ClassVar[str] = ""
     registry: ClassVar[dict[str, type[Message]]] = {}
+    _PACKED_FIELDS: ClassVar[frozenset[str]] = frozenset()  # fields of type Packed
 
     def __init_subclass__(cls, **kw: Any) -> None:
         super().__init_subclass__(**kw)
@@ -125,12 +228,22 @@ class Message(BaseModel):
     def check(self, spec: RunSpec) -> None:
         """Run-dependent validation; raises WireError."""
 
+    @classmethod
+    def from_plain_body(cls, body: dict[str, Any]) -> Message | None:
+        """The hot messages' fast path past pydantic: the message when `body` is plainly well-formed
+        (exact keys, exact types, values in range), else None and pydantic validates it and words the
+        error. It accepts a subset of what pydantic accepts, with the same result, so a message decodes
+        the same either way (tests/unit/test_wire.py checks both on the same bodies)."""
+        return None
+
     def encode(self) -> bytes:
         body = {}
         for name in type(self).model_fields:
             v = getattr(self, name)
             if isinstance(v, np.ndarray):
                 v = encode_array(v)
+            elif name in type(self)._PACKED_FIELDS:
+                v = encode_packed(v)
             elif isinstance(v, dict) and v and all(isinstance(x, np.ndarray) for x in v.values()):
                 v = {k: encode_array(x) for k, x in v.items()}
             body[name] = v
@@ -152,10 +265,15 @@ def decode_message(
         raise WireError(
             "envelope.k", f"kind {kind!r} not accepted here (expected {[c.KIND for c in expect]})"
         )
+    msg = cls.from_plain_body(body)
     try:
-        msg = cls.model_validate(body)
+        if msg is None:
+            msg = cls.model_validate(body)
     except ValidationError as e:
         err = e.errors()[0]
+        cause = (err.get("ctx") or {}).get("error")
+        if isinstance(cause, WireError):  # raised by one of our validators: it names the field itself
+            raise WireError(f"{kind}.{cause.field}", cause.reason) from None
         loc = ".".join(str(x) for x in err["loc"]) or kind
         raise WireError(f"{kind}.{loc}", err["msg"]) from None
     except WireError as e:
@@ -194,10 +312,36 @@ class ExperienceFragment(Message):
     seq: StrictInt = Field(ge=0, lt=2**63)
     worker: int = Field(ge=0)
     policy_version: int = Field(ge=-1)
-    columns: Columns
+    columns: Packed
+    _PACKED_FIELDS: ClassVar[frozenset[str]] = frozenset(("columns",))
 
     def check(self, spec: RunSpec) -> None:
         check_columns(self.columns, spec)
+
+    _KEYS: ClassVar[frozenset[str]] = frozenset(
+        ("sender", "incarnation", "seq", "worker", "policy_version", "columns")
+    )
+
+    @classmethod
+    def from_plain_body(cls, body: dict[str, Any]) -> Message | None:
+        if body.keys() != cls._KEYS:
+            return None
+        sender, inc, seq, worker, pv = (
+            body["sender"], body["incarnation"], body["seq"], body["worker"], body["policy_version"]
+        )  # fmt: skip
+        if not (
+            type(sender) is str and _SENDER.match(sender) and type(inc) is str and _INCARNATION.match(inc)
+            and _plain_int(seq, 0, 2**63) and _plain_int(worker, 0, 2**63)
+            and _plain_int(pv, -1, 2**63)
+        ):  # fmt: skip
+            return None
+        columns = _plain_packed(body["columns"], copy=False)  # the shard copies it into its rows
+        if columns is None:
+            return None
+        return _construct(cls, {
+            "sender": sender, "incarnation": inc, "seq": seq, "worker": worker, "policy_version": pv,
+            "columns": columns,
+        })  # fmt: skip
 
 
 class Ack(Message):
@@ -212,6 +356,28 @@ class Ack(Message):
     # Not stored: the receiver is rate-limited (replay.samples_per_insert); resend after retry_after_ms.
     deferred: list[int] = []
     retry_after_ms: int = Field(0, ge=0, le=60_000)
+
+    _KEYS: ClassVar[frozenset[str]] = frozenset(
+        ("receiver", "incarnation", "accepted", "rejected", "deferred", "retry_after_ms")
+    )
+
+    @classmethod
+    def from_plain_body(cls, body: dict[str, Any]) -> Message | None:
+        if body.keys() != cls._KEYS:
+            return None
+        receiver, inc, acc, rej, dfr, retry = (body[k] for k in (
+            "receiver", "incarnation", "accepted", "rejected", "deferred", "retry_after_ms"))  # fmt: skip
+        if not (
+            type(receiver) is str and type(inc) is str and _INCARNATION.match(inc)
+            and _plain_int(retry, 0, 60_001) and type(acc) is list and type(dfr) is list
+            and type(rej) is list and not rej
+            and all(type(x) is int for x in acc) and all(type(x) is int for x in dfr)
+        ):  # fmt: skip
+            return None  # (a rejection is rare: pydantic reads its (seq, reason) pairs)
+        return _construct(cls, {
+            "receiver": receiver, "incarnation": inc, "accepted": acc, "rejected": [], "deferred": dfr,
+            "retry_after_ms": retry,
+        })  # fmt: skip
 
 
 # ---- episodes: actor -> pool, and pool -> shard -----------------------------------------------------
@@ -292,6 +458,12 @@ class SampleRequest(Message):
     KIND: ClassVar[str] = "sample_request"
     batch_size: StrictInt
 
+    @classmethod
+    def from_plain_body(cls, body: dict[str, Any]) -> Message | None:
+        if body.keys() != {"batch_size"} or type(body["batch_size"]) is not int:
+            return None
+        return _construct(cls, {"batch_size": body["batch_size"]})
+
     def check(self, spec: RunSpec) -> None:
         if not 1 <= self.batch_size <= spec.max_sample_batch:
             raise WireError(
@@ -314,7 +486,25 @@ class SampleBatch(Message):
     uids: Array
     weights: Array
     source: Array
-    columns: Columns
+    columns: Packed
+    _PACKED_FIELDS: ClassVar[frozenset[str]] = frozenset(("columns",))
+    _KEYS: ClassVar[frozenset[str]] = frozenset(
+        ("shard_id", "indices", "uids", "weights", "source", "columns")
+    )
+
+    @classmethod
+    def from_plain_body(cls, body: dict[str, Any]) -> Message | None:
+        if body.keys() != cls._KEYS or not _plain_int(body["shard_id"], -(2**63), 2**63):
+            return None
+        values: dict[str, Any] = {"shard_id": body["shard_id"]}
+        for k in ("indices", "uids", "weights", "source"):  # copies: torch and numba want writable arrays
+            a = _plain_array(body[k], copy=True)
+            if a is None:
+                return None
+            values[k] = a
+        # A writable copy of the rows: the learner hands them to torch, which wants writable memory.
+        values["columns"] = _plain_packed(body["columns"], copy=True)
+        return None if values["columns"] is None else _construct(cls, values)
 
     def check(self, spec: RunSpec) -> None:
         rows = check_columns(self.columns, _batch_spec(spec))
@@ -333,6 +523,20 @@ class PriorityUpdate(Message):
     indices: Array
     uids: Array
     priorities: Array
+
+    _KEYS: ClassVar[frozenset[str]] = frozenset(("shard_id", "indices", "uids", "priorities"))
+
+    @classmethod
+    def from_plain_body(cls, body: dict[str, Any]) -> Message | None:
+        if body.keys() != cls._KEYS or not _plain_int(body["shard_id"], -(2**63), 2**63):
+            return None
+        values: dict[str, Any] = {"shard_id": body["shard_id"]}
+        for k in ("indices", "uids", "priorities"):  # copies: numba compiles read-only arrays apart
+            a = _plain_array(body[k], copy=True)
+            if a is None:
+                return None
+            values[k] = a
+        return _construct(cls, values)
 
     def check(self, spec: RunSpec) -> None:
         n = self.indices.shape[0] if self.indices.ndim == 1 else -1

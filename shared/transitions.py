@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 # Where a stored transition came from (carried with every sample, see docs/protocol.md).
@@ -40,3 +42,68 @@ def concat_columns(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
 def num_rows(columns: dict[str, np.ndarray]) -> int:
     """Number of transitions held by a column dict."""
     return int(columns["reward"].shape[0])
+
+
+# ---- packed rows: the six columns side by side in one float32 block --------------------------------
+# On the wire (ExperienceFragment, SampleBatch) and in a replay shard's storage a transition is one row
+# of width 2 * obs_dim + act_dim + 3, its columns in COLUMNS order. One block is one buffer to check,
+# copy and gather, instead of six (docs/protocol.md, "Packed columns").
+def row_width(obs_dim: int, act_dim: int) -> int:
+    return 2 * obs_dim + act_dim + 3
+
+
+def row_layout(obs_dim: int, act_dim: int) -> dict[str, tuple[int, int]]:
+    """Each column's [start, stop) within a packed row."""
+    out, at = {}, 0
+    for k, tail in column_shapes(obs_dim, act_dim).items():
+        width = tail[0] if tail else 1
+        out[k] = (at, at + width)
+        at += width
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _view_index(obs_dim: int, act_dim: int) -> tuple[tuple[str, int | slice], ...]:
+    """Per column, what indexes its view in a block's row: a slice, or an int for a scalar column."""
+    shapes = column_shapes(obs_dim, act_dim)
+    return tuple((k, slice(a, b) if shapes[k] else a) for k, (a, b) in row_layout(obs_dim, act_dim).items())
+
+
+class PackedColumns(dict):
+    """Column dict whose arrays are views of one (rows, row_width) float32 `block` (packed rows)."""
+
+    __slots__ = ("block", "obs_dim")
+
+    def __init__(self, block: np.ndarray, obs_dim: int):
+        super().__init__((k, block[:, i]) for k, i in _view_index(obs_dim, block.shape[1] - 2 * obs_dim - 3))
+        self.block = block
+        self.obs_dim = obs_dim
+
+
+def pack_columns(columns: dict[str, np.ndarray]) -> PackedColumns:
+    """The columns as packed rows (no copy when they are packed already). Every column must be a float32
+    array of its row shape, all with the same rows: a ValueError names the first that is not."""
+    if isinstance(columns, PackedColumns):
+        return columns
+    missing = [k for k in COLUMNS if k not in columns]
+    if missing:
+        raise ValueError(f"columns: missing {missing}")
+    obs, act, reward = columns["obs"], columns["action"], columns["reward"]
+    if not all(isinstance(a, np.ndarray) for a in (obs, act, reward)) or obs.ndim != 2 or act.ndim != 2:
+        raise ValueError("columns: obs and action must be 2-D arrays, reward a 1-D array")
+    n, obs_dim, act_dim = reward.shape[0], obs.shape[1], act.shape[1]
+    shapes = _shapes(obs_dim, act_dim, n)
+    for k in COLUMNS:
+        a = columns[k]
+        if not isinstance(a, np.ndarray) or a.dtype != np.float32 or a.shape != shapes[k]:
+            what = f"{a.dtype} {a.shape}" if isinstance(a, np.ndarray) else type(a).__name__
+            raise ValueError(f"columns.{k}: {what}, packed rows need float32 {shapes[k]}")
+    block = np.empty((n, row_width(obs_dim, act_dim)), dtype=np.float32)
+    for k, i in _view_index(obs_dim, act_dim):
+        block[:, i] = columns[k]
+    return PackedColumns(block, obs_dim)
+
+
+@functools.lru_cache(maxsize=256)
+def _shapes(obs_dim: int, act_dim: int, n: int) -> dict[str, tuple[int, ...]]:
+    return {k: (n, *tail) for k, tail in column_shapes(obs_dim, act_dim).items()}

@@ -13,7 +13,8 @@ import msgpack
 import numpy as np
 
 # 2: acknowledged messages and acks carry the sender's incarnation (issue 7).
-WIRE_VERSION = 2
+# 3: transition columns travel as packed rows, one float32 block (shared.transitions.PackedColumns).
+WIRE_VERSION = 3
 DEFAULT_MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
 ALLOWED_DTYPES = ("float32", "float64", "int64", "int32", "uint8", "bool")
 # Native dtype objects by name and back: `np.dtype(name)` and `dtype.name` are Python-level in numpy and

@@ -6,7 +6,7 @@ from collections import deque
 
 import numpy as np
 
-from shared.transitions import concat_columns, empty_columns, num_rows
+from shared.transitions import PackedColumns, empty_columns, num_rows, pack_columns
 
 
 def per_worker_noise_scale(base_scale: float, worker_index: int, num_workers: int) -> float:
@@ -186,14 +186,16 @@ def nstep_episode(
 
 
 class FragmentBuffer:
-    """Collects transition rows and hands them out in fragments of exactly size rows."""
+    """Collects transition rows and hands them out in fragments of exactly size rows, as packed rows
+    (shared.transitions.PackedColumns: what goes on the wire, so a fragment is encoded without a copy)."""
 
     def __init__(self, size: int) -> None:
         if int(size) != size or size < 1:
             raise ValueError(f"size: expected an integer >= 1, got {size}")
         self.size = int(size)
-        self._parts: list[dict[str, np.ndarray]] = []
+        self._parts: list[np.ndarray] = []
         self._rows = 0
+        self._obs_dim = 0
 
     @property
     def pending_rows(self) -> int:
@@ -204,22 +206,26 @@ class FragmentBuffer:
         rows = num_rows(columns)
         if rows == 0:
             return []
-        # Copy so a caller reusing its arrays cannot change rows already queued.
-        self._parts.append({k: np.array(v, dtype=np.float32) for k, v in columns.items()})
+        # Packed into a new block: a caller reusing its arrays cannot change rows already queued.
+        packed = pack_columns({k: np.asarray(v, dtype=np.float32) for k, v in columns.items()})
+        self._parts.append(packed.block)
+        self._obs_dim = packed.obs_dim
         self._rows += rows
         if self._rows < self.size:
             return []
-        merged = concat_columns(self._parts)
+        merged = np.concatenate(self._parts) if len(self._parts) > 1 else self._parts[0]
         full = self._rows // self.size * self.size
-        fragments = [{k: v[i : i + self.size] for k, v in merged.items()} for i in range(0, full, self.size)]
-        rest = {k: v[full:] for k, v in merged.items()}
-        self._parts, self._rows = ([rest] if num_rows(rest) else []), num_rows(rest)
+        fragments = [
+            PackedColumns(merged[i : i + self.size], self._obs_dim) for i in range(0, full, self.size)
+        ]
+        rest = merged[full:]
+        self._parts, self._rows = ([rest] if len(rest) else []), len(rest)
         return fragments
 
     def flush(self) -> dict[str, np.ndarray] | None:
         """The remaining rows (fewer than size), or None when empty."""
         if not self._parts:
             return None
-        rest = concat_columns(self._parts)
+        rest = np.concatenate(self._parts) if len(self._parts) > 1 else self._parts[0]
         self._parts, self._rows = [], 0
-        return rest
+        return PackedColumns(rest, self._obs_dim)

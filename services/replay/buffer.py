@@ -24,11 +24,22 @@ from shared.transitions import (
     SOURCE_HUMAN,
     SOURCE_NAMES,
     SOURCE_POOL,
+    PackedColumns,
     column_shapes,
     concat_columns,
+    row_width,
 )
 
 EMPTY_UID = -1
+
+
+def _rows_slice(columns: dict[str, np.ndarray], start: int, stop: int) -> dict[str, np.ndarray]:
+    """Rows start:stop of a column dict (packed rows stay packed)."""
+    if isinstance(columns, PackedColumns):
+        return PackedColumns(columns.block[start:stop], columns.obs_dim)
+    return {k: v[start:stop] for k, v in columns.items()}
+
+
 SOURCES = (SOURCE_AGENT, SOURCE_HUMAN, SOURCE_POOL)
 
 
@@ -108,7 +119,10 @@ class ReplayShard:
         self.max_priority = 1.0
 
         self._shapes = column_shapes(self.obs_dim, self.act_dim)
-        self._data = {k: np.zeros((self.capacity, *s), dtype=np.float32) for k, s in self._shapes.items()}
+        # One float32 row per slot, the six columns side by side (shared.transitions: packed rows), so a
+        # fragment is stored with one copy and a batch gathered with one take; _data holds column views.
+        self._rows = np.zeros((self.capacity, row_width(self.obs_dim, self.act_dim)), dtype=np.float32)
+        self._data = dict(PackedColumns(self._rows, self.obs_dim))
         self.source = np.full(self.capacity, SOURCE_AGENT, dtype=np.uint8)
         self.uid = np.full(self.capacity, EMPTY_UID, dtype=np.int64)
         self._tree = SumTree(self.capacity)
@@ -176,13 +190,20 @@ class ReplayShard:
         elif self.der_enabled:
             self._zone_ptr = n % self._zone_capacity
 
-    def add(self, columns: dict[str, np.ndarray]) -> None:
-        """Agent transitions into the agent ring, overwriting the oldest; new rows get max priority."""
-        columns, n = self._check_columns(columns, "add")
+    def add(self, columns: dict[str, np.ndarray], checked: bool = False) -> None:
+        """Agent transitions into the agent ring, overwriting the oldest; new rows get max priority.
+
+        `checked`: the columns are those of a message already validated against this shard's shapes
+        (shared.messages.check_columns: the six keys, float32, the row shapes, all finite), so they are
+        not checked again."""
+        if checked:
+            n = int(columns["reward"].shape[0])
+        else:
+            columns, n = self._check_columns(columns, "add")
         self._demos_loaded = True  # the zone size is fixed from now on
         ring = self.agent_capacity
         if n > ring:  # earlier rows would be overwritten by later ones within this very call
-            columns = {k: v[n - ring :] for k, v in columns.items()}
+            columns = {k: v[n - ring :] for k, v in columns.items()}  # (no longer packed: column copies)
             self.inserted["agent"] += n - ring
             n = ring
         self._write_ring(self._zone_capacity, ring, self._agent_ptr, n, columns, SOURCE_AGENT)
@@ -216,15 +237,18 @@ class ReplayShard:
         if first == n:
             self._write(slice(base + ptr, base + ptr + n), columns, source)
         else:
-            self._write(slice(base + ptr, base + length), {k: v[:first] for k, v in columns.items()}, source)
-            self._write(slice(base, base + n - first), {k: v[first:] for k, v in columns.items()}, source)
+            self._write(slice(base + ptr, base + length), _rows_slice(columns, 0, first), source)
+            self._write(slice(base, base + n - first), _rows_slice(columns, first, n), source)
 
     def _write(self, slots: np.ndarray | slice, columns: dict[str, np.ndarray], source: int) -> None:
         """Store rows at slots (an index array, or a slice for a contiguous run: plain copies)."""
         run = isinstance(slots, slice)
         n = slots.stop - slots.start if run else slots.size
-        for k in COLUMNS:
-            self._data[k][slots] = columns[k]
+        if isinstance(columns, PackedColumns) and columns.obs_dim == self.obs_dim:
+            self._rows[slots] = columns.block  # the same row layout: one copy
+        else:
+            for k in COLUMNS:
+                self._data[k][slots] = columns[k]
         if self._size < self.capacity:  # a full shard stays full: no slot is ever emptied
             self._size += int(np.count_nonzero(self.uid[slots] == EMPTY_UID))
         self.source[slots] = source
@@ -252,6 +276,8 @@ class ReplayShard:
         # One compiled pass over all columns (numpy's isfinite().all() costs ~3 us per column).
         if not _all_finite(tuple(out.values())):
             self._raise_non_finite(out, what)
+        if isinstance(columns, PackedColumns) and columns.block.dtype == np.float32:
+            return columns, n  # its views passed as they are: keep the block for a one-copy write
         return out, n
 
     @staticmethod
@@ -267,22 +293,27 @@ class ReplayShard:
         weights are the IS weights (N * P(i))**-beta divided by the largest weight any stored transition
         could get (that of the minimum priority), so all weights are <= 1.
         """
+        columns, extra = self.sample_packed(batch_size, rng)
+        return {**columns, **extra}
+
+    def sample_packed(
+        self, batch_size: int, rng: np.random.Generator | None = None
+    ) -> tuple[PackedColumns, dict[str, np.ndarray]]:
+        """`sample`, as (the columns as packed rows, {indices, uids, weights, source, probabilities})."""
         _check_int("batch_size", batch_size, low=1)
         if self._size == 0:
             raise ValueError("cannot sample from an empty replay shard")
         rng = self.rng if rng is None else rng
         # Prefix i = (i + u_i) * total / batch_size; weight (N P(i))^-b / (N P_min)^-b = (leaf / leaf_min)^-b.
         idx, probabilities, weights = self._tree._sample(rng.random(batch_size), self.beta)
-        # take(axis=0) rather than fancy indexing: 4-6x faster row gathers for 2-D columns.
-        batch = {k: self._data[k].take(idx, axis=0) for k in COLUMNS}
-        batch.update(
-            indices=idx,
-            uids=self.uid.take(idx),
-            weights=weights,
-            source=self.source.take(idx),
-            probabilities=probabilities,
-        )
-        return batch
+        # One take(axis=0) of whole rows: a 512-row batch is one gather of 512 rows (faster than fancy
+        # indexing, and than one take per column).
+        columns = PackedColumns(self._rows.take(idx, axis=0), self.obs_dim)
+        extra = {
+            "indices": idx, "uids": self.uid.take(idx), "weights": weights, "source": self.source.take(idx),
+            "probabilities": probabilities,
+        }  # fmt: skip
+        return columns, extra
 
     def update_priorities(self, indices: np.ndarray, uids: np.ndarray, priorities: np.ndarray) -> int:
         """Set priorities (|TD error|) where the slot still holds the sampled transition; returns count."""

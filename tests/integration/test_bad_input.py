@@ -40,6 +40,8 @@ from shared.messages import (
 )
 from shared.messages import Stats as StatsMsg
 from shared.spec import run_spec
+from shared.transitions import pack_columns
+from shared.wire import encode_array
 from tests.integration.conftest import (
     client_session,
     make_episode,
@@ -170,12 +172,15 @@ def truncated(payload: bytes) -> bytes:
 
 
 def as_dtype(msg: Message, name: str, dtype: Any) -> Message:
-    """A copy of msg whose column / array `name` has another dtype (bypasses validation)."""
-    if hasattr(msg, "columns"):
-        cols = dict(msg.columns)
-        cols[name] = cols[name].astype(dtype)
-        return msg.model_copy(update={"columns": cols})
+    """A copy of msg whose array `name` has another dtype (bypasses validation)."""
     return msg.model_copy(update={name: getattr(msg, name).astype(dtype)})
+
+
+def rows_as_dtype(msg: Message, dtype: Any) -> bytes:
+    """msg's payload with its packed transition rows sent as another dtype (a sender that cannot pack)."""
+    block = pack_columns(msg.columns).block.astype(dtype)
+    obs_dim = msg.columns["obs"].shape[1]
+    return with_body(msg.encode(), columns={"obs_dim": obs_dim, **encode_array(block)})
 
 
 def poisoned(msg: Message, name: str, value: float) -> Message:
@@ -198,7 +203,7 @@ FRAGMENT_CASES: dict[str, Case] = {
     "version99": (lambda s, q: with_version(make_fragment(s, q).encode(), 99), ("envelope.v",), False),
     "obs_dim_12": (lambda s, q: make_fragment(s, q, obs_dim=12).encode(), ("columns.obs",), True),
     "float64": (
-        lambda s, q: as_dtype(make_fragment(s, q), "obs", np.float64).encode(),
+        lambda s, q: rows_as_dtype(make_fragment(s, q), np.float64),
         ("columns.obs",),
         True,
     ),

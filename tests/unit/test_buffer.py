@@ -299,7 +299,13 @@ def test_sample_is_the_stratified_search_of_the_tree() -> None:
     assert (np.diff(idx) >= 0).all()  # one draw per segment, in order
     for k in COLUMNS:
         np.testing.assert_array_equal(out[k], shard._data[k][idx])
-        assert out[k].flags.c_contiguous
+    # The same draw as packed rows: one contiguous block that every column is a view of.
+    packed, extra = shard.sample_packed(32, rng=np.random.default_rng(5))
+    assert packed.block.flags.c_contiguous and packed.block.shape == (32, 2 * 3 + 2 + 3)
+    np.testing.assert_array_equal(extra["indices"], idx)
+    for k in COLUMNS:
+        np.testing.assert_array_equal(packed[k], out[k])
+        assert np.shares_memory(packed[k], packed.block)
     np.testing.assert_array_equal(out["uids"], shard.uid[idx])
     np.testing.assert_array_equal(out["source"], shard.source[idx])
 

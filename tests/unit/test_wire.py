@@ -7,15 +7,18 @@ import numpy as np
 import pytest
 
 from shared.messages import (
+    Ack,
     ExperienceFragment,
+    PriorityUpdate,
     RunSpec,
+    SampleBatch,
     SampleRequest,
     WeightsRequest,
     decode_message,
     peek_sender,
 )
-from shared.transitions import empty_columns
-from shared.wire import WIRE_VERSION, WireError, decode_array, encode_array
+from shared.transitions import COLUMNS, PackedColumns, empty_columns, pack_columns
+from shared.wire import WIRE_VERSION, WireError, decode_array, decode_envelope, encode_array
 
 pytestmark = pytest.mark.unit
 SPEC = RunSpec(obs_dim=13, act_dim=6, max_fragment_rows=200, max_sample_batch=1024)
@@ -75,17 +78,48 @@ def test_size_limit_checked_before_parsing():
         decode_message(payload, (ExperienceFragment,), SPEC, max_bytes=1000)
 
 
+def _with_block(payload: bytes, block: np.ndarray, obs_dim: int = 13) -> bytes:
+    """A fragment payload whose packed rows are replaced by `block` (any dtype or shape) as sent."""
+    env = msgpack.unpackb(payload, raw=False)
+    env["b"]["columns"] = {"obs_dim": obs_dim, **encode_array(block)}
+    return msgpack.packb(env, use_bin_type=True)
+
+
 def test_shape_dtype_and_finite_checks_name_the_column():
+    # A fragment of a run with 12-wide observations: obs and next_obs are 12 wide, packed as sent.
+    narrow = _fragment(obs=np.zeros((5, 12), np.float32), next_obs=np.zeros((5, 12), np.float32))
     with pytest.raises(WireError, match=r"columns\.obs: shape \(5, 12\) != expected \(5, 13\)"):
-        decode_message(_fragment(obs=np.zeros((5, 12), np.float32)).encode(), (ExperienceFragment,), SPEC)
-    with pytest.raises(WireError, match=r"columns\.action: dtype float64 != expected float32"):
-        decode_message(_fragment(action=np.zeros((5, 6))).encode(), (ExperienceFragment,), SPEC)
+        decode_message(narrow.encode(), (ExperienceFragment,), SPEC)
+    with pytest.raises(WireError, match=r"columns\.action: shape \(5, 5\) != expected \(5, 6\)"):
+        decode_message(_fragment(action=np.zeros((5, 5), np.float32)).encode(), (ExperienceFragment,), SPEC)
+    wide = _with_block(_fragment().encode(), np.zeros((5, 35), np.float64))
+    with pytest.raises(WireError, match=r"columns\.obs: dtype float64 != expected float32"):
+        decode_message(wide, (ExperienceFragment,), SPEC)
     bad = np.zeros(5, np.float32)
     bad[2] = np.nan
     with pytest.raises(WireError, match=r"columns\.reward: 1 non-finite values"):
         decode_message(_fragment(reward=bad).encode(), (ExperienceFragment,), SPEC)
     with pytest.raises(WireError, match=r"201 rows, allowed 1\.\.200"):
         decode_message(_fragment(rows=201).encode(), (ExperienceFragment,), SPEC)
+
+
+def test_packed_rows_that_cannot_be_split_are_refused():
+    ok = _fragment().encode()
+    with pytest.raises(WireError, match=r"experience\.columns: row width 20 leaves no action for obs_dim 13"):
+        decode_message(_with_block(ok, np.zeros((5, 20), np.float32)), (ExperienceFragment,), SPEC)
+    with pytest.raises(WireError, match=r"experience\.columns: shape \[175\] is not \[rows, width\]"):
+        decode_message(_with_block(ok, np.zeros(175, np.float32)), (ExperienceFragment,), SPEC)
+    with pytest.raises(WireError, match=r"experience\.columns\.obs_dim: 0 is not a positive int"):
+        decode_message(_with_block(ok, np.zeros((5, 35), np.float32), obs_dim=0), (ExperienceFragment,), SPEC)
+    env = msgpack.unpackb(ok, raw=False)
+    env["b"]["columns"] = {k: encode_array(np.zeros(5, np.float32)) for k in COLUMNS}  # the old layout
+    with pytest.raises(WireError, match=r"experience\.columns: expected packed rows"):
+        decode_message(msgpack.packb(env, use_bin_type=True), (ExperienceFragment,), SPEC)
+
+
+def test_a_column_of_another_dtype_is_refused_before_sending():
+    with pytest.raises(WireError, match=r"columns\.action: float64 \(5, 6\), packed rows need float32"):
+        _fragment(action=np.zeros((5, 6))).encode()
 
 
 def test_integers_are_strict():
@@ -109,3 +143,89 @@ def test_peek_sender_reads_only_safe_senders():
     bad_incarnation = {"sender": "a.w0", "incarnation": "**", "seq": 1}
     assert peek_sender(_raw("experience", bad_incarnation)) == (None, None, -1)
     assert peek_sender(b"garbage") == (None, None, -1)
+
+
+# ---- the fast paths of the hot messages ---------------------------------------------------------------
+def _hot_messages() -> list:
+    rng = np.random.default_rng(3)
+    c = empty_columns(13, 6, 7)
+    for k in c:
+        c[k][:] = rng.standard_normal(c[k].shape)
+    idx = np.arange(7, dtype=np.int64)
+    return [
+        ExperienceFragment(sender="a.w0", incarnation="0123456789abcdef", seq=9, worker=1, policy_version=-1,
+                           columns=c),
+        Ack(receiver="replay/0", incarnation="0123456789abcdef", accepted=[1, 2], rejected=[], deferred=[3],
+            retry_after_ms=50),
+        SampleRequest(batch_size=64),
+        SampleBatch(shard_id=1, indices=idx, uids=idx + 100, weights=np.ones(7, np.float32),
+                    source=np.zeros(7, np.uint8), columns=c),
+        PriorityUpdate(shard_id=1, indices=idx, uids=idx + 100, priorities=np.full(7, 0.5, np.float32)),
+    ]  # fmt: skip
+
+
+def _same(a, b) -> None:
+    assert type(a) is type(b) and a.model_fields_set == b.model_fields_set
+    for name in type(a).model_fields:
+        x, y = getattr(a, name), getattr(b, name)
+        if isinstance(x, dict):
+            assert x.keys() == y.keys()
+            for k in x:
+                assert x[k].dtype == y[k].dtype and np.array_equal(x[k], y[k]), name
+        elif isinstance(x, np.ndarray):
+            assert x.dtype == y.dtype and np.array_equal(x, y), name
+        else:
+            assert x == y and type(x) is type(y), name
+
+
+@pytest.mark.parametrize("msg", _hot_messages(), ids=lambda m: m.KIND)
+def test_a_hot_message_decodes_the_same_on_the_fast_path_and_through_pydantic(msg) -> None:
+    _, body = decode_envelope(msg.encode())
+    fast = type(msg).from_plain_body(body)
+    assert fast is not None, "a plainly well-formed body takes the fast path"
+    _same(fast, type(msg).model_validate(body))
+    _same(decode_message(msg.encode(), (type(msg),), SPEC), fast)
+
+
+@pytest.mark.parametrize(
+    ("kind", "change"),
+    [
+        ("experience", {"seq": True}),  # bool is an int subclass: pydantic's strict int refuses it
+        ("experience", {"worker": 1.0}),
+        ("experience", {"sender": "../x"}),
+        ("experience", {"extra": 1}),
+        ("ack", {"accepted": [1, "2"]}),
+        ("ack", {"rejected": [[4, "bad"]]}),  # rejections go through pydantic (pairs)
+        ("sample_request", {"batch_size": "8"}),
+        ("priority_update", {"shard_id": None}),
+    ],
+)
+def test_a_body_that_is_not_plainly_well_formed_leaves_the_fast_path_to_pydantic(kind, change) -> None:
+    msg = next(m for m in _hot_messages() if kind == m.KIND)
+    _, body = decode_envelope(msg.encode())
+    body.update(change)
+    assert type(msg).from_plain_body(body) is None
+    try:  # whatever pydantic decides is what decode_message gives
+        expected = type(msg).model_validate(body)
+    except Exception:
+        expected = None
+    payload = msgpack.packb({"v": WIRE_VERSION, "k": kind, "b": body}, use_bin_type=True)
+    if expected is None:
+        with pytest.raises(WireError):
+            decode_message(payload, (type(msg),), SPEC)
+    else:
+        _same(decode_message(payload, (type(msg),), SPEC), expected)
+
+
+def test_packed_rows_round_trip_as_views_of_one_block() -> None:
+    c = empty_columns(13, 6, 4)
+    for i, k in enumerate(COLUMNS):
+        c[k][:] = i + 1
+    p = pack_columns(c)
+    assert p.block.shape == (4, 35) and p.obs_dim == 13
+    for k in COLUMNS:
+        assert np.array_equal(p[k], c[k]) and np.shares_memory(p[k], p.block)
+    assert pack_columns(p) is p
+    msg = decode_message(_fragment(rows=4, **c).encode(), (ExperienceFragment,), SPEC)
+    assert isinstance(msg.columns, PackedColumns)
+    assert np.array_equal(msg.columns.block, p.block)
