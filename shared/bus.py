@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import queue
 import secrets
 import threading
 import time
@@ -116,15 +117,19 @@ class Inbox:
     def __init__(self, max_items: int = 10_000, max_bytes: int = 256 * 1024 * 1024):
         if max_items < 1 or max_bytes < 1:
             raise ValueError(f"Inbox bounds must be >= 1, got max_items={max_items}, max_bytes={max_bytes}")
-        self._q: deque[tuple[str, Any, int]] = deque()
+        # The items travel through a C queue (queue.SimpleQueue): its blocking get wakes the service's
+        # thread at a fraction of threading.Event's cost, which builds a Condition and a lock per wait
+        # (~40% of a shard's main-thread time per message when it waited between messages). The bounds
+        # are kept beside it under a lock of their own, taken only for the counters.
+        self._q: queue.SimpleQueue[tuple[str, Any, int]] = queue.SimpleQueue()
         self.max_items = max_items
         self.max_bytes = max_bytes
+        self.items = 0
         self.bytes = 0
         self.dropped = 0
         self.dropped_bytes = 0
         self.dropped_by_tag: dict[str, int] = {}
         self._lock = threading.Lock()
-        self._ready = threading.Event()
 
     def put(self, tag: str, item: Any, nbytes: int | None = None, control: bool = False) -> bool:
         """Enqueue; False when the item was dropped (counted). `nbytes` defaults to its payload size.
@@ -133,48 +138,56 @@ class Inbox:
         """
         size = 0 if control else (payload_size(item) if nbytes is None else int(nbytes))
         with self._lock:
-            full = bool(self._q) and (len(self._q) >= self.max_items or self.bytes + size > self.max_bytes)
+            full = self.items > 0 and (self.items >= self.max_items or self.bytes + size > self.max_bytes)
             accept = control or not full
             if accept:
-                self._q.append((tag, item, size))
+                self.items += 1
                 self.bytes += size
             else:
                 self.dropped += 1
                 self.dropped_bytes += size
                 self.dropped_by_tag[tag] = self.dropped_by_tag.get(tag, 0) + 1
         if accept:
-            self._ready.set()
+            self._q.put((tag, item, size))
             return True
         drop = getattr(item, "drop", None)
         if drop is not None:
             drop()  # a query: finalise it now so its caller is not left waiting for the timeout
         return False
 
-    def _pop(self) -> tuple[str, Any] | None:
+    def _taken(self, size: int) -> None:
         with self._lock:
-            if not self._q:
-                return None
-            tag, item, size = self._q.popleft()
+            self.items -= 1
             self.bytes -= size
-            return tag, item
 
     def get(self, timeout: float) -> tuple[str, Any] | None:
-        got = self._pop()
-        if got is not None:
-            return got
-        self._ready.clear()
-        got = self._pop()  # an item put between the first pop and the clear
-        if got is not None:
-            return got
-        self._ready.wait(timeout)
-        return self._pop()
+        """The oldest item, waiting up to `timeout` s for one (0: do not wait); None when there is none."""
+        try:
+            tag, item, size = self._q.get(timeout > 0, timeout if timeout > 0 else None)
+        except queue.Empty:
+            return None
+        self._taken(size)
+        return tag, item
+
+    def drain(self, first: tuple[str, Any], limit: int) -> list[tuple[str, Any]]:
+        """`first` and then whatever is queued now, oldest first, `limit` items at most (no waiting)."""
+        out = [first]
+        q = self._q
+        while len(out) < limit:
+            try:
+                tag, item, size = q.get_nowait()
+            except queue.Empty:
+                break
+            self._taken(size)
+            out.append((tag, item))
+        return out
 
     def __len__(self) -> int:
-        return len(self._q)
+        return self.items
 
     def stats(self) -> dict[str, Any]:
         return {
-            "items": len(self._q),
+            "items": self.items,
             "bytes": self.bytes,
             "dropped": self.dropped,
             "dropped_bytes": self.dropped_bytes,
@@ -213,6 +226,7 @@ class AckedSender:
     """
 
     MOVED_MEMORY = 10_000  # acked messages that were moved, remembered to spot a second receiver's ack
+    MAX_QUEUED_ACKS = 100_000  # acks received and not yet applied; beyond, they are dropped as bad
 
     def __init__(
         self,
@@ -231,7 +245,8 @@ class AckedSender:
         self._max_unacked = max_unacked
         self._max_attempts = max_attempts
         self._pubs: dict[str, zenoh.Publisher] = {}
-        self._acks: deque[bytes] = deque(maxlen=100_000)
+        # Acks as they arrive (the callback only enqueues into a C queue; poll drains it).
+        self._acks: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         # seq -> [payload, key, sent_at, attempts, rekey, moved]
         self._pending: OrderedDict[int, list[Any]] = OrderedDict()
         self._moved_acked: OrderedDict[int, str] = OrderedDict()
@@ -241,7 +256,15 @@ class AckedSender:
             "bad_acks": 0, "duplicate_stores": 0,
         }  # fmt: skip
         self.ack_key = keys.ack(sender_id, self.incarnation)
-        self._sub = session.declare_subscriber(self.ack_key, lambda s: self._acks.append(payload_bytes(s)))
+        acks = self._acks
+
+        def on_ack(sample: Any) -> None:
+            if acks.qsize() < self.MAX_QUEUED_ACKS:
+                acks.put(payload_bytes(sample))
+            else:  # a flood on this incarnation's ack key: never let it grow memory
+                self.counts["bad_acks"] += 1
+
+        self._sub = session.declare_subscriber(self.ack_key, on_ack)
 
     def next_seq(self) -> int:
         self._seq += 1
@@ -293,25 +316,36 @@ class AckedSender:
                 self.counts["rejected"] += 1
                 log.warning("%s: message %d rejected by %s: %s", self.sender_id, seq, ack.receiver, reason)
 
+    def _apply(self, raw: bytes) -> None:
+        try:
+            ack = decode_message(raw, (Ack,))
+        except ValueError:
+            self.counts["bad_acks"] += 1
+            return
+        if ack.incarnation != self.incarnation:
+            self.counts["bad_acks"] += 1
+            return
+        self._on_ack(ack)
+
     def poll(self) -> None:
         """Apply received acks; resend or drop what timed out."""
-        while self._acks:
-            raw = self._acks.popleft()
+        acks = self._acks
+        while True:
             try:
-                ack = decode_message(raw, (Ack,))
-            except ValueError:
-                self.counts["bad_acks"] += 1
-                continue
-            if ack.incarnation != self.incarnation:
-                self.counts["bad_acks"] += 1
-                continue
-            self._on_ack(ack)
+                raw = acks.get_nowait()
+            except queue.Empty:
+                break
+            self._apply(raw)
+        pending = self._pending
+        if not pending:
+            return
         now = time.monotonic()
-        for seq, entry in list(self._pending.items()):
+        while pending:
+            seq, entry = next(iter(pending.items()))  # the oldest: ordered by send time (deferred at the end)
             payload, key, sent_at, attempts, rekey, moved = entry
             if now - sent_at < self._timeout_s:
-                break  # ordered by send time (deferred ones are moved to the end)
-            del self._pending[seq]
+                break
+            del pending[seq]
             if attempts >= self._max_attempts:
                 self.counts["dropped"] += 1
                 log.warning("%s: message %d dropped after %d attempts", self.sender_id, seq, attempts)
@@ -320,15 +354,20 @@ class AckedSender:
             if new_key != key:
                 moved = True
                 self.counts["moved"] += 1
-            self._pending[seq] = [payload, new_key, now, attempts + 1, rekey, moved]
+            pending[seq] = [payload, new_key, now, attempts + 1, rekey, moved]
             self._put(new_key, payload)
             self.counts["resent"] += 1
 
     def wait_capacity(self, stop: threading.Event) -> None:
-        """Backpressure: block while too many messages are unacknowledged."""
+        """Backpressure: block while too many messages are unacknowledged.
+
+        It sleeps 1 ms between polls rather than waking at every ack: the acks of that millisecond
+        free several slots at once, so the sender goes on in bursts that a receiver takes in one pass
+        and answers with one ack (waking per ack was 30-40% slower in bench/bench_wire.py)."""
         while len(self._pending) >= self._max_unacked and not stop.is_set():
             self.poll()
-            stop.wait(0.001)
+            if len(self._pending) >= self._max_unacked:
+                time.sleep(0.001)
 
     def flush(self, timeout_s: float) -> bool:
         """Wait until everything is acknowledged (or dropped); True when nothing is pending."""

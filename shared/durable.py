@@ -57,6 +57,11 @@ class Durability:
     def log_record(self, tag: bytes, payload: bytes) -> None:
         self.dir.log(tagged(tag, payload))
 
+    def log_records(self, tag: bytes, payloads: list[bytes]) -> None:
+        """Log a burst of accepted messages in one write (before acking any of them)."""
+        if payloads:
+            self.dir.log_tagged([(tag, p) for p in payloads])
+
     def tick(self, now: float) -> bool:
         """fsync the WAL when due; start a periodic (or WAL-size) checkpoint when due. True if it did."""
         self.dir.maybe_sync(now)

@@ -142,6 +142,9 @@ def read_checkpoint(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
 
 
 # ---- write-ahead log -------------------------------------------------------------------------------
+_IOV_MAX = 1020  # below Linux's IOV_MAX (1024): parts per writev
+
+
 class WalWriter:
     """Appends framed records (length, CRC32, bytes) to one segment with unbuffered writes."""
 
@@ -162,6 +165,29 @@ class WalWriter:
             written += os.write(self._fd, frame[written:])
         self.bytes += len(frame)
         self.records += 1
+        self._dirty = True
+
+    def append_tagged(self, records: list[tuple[bytes, bytes]]) -> None:
+        """Append (tag, payload) records as `tag + payload` frames in one writev: no copy of a payload
+        (the CRC runs over tag then payload), one system call for a burst of messages."""
+        parts: list[bytes] = []
+        total = 0
+        for tag, payload in records:
+            n = len(tag) + len(payload)
+            if n > MAX_WAL_RECORD:
+                raise ValueError(f"WAL record of {n} bytes exceeds {MAX_WAL_RECORD}")
+            parts += (_WAL_FRAME.pack(n, zlib.crc32(payload, zlib.crc32(tag))), tag, payload)
+            total += _WAL_FRAME.size + n
+        for i in range(0, len(parts), _IOV_MAX):
+            chunk = parts[i : i + _IOV_MAX]
+            size = sum(len(p) for p in chunk)
+            written = os.writev(self._fd, chunk)
+            if written < size:  # a short write (signal, full disk on retry): finish this chunk plainly
+                rest = b"".join(chunk)[written:]
+                while rest:
+                    rest = rest[os.write(self._fd, rest) :]
+        self.bytes += total
+        self.records += len(records)
         self._dirty = True
 
     def sync(self) -> None:
@@ -340,6 +366,12 @@ class StateDir:
         """Append one accepted message; call before acknowledging it."""
         assert self._wal is not None, "restore() or start_fresh() first"
         self._wal.append(record)
+
+    def log_tagged(self, records: list[tuple[bytes, bytes]]) -> None:
+        """Append accepted messages as tagged records (the same frames as `log(tagged(tag, payload))`),
+        in one write; call before acknowledging them."""
+        assert self._wal is not None, "restore() or start_fresh() first"
+        self._wal.append_tagged(records)
 
     @property
     def wal_bytes(self) -> int:

@@ -80,19 +80,52 @@ class Service:
         """A service may end its own run (the learner, when a stop rule is met)."""
         return False
 
+    # tick() runs at most this often while messages keep coming (the learner, whose tick requests the
+    # batches it trains on, sets 0: every pass); an idle service waits IDLE_WAIT_S for a message.
+    TICK_EVERY_S = 0.002
+    IDLE_WAIT_S = 0.005
+    # Messages handled per pass: whatever is queued, up to this many. A run of one tag goes to its
+    # `on_<tag>_batch` handler when the service has one (one WAL write, one ack per sender for a burst).
+    MAX_BURST = 64
+
     def run(self, stop: threading.Event) -> None:
         """Serve until `stop` is set; always closes every declaration and the session."""
         try:
             if self.session is None:
                 self.open()
+            next_tick = 0.0
             while not stop.is_set() and not self.should_stop():
-                worked = self.tick()
-                item = self.inbox.get(0.0 if worked else 0.005)
+                worked = False
+                now = time.monotonic()
+                if now >= next_tick:
+                    worked = self.tick()
+                    next_tick = now + self.TICK_EVERY_S
+                item = self.inbox.get(0.0 if worked else self.IDLE_WAIT_S)
                 if item is not None:
-                    self.dispatch(*item)
+                    self.handle(self.inbox.drain(item, self.MAX_BURST))
             self.finish()
         finally:
             self.close()
+
+    def handle(self, items: list[tuple[str, Any]]) -> None:
+        """Dispatch items in order; consecutive items of a tag with a batch handler go to it together."""
+        i, n = 0, len(items)
+        while i < n:
+            tag = items[i][0]
+            batch = getattr(self, f"on_{tag}_batch", None)
+            if batch is None:
+                self.dispatch(*items[i])
+                i += 1
+                continue
+            j = i + 1
+            while j < n and items[j][0] == tag:
+                j += 1
+            try:
+                batch([it[1] for it in items[i:j]])
+            except Exception:  # keep serving; a batch handler deals with bad messages one by one itself
+                self.counters[f"errors.{tag}"] += 1
+                self.log.exception("handler %s_batch failed", tag)
+            i = j
 
     def close(self) -> None:
         if self._token is not None:

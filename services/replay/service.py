@@ -158,31 +158,47 @@ class ReplayService(DurableService):
     RATE_RETRY_MS = 50  # a deferred insert is resent after this long
 
     def on_insert(self, payload: bytes) -> None:
-        frag = self.decode_acked(payload, ExperienceFragment)
-        rows = int(frag.columns["reward"].shape[0])
-        if (
-            self.rate is not None
-            and not self.dedup.contains(frag.sender, frag.incarnation, frag.seq)
-            and not self.rate.try_insert(rows)
-        ):
-            self.counters["inserts_deferred"] += 1
-            self.ack(
-                frag.sender, frag.incarnation, [], [], deferred=[frag.seq], retry_after_ms=self.RATE_RETRY_MS
-            )
-            return
-        if self._store_fragment(frag, payload):
-            self.counters["fragments_inserted"] += 1
-        else:
-            self.counters["duplicates"] += 1
-        self.ack(frag.sender, frag.incarnation, [frag.seq], [])
+        self.on_insert_batch([payload])
 
-    def _store_fragment(self, frag: ExperienceFragment, payload: bytes | None = None) -> bool:
-        """Store a fragment unless it is a duplicate; with `payload`, also log it (the caller acks after)."""
+    def on_insert_batch(self, payloads: list[bytes]) -> None:
+        """A burst of fragments: each decoded, de-duplicated and stored; then one WAL write for those
+        stored, and then one ack per sender incarnation (never an ack before its fragment is logged)."""
+        acks: dict[tuple[str, str], tuple[list[int], list[int]]] = {}
+        logged: list[bytes] = []
+        try:
+            for payload in payloads:
+                try:
+                    frag = self.decode_acked(payload, ExperienceFragment)
+                except WireError as e:
+                    self.reject("insert", e)
+                    continue
+                accepted, deferred = acks.setdefault((frag.sender, frag.incarnation), ([], []))
+                if self.dedup.contains(frag.sender, frag.incarnation, frag.seq):
+                    self.counters["duplicates"] += 1
+                    accepted.append(frag.seq)
+                    continue
+                if self.rate is not None and not self.rate.try_insert(int(frag.columns["reward"].shape[0])):
+                    self.counters["inserts_deferred"] += 1
+                    deferred.append(frag.seq)
+                    continue
+                self._store_fragment(frag)
+                self.counters["fragments_inserted"] += 1
+                logged.append(payload)
+                accepted.append(frag.seq)
+        finally:  # what was stored is logged and acked even if a later message broke the handler
+            if self.durable is not None:
+                self.durable.log_records(WAL_FRAGMENT, logged)
+            for (sender, inc), (accepted, deferred) in acks.items():
+                self.ack(
+                    sender, inc, accepted, [], deferred=deferred,
+                    retry_after_ms=self.RATE_RETRY_MS if deferred else 0,
+                )  # fmt: skip
+
+    def _store_fragment(self, frag: ExperienceFragment) -> bool:
+        """Store a fragment unless it is a duplicate (the caller logs what it stored before acking)."""
         if self.dedup.seen(frag.sender, frag.incarnation, frag.seq):
             return False
-        self.shard.add(frag.columns)
-        if payload is not None and self.durable is not None:
-            self.durable.log_record(WAL_FRAGMENT, payload)
+        self.shard.add(frag.columns, checked=True)
         return True
 
     # ---- sampling and priorities -------------------------------------------------------------------

@@ -391,3 +391,49 @@ def test_rate_control_defers_inserts_until_the_learner_samples(make_cfg: Callabl
             assert refused.retry_after_ms > 0 and "rate limited" in refused.reason
         finally:
             sender.close()
+
+
+def test_a_burst_of_inserts_is_logged_once_and_acked_once_per_sender(
+    make_cfg: Callable[..., RunConfig],
+) -> None:
+    """The shard's batch handler: every fragment of a burst stored, one WAL write for the burst, then
+    one Ack per sender incarnation listing all its seqs (a duplicate acked again, a bad one rejected)."""
+    cfg = make_cfg()
+    keys = Keys(cfg.run_id)
+    inc_b = "00000000000000bb"
+    with client_session(cfg) as session:
+        got: dict[str, list[Ack]] = {"A": [], "B": []}
+        subs = [
+            session.declare_subscriber(
+                keys.ack(name, inc), lambda s, n=name: got[n].append(decode_message(payload_bytes(s), (Ack,)))
+            )
+            for name, inc in (("A", TEST_INCARNATION), ("B", inc_b))
+        ]
+        svc = ReplayService(cfg, run_spec(cfg), 0)
+        svc.open()
+        try:
+            time.sleep(0.5)  # the ack subscribers are known to the shard's session
+            poisoned = make_fragment("A", 9, rows=3)
+            poisoned.columns["obs"][0, 0] = np.nan
+            bad = poisoned.encode()
+            burst = [make_fragment("A", q).encode() for q in (1, 2, 3)] + [bad]
+            burst += [make_fragment("B", q, incarnation=inc_b).encode() for q in (1, 2)]
+            burst += [make_fragment("A", 2).encode()]  # a resend within the same burst
+            wal0 = svc.durable.dir.wal_bytes
+            svc.on_insert_batch(burst)
+            logged = svc.durable.dir.wal_bytes - wal0
+            wait_for(lambda: len(got["A"]) == 2 and len(got["B"]) == 1, 5, what="the acks of the burst")
+            time.sleep(0.2)  # and no more than those
+        finally:
+            svc.close()
+            for s in subs:
+                s.undeclare()
+    rejections = [a for a in got["A"] if a.rejected]
+    accepted = [a for a in got["A"] if a.accepted]
+    assert len(rejections) == 1 and rejections[0].rejected[0][0] == 9 and not rejections[0].accepted
+    assert len(accepted) == 1 and accepted[0].accepted == [1, 2, 3, 2]
+    assert len(got["B"]) == 1 and got["B"][0].accepted == [1, 2]
+    assert svc.counters["fragments_inserted"] == 5 and svc.counters["duplicates"] == 1
+    assert svc.counters["rejected.insert"] == 1 and svc.shard.size == 50
+    # One frame (8-byte header, 1-byte tag) per stored fragment: not the bad one, not the resend.
+    assert logged == sum(len(p) + 9 for p in burst[:3] + burst[4:6])

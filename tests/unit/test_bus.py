@@ -88,3 +88,16 @@ def test_inbox_finalises_a_dropped_query() -> None:
     q = _Query()
     assert not box.put("stats", q)
     assert q.dropped
+
+
+def test_inbox_drain_takes_what_is_queued_oldest_first_up_to_the_limit() -> None:
+    box = Inbox(max_items=100, max_bytes=10_000)
+    for i in range(10):
+        box.put("insert", bytes([i]) * 10)
+    first = box.get(0.0)
+    assert first == ("insert", bytes([0]) * 10) and len(box) == 9 and box.bytes == 90
+    got = box.drain(first, limit=4)
+    assert [item[0] for _, item in got] == [0, 1, 2, 3] and len(box) == 6 and box.bytes == 60
+    rest = box.drain(box.get(0.0), limit=100)
+    assert [item[0] for _, item in rest] == [4, 5, 6, 7, 8, 9] and len(box) == 0 and box.bytes == 0
+    assert box.get(0.0) is None and box.get(0.01) is None

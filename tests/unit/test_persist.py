@@ -83,6 +83,29 @@ def test_wal_reads_every_whole_record_and_cuts_a_torn_tail(tmp_path: Path) -> No
     assert scan.records == records[:-1] and scan.reason == "CRC mismatch"
 
 
+def test_a_burst_written_with_writev_is_the_same_bytes_as_one_append_each(tmp_path: Path) -> None:
+    records = [(b"F", bytes([i]) * (i * 13)) for i in range(40)] + [(b"E", b"")]
+    one = WalWriter(tmp_path / "one.wal")
+    for tag, payload in records:
+        one.append(tagged(tag, payload))
+    one.close()
+    burst = WalWriter(tmp_path / "burst.wal")
+    burst.append_tagged(records[:25])
+    burst.append_tagged(records[25:])
+    assert burst.records == len(records) and burst.bytes == (tmp_path / "one.wal").stat().st_size
+    burst.close()
+    assert (tmp_path / "burst.wal").read_bytes() == (tmp_path / "one.wal").read_bytes()
+    assert list(iter_records(read_wal(tmp_path / "burst.wal").records)) == records
+
+
+def test_a_burst_larger_than_one_writev_is_written_whole(tmp_path: Path) -> None:
+    records = [(b"F", i.to_bytes(4, "little")) for i in range(2000)]  # 6,000 parts: several writev calls
+    w = WalWriter(tmp_path / "big.wal")
+    w.append_tagged(records)
+    w.close()
+    assert list(iter_records(read_wal(tmp_path / "big.wal").records)) == records
+
+
 def test_tagged_records_round_trip() -> None:
     assert list(iter_records([tagged(b"F", b"abc"), tagged(b"E", b"")])) == [(b"F", b"abc"), (b"E", b"")]
     with pytest.raises(ValueError):
