@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -109,6 +110,19 @@ class RunningMeanStd:
         if arr.shape[-1:] != (self.dim,):
             raise ValueError(f"x: expected last axis of size {self.dim}, got shape {arr.shape}")
         return np.clip((arr - self.mean) / self.std, -self.clip, self.clip).astype(np.float32)
+
+    def snapshot(self) -> Callable[[np.ndarray], np.ndarray]:
+        """`normalize` with the statistics of now, frozen: safe to call from another thread while this
+        one keeps merging (the learner's decoder thread normalises batches with it)."""
+        mean, std, clip, dim = self.mean.copy(), self.std.copy(), self.clip, self.dim
+
+        def normalize(x: np.ndarray) -> np.ndarray:
+            arr = np.asarray(x, dtype=np.float64)
+            if arr.shape[-1:] != (dim,):
+                raise ValueError(f"x: expected last axis of size {dim}, got shape {arr.shape}")
+            return np.clip((arr - mean) / std, -clip, clip).astype(np.float32)
+
+        return normalize
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-python snapshot (lists and numbers), e.g. for checkpoints or a weights message."""

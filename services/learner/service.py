@@ -14,6 +14,7 @@ import zenoh
 
 from services.learner.checkpoint import VersionLease, load_resume_state, save_checkpoint, write_summary
 from services.learner.ddpg import DDPG, DDPGConfig
+from services.learner.prefetch import Decoded, LearnerHelper
 from services.learner.progress import IterationLog
 from shared.bus import LiveSet, blocking_publisher, payload_bytes, reply_handler
 from shared.config import RunConfig, config_to_yaml
@@ -21,12 +22,11 @@ from shared.messages import (
     Done,
     Empty,
     EpisodeMetrics,
+    ErrorReply,
     Message,
     NotModified,
-    PriorityUpdate,
     Progress,
     RunSpec,
-    SampleBatch,
     SampleRequest,
     Stats,
     StatsRequest,
@@ -42,6 +42,7 @@ STATS_POLL_S = 2.0
 
 
 class LearnerService(Service):
+    TICK_EVERY_S = 0.0  # its tick keeps the sample requests in flight: every pass
     role = "learner"
 
     def __init__(self, cfg: RunConfig, spec: RunSpec, instance: str = "0", resume: bool = False):
@@ -98,6 +99,10 @@ class LearnerService(Service):
                 self.log.info("nothing to resume in %s; starting fresh", self.run_dir / "checkpoints")
             (self.run_dir / "config.yaml").write_text(config_to_yaml(self.cfg))
             self.iterations.open()
+        self.helper = LearnerHelper(
+            self.inbox, self.spec, self.cfg.bus.max_payload_bytes, self.norm.snapshot(), "batch",
+            "batch_done", name=f"der-learner-{self.instance}-helper",
+        )  # fmt: skip
         self.shards = LiveSet(self.session, self.keys, "replay")
         self.declare(self.shards)
         self.subscribe(self.keys.episode_metrics, "metrics")
@@ -141,6 +146,14 @@ class LearnerService(Service):
     def should_stop(self) -> bool:
         return self.finished is not None
 
+    def close(self) -> None:
+        try:
+            super().close()  # the session first: no reply reaches the decoder after this
+        finally:
+            helper = getattr(self, "helper", None)
+            if helper is not None:
+                helper.close()
+
     # ---- weights -----------------------------------------------------------------------------------
     def _publish_weights(self) -> None:
         self.version += 1
@@ -169,6 +182,7 @@ class LearnerService(Service):
                 self.norm.merge(m.obs_count, m.obs_mean, m.obs_m2)
             except ValueError as e:
                 raise WireError("episode_metrics.obs_m2", str(e)) from None
+            self.helper.normalize = self.norm.snapshot()  # batches decoded from now on use the new stats
         self.env_steps += m.length
         self.episodes += 1
         self.iterations.add_episode(m.episode_return, m.length, m.success)
@@ -183,10 +197,9 @@ class LearnerService(Service):
         if not live:
             return False
         shard = int(self.rng.choice(live))
-        inbox = self.inbox
         self.session.get(
             self.keys.shard_sample(shard),
-            handler=reply_handler(inbox, "batch", "batch_done"),
+            handler=self.helper.handler(),
             payload=SampleRequest(batch_size=self.cfg.learner.train_batch_size).encode(),
             timeout=5.0,
         )
@@ -196,18 +209,26 @@ class LearnerService(Service):
     def on_batch_done(self, _: Any) -> None:
         self.in_flight -= 1
 
-    def on_batch(self, reply: Any) -> None:
-        msg = self.reply_message(reply, SampleBatch, "sample", keep_empty=True)
+    def on_batch(self, decoded: Decoded) -> None:
+        """A sample reply, decoded, validated and normalised by self.helper on its thread."""
+        outcome, msg, cols = decoded
+        if outcome == "failed":
+            self.counters["sample_errors"] += 1
+            self.log.debug("sample query failed: %s", msg)
+            return
+        if outcome == "rejected":
+            self.reject("batch", msg)
+            return
+        if isinstance(msg, ErrorReply):
+            self.counters["sample_errors"] += 1
+            self.log.warning("sample refused: %s: %s", msg.field, msg.reason)
+            return
         if isinstance(msg, Empty):
+            self.counters["sample_empty"] += 1
             if msg.retry_after_ms:  # a rate-limited shard: ask again a little later, never spin
                 self.counters["sample_rate_limited"] += 1
                 self._hold_until = max(self._hold_until, time.monotonic() + msg.retry_after_ms / 1000.0)
             return
-        if msg is None:
-            return
-        cols = dict(msg.columns)
-        cols["obs"] = self.norm.normalize(cols["obs"])
-        cols["next_obs"] = self.norm.normalize(cols["next_obs"])
         metrics, td_abs = self.ddpg.update(cols, msg.weights)
         self.last_metrics = metrics
         self._send_priorities(msg.shard_id, msg.indices, msg.uids, td_abs)
@@ -220,7 +241,7 @@ class LearnerService(Service):
             pub = self._prio_pubs[shard] = self.declare(
                 blocking_publisher(self.session, self.keys.shard_priorities(shard))
             )
-        pub.put(PriorityUpdate(shard_id=shard, indices=indices, uids=uids, priorities=td).encode())
+        self.helper.send_priorities(pub, shard, indices, uids, td)
 
     # ---- stats polling -----------------------------------------------------------------------------
     def _poll_stats(self) -> None:
