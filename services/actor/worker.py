@@ -160,7 +160,7 @@ class ActorWorker:
     def _send_fragment(self, cols: dict[str, np.ndarray], stop: threading.Event) -> None:
         self.sender.wait_capacity(stop)
         key = self._pick_shard()
-        while key is None and not stop.is_set():
+        while key is None and not stop.is_set() and not self._orphaned():  # no shard: wait for one
             stop.wait(0.05)
             key = self._pick_shard()
         if key is None:
