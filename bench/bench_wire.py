@@ -47,6 +47,7 @@ from timing import (
     proc_cpu_s,
     quiet_logs,
     rate,
+    thread_cpu_s,
 )
 
 from shared.bus import AckedSender, blocking_publisher, open_session, payload_bytes
@@ -63,7 +64,7 @@ from shared.messages import (
     SampleRequest,
     decode_message,
 )
-from shared.transitions import empty_columns
+from shared.transitions import empty_columns, pack_columns
 
 ROWS = 512
 OBS, ACT = 13, 6
@@ -169,6 +170,10 @@ def serve_raw(overrides: list[str], base: str, sizes: dict[str, int], stop: Any,
         session.close()
 
 
+def _by_value(kv: tuple[str, float]) -> float:
+    return -kv[1]
+
+
 class CpuMeter:
     """Wraps a round function: adds up the CPU seconds its receiver process and this process spent."""
 
@@ -176,12 +181,15 @@ class CpuMeter:
         self.fn, self.pid, self.units = fn, pid, units_per_round
         self.receiver_s = self.driver_s = 0.0
         self.count = 0
+        self.by_thread: dict[str, float] = {}
 
     def __call__(self) -> float:
-        r0, d0 = proc_cpu_s(self.pid), time.process_time()
+        r0, d0, t0 = proc_cpu_s(self.pid), time.process_time(), thread_cpu_s(self.pid)
         rate = self.fn()
         self.receiver_s += proc_cpu_s(self.pid) - r0
         self.driver_s += time.process_time() - d0
+        for name, s in thread_cpu_s(self.pid).items():
+            self.by_thread[name] = self.by_thread.get(name, 0.0) + s - t0.get(name, 0.0)
         self.count += self.units
         return rate
 
@@ -189,7 +197,8 @@ class CpuMeter:
         n = max(self.count, 1)
         return (
             f"CPU per {what}: receiver {1e6 * self.receiver_s / n:.0f} us, "
-            f"driver {1e6 * self.driver_s / n:.0f} us"
+            f"driver {1e6 * self.driver_s / n:.0f} us; receiver by thread: "
+            + ", ".join(f"{k} {1e6 * v / n:.0f}" for k, v in sorted(self.by_thread.items(), key=_by_value))
         )
 
 
@@ -236,7 +245,7 @@ class OursInsert:
             session, name, keys, timeout_s=10.0, max_unacked=MAX_UNACKED, max_attempts=5
         )
         self.key = keys.shard_insert(0)
-        self.cols = cols
+        self.cols = pack_columns(cols)  # packed rows, as the workers' FragmentBuffer hands them out
         self.stop = threading.Event()
 
     def round(self, n: int = FRAGS_PER_ROUND) -> float:
