@@ -117,19 +117,22 @@ class Inbox:
     def __init__(self, max_items: int = 10_000, max_bytes: int = 256 * 1024 * 1024):
         if max_items < 1 or max_bytes < 1:
             raise ValueError(f"Inbox bounds must be >= 1, got max_items={max_items}, max_bytes={max_bytes}")
-        # The items travel through a C queue (queue.SimpleQueue): its blocking get wakes the service's
-        # thread at a fraction of threading.Event's cost, which builds a Condition and a lock per wait
-        # (~40% of a shard's main-thread time per message when it waited between messages). The bounds
-        # are kept beside it under a lock of their own, taken only for the counters.
-        self._q: queue.SimpleQueue[tuple[str, Any, int]] = queue.SimpleQueue()
+        self._q: deque[tuple[str, Any, int]] = deque()
         self.max_items = max_items
         self.max_bytes = max_bytes
-        self.items = 0
         self.bytes = 0
         self.dropped = 0
         self.dropped_bytes = 0
         self.dropped_by_tag: dict[str, int] = {}
         self._lock = threading.Lock()
+        # The doorbell: a raw lock, held while there is no news, released by a put. The service's thread
+        # waits by acquiring it with a timeout: a C-level wait, unlike threading.Event, which builds a
+        # Condition and a lock per wait (~40% of a shard's main-thread time per message when it waited
+        # between messages). Not queue.SimpleQueue: on CPython 3.11 its get(timeout) waits forever once
+        # a signal handler (SIGTERM's) runs past the deadline, which hung services at shutdown.
+        self._bell = threading.Lock()
+        self._bell.acquire()
+        self._rung = False
 
     def put(self, tag: str, item: Any, nbytes: int | None = None, control: bool = False) -> bool:
         """Enqueue; False when the item was dropped (counted). `nbytes` defaults to its payload size.
@@ -138,56 +141,62 @@ class Inbox:
         """
         size = 0 if control else (payload_size(item) if nbytes is None else int(nbytes))
         with self._lock:
-            full = self.items > 0 and (self.items >= self.max_items or self.bytes + size > self.max_bytes)
+            full = bool(self._q) and (len(self._q) >= self.max_items or self.bytes + size > self.max_bytes)
             accept = control or not full
             if accept:
-                self.items += 1
+                self._q.append((tag, item, size))
                 self.bytes += size
+                if not self._rung:
+                    self._rung = True
+                    self._bell.release()
             else:
                 self.dropped += 1
                 self.dropped_bytes += size
                 self.dropped_by_tag[tag] = self.dropped_by_tag.get(tag, 0) + 1
         if accept:
-            self._q.put((tag, item, size))
             return True
         drop = getattr(item, "drop", None)
         if drop is not None:
             drop()  # a query: finalise it now so its caller is not left waiting for the timeout
         return False
 
-    def _taken(self, size: int) -> None:
+    def _pop(self) -> tuple[str, Any] | None:
         with self._lock:
-            self.items -= 1
+            if not self._q:
+                return None
+            tag, item, size = self._q.popleft()
             self.bytes -= size
+            return tag, item
 
     def get(self, timeout: float) -> tuple[str, Any] | None:
-        """The oldest item, waiting up to `timeout` s for one (0: do not wait); None when there is none."""
-        try:
-            tag, item, size = self._q.get(timeout > 0, timeout if timeout > 0 else None)
-        except queue.Empty:
-            return None
-        self._taken(size)
-        return tag, item
+        """The oldest item, waiting up to `timeout` s for one (0: do not wait); None when there is none
+        (a wait may also end early with None: a bell rung for items already taken)."""
+        got = self._pop()
+        if got is not None or timeout <= 0:
+            return got
+        if self._bell.acquire(timeout=timeout):
+            with self._lock:
+                self._rung = False
+            return self._pop()
+        return None
 
     def drain(self, first: tuple[str, Any], limit: int) -> list[tuple[str, Any]]:
         """`first` and then whatever is queued now, oldest first, `limit` items at most (no waiting)."""
         out = [first]
-        q = self._q
-        while len(out) < limit:
-            try:
-                tag, item, size = q.get_nowait()
-            except queue.Empty:
-                break
-            self._taken(size)
-            out.append((tag, item))
+        with self._lock:
+            q = self._q
+            while q and len(out) < limit:
+                tag, item, size = q.popleft()
+                self.bytes -= size
+                out.append((tag, item))
         return out
 
     def __len__(self) -> int:
-        return self.items
+        return len(self._q)
 
     def stats(self) -> dict[str, Any]:
         return {
-            "items": self.items,
+            "items": len(self._q),
             "bytes": self.bytes,
             "dropped": self.dropped,
             "dropped_bytes": self.dropped_bytes,

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import signal
+import threading
+import time
+
 import pytest
 
 from shared.bus import Dedup, Inbox, new_incarnation
@@ -101,3 +105,21 @@ def test_inbox_drain_takes_what_is_queued_oldest_first_up_to_the_limit() -> None
     rest = box.drain(box.get(0.0), limit=100)
     assert [item[0] for _, item in rest] == [4, 5, 6, 7, 8, 9] and len(box) == 0 and box.bytes == 0
     assert box.get(0.0) is None and box.get(0.01) is None
+
+
+def test_inbox_wait_ends_when_a_signal_handler_runs_past_its_deadline() -> None:
+    """SIGTERM's handler runs inside a service's wait for messages; the wait must still end on time
+    (queue.SimpleQueue.get(timeout) on CPython 3.11 then waits forever: it hung services at shutdown)."""
+    box = Inbox()
+    rescue = threading.Timer(3.0, lambda: box.put("rescue", b""))  # ends a wait that would never end
+    old = signal.signal(signal.SIGALRM, lambda *_: time.sleep(0.02))  # a handler slower than the wait
+    try:
+        rescue.start()
+        signal.setitimer(signal.ITIMER_REAL, 0.002)
+        t0 = time.monotonic()
+        assert box.get(0.005) is None
+        assert time.monotonic() - t0 < 1.0
+    finally:
+        rescue.cancel()
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
