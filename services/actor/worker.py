@@ -290,7 +290,10 @@ def worker_process_main(cfg_json: str, actor_id: str, worker_index: int, stop: A
 
     setup_logging(log_level)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides; it sets `stop`
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    # set() from another thread: the handler runs on the main thread, which may be inside stop.wait(),
+    # and a multiprocessing Event's set() waits for every waiter to wake, that thread too: called from
+    # the handler, it waited for itself for good (an orphaned worker ignored SIGTERM that way).
+    signal.signal(signal.SIGTERM, lambda *_: threading.Thread(target=stop.set, daemon=True).start())
     cfg = RunConfig.model_validate_json(cfg_json)
     ActorWorker(cfg, actor_id, worker_index, in_process=True, parent_pid=parent_pid).run(stop)
 

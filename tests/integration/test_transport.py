@@ -437,3 +437,34 @@ def test_a_burst_of_inserts_is_logged_once_and_acked_once_per_sender(
     assert svc.counters["rejected.insert"] == 1 and svc.shard.size == 50
     # One frame (8-byte header, 1-byte tag) per stored fragment: not the bad one, not the resend.
     assert logged == sum(len(p) + 9 for p in burst[:3] + burst[4:6])
+
+
+def test_a_worker_process_stops_on_sigterm_while_it_waits_on_its_stop_event(
+    make_cfg: Callable[..., RunConfig],
+) -> None:
+    """With no shard alive a worker waits in stop.wait(); SIGTERM's handler sets that same event. Set
+    from the handler itself, the multiprocessing Event waited for its own waiter and never returned."""
+    import multiprocessing as mp
+    import os
+    import signal
+
+    from services.actor.worker import worker_process_main
+
+    cfg = make_cfg()
+    ctx = mp.get_context("spawn")
+    stop = ctx.Event()
+    proc = ctx.Process(
+        target=worker_process_main, args=(cfg.model_dump_json(), "0", 0, stop, "WARNING", os.getpid())
+    )
+    proc.start()
+    try:
+        time.sleep(8.0)  # started, its session open, waiting for a shard (there is none)
+        assert proc.is_alive()
+        os.kill(proc.pid, signal.SIGTERM)
+        proc.join(10.0)
+        assert not proc.is_alive(), "the worker ignored SIGTERM"
+        assert proc.exitcode == 0
+    finally:
+        if proc.is_alive():
+            proc.kill()
+            proc.join()
