@@ -36,11 +36,8 @@ def interleaved_median_rates(
     for fn in fns.values():
         for _ in range(warmup):
             fn()
-    rates: dict[str, list[float]] = {name: [] for name in fns}
-    for _ in range(rounds):
-        for name, fn in fns.items():
-            rates[name].append(rate(fn, reps))
-    return {name: statistics.median(r) for name, r in rates.items()}
+    rounds_fns = {name: (lambda fn=fn: rate(fn, reps)) for name, fn in fns.items()}
+    return {name: m for name, (m, _) in interleaved_median_round_rates(rounds_fns, rounds).items()}
 
 
 def interleaved_median_round_rates(
@@ -72,12 +69,19 @@ def bench_line(name: str, ours: float, baseline: float, unit: str, digits: int =
 
 def proc_cpu_s(pid: int) -> float:
     """User + system CPU seconds a process has used so far, all its threads (Linux /proc; 0.0 elsewhere)."""
+    cpu = _stat_cpu_s(f"/proc/{pid}/stat")
+    return 0.0 if cpu is None else cpu[1]
+
+
+def _stat_cpu_s(path: str) -> tuple[str, float] | None:
+    """(name, utime + stime in seconds) of a /proc stat file; None when it cannot be read."""
     try:
-        with open(f"/proc/{pid}/stat") as f:
-            fields = f.read().rsplit(")", 1)[1].split()
+        with open(path) as f:
+            head, rest = f.read().rsplit(")", 1)
     except OSError:
-        return 0.0
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
+        return None
+    fields = rest.split()
+    return head.split("(", 1)[1], (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def thread_cpu_s(pid: int) -> dict[str, float]:
@@ -90,16 +94,12 @@ def thread_cpu_s(pid: int) -> dict[str, float]:
         tids = os.listdir(f"/proc/{pid}/task")
     except OSError:
         return out
-    tick = os.sysconf("SC_CLK_TCK")
     for tid in tids:
-        try:
-            with open(f"/proc/{pid}/task/{tid}/stat") as f:
-                head, rest = f.read().rsplit(")", 1)
-        except OSError:
+        cpu = _stat_cpu_s(f"/proc/{pid}/task/{tid}/stat")
+        if cpu is None:
             continue
-        name = "main" if tid == str(pid) else re.sub(r"[-_]?\d+$", "", head.split("(", 1)[1]) or "?"
-        fields = rest.split()
-        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+        name = "main" if tid == str(pid) else re.sub(r"[-_]?\d+$", "", cpu[0]) or "?"
+        out[name] = out.get(name, 0.0) + cpu[1]
     return out
 
 

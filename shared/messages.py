@@ -24,6 +24,7 @@ from shared.wire import (
     dtype_name,
     encode,
     encode_array,
+    plain_array,
 )
 
 
@@ -114,29 +115,6 @@ def _check_finite(a: np.ndarray, field: str) -> None:
 
 
 _COLUMN_KEYS = frozenset(COLUMNS)
-_ARRAY_KEYS = frozenset(("dtype", "shape", "data"))
-_DTYPES = {name: np.dtype(name) for name in ("float32", "float64", "int64", "int32", "uint8", "bool")}
-
-
-def _plain_array(obj: Any, copy: bool = False) -> np.ndarray | None:
-    """A wire array {dtype, shape, data} as a read-only view of its bytes (a writable copy with `copy`),
-    or None unless it is plainly well-formed (decode_array then says what is wrong). A view keeps the
-    payload alive."""
-    if type(obj) is not dict or obj.keys() != _ARRAY_KEYS:
-        return None
-    dt = _DTYPES.get(obj["dtype"]) if type(obj["dtype"]) is str else None
-    shape, data = obj["shape"], obj["data"]
-    if dt is None or type(shape) is not list or type(data) is not bytes:
-        return None
-    count = 1
-    for d in shape:
-        if type(d) is not int or not 0 <= d < 2**31:
-            return None
-        count *= d
-    if count * dt.itemsize != len(data):
-        return None
-    a = np.frombuffer(data, dtype=dt).reshape(shape)
-    return a.copy() if copy else a
 
 
 def _plain_packed(obj: Any, copy: bool) -> PackedColumns | None:
@@ -147,7 +125,7 @@ def _plain_packed(obj: Any, copy: bool) -> PackedColumns | None:
     obs_dim = obj["obs_dim"]
     if type(obs_dim) is not int or obs_dim < 1:
         return None
-    block = _plain_array({"dtype": obj["dtype"], "shape": obj["shape"], "data": obj["data"]})
+    block = plain_array({"dtype": obj["dtype"], "shape": obj["shape"], "data": obj["data"]})
     if block is None or block.ndim != 2 or block.shape[1] - 2 * obs_dim - 3 < 1:
         return None
     return PackedColumns(block.copy() if copy else block, obs_dim)
@@ -498,7 +476,7 @@ class SampleBatch(Message):
             return None
         values: dict[str, Any] = {"shard_id": body["shard_id"]}
         for k in ("indices", "uids", "weights", "source"):  # copies: torch and numba want writable arrays
-            a = _plain_array(body[k], copy=True)
+            a = plain_array(body[k], copy=True)
             if a is None:
                 return None
             values[k] = a
@@ -532,7 +510,7 @@ class PriorityUpdate(Message):
             return None
         values: dict[str, Any] = {"shard_id": body["shard_id"]}
         for k in ("indices", "uids", "priorities"):  # copies: numba compiles read-only arrays apart
-            a = _plain_array(body[k], copy=True)
+            a = plain_array(body[k], copy=True)
             if a is None:
                 return None
             values[k] = a

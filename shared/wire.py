@@ -72,6 +72,27 @@ def decode_array(obj: Any, field: str) -> np.ndarray:
     return np.frombuffer(data, dtype=dt).reshape(shape).copy()
 
 
+def plain_array(obj: Any, copy: bool = False) -> np.ndarray | None:
+    """decode_array's fast path: a read-only view of the bytes (a writable copy with `copy`) when `obj`
+    is plainly well-formed (exact types, the right byte count), else None and decode_array says what is
+    wrong. A view keeps the payload alive."""
+    if type(obj) is not dict or obj.keys() != _ARRAY_KEYS:
+        return None
+    dt = _DTYPES.get(obj["dtype"]) if type(obj["dtype"]) is str else None
+    shape, data = obj["shape"], obj["data"]
+    if dt is None or type(shape) is not list or type(data) is not bytes:
+        return None
+    count = 1
+    for d in shape:
+        if type(d) is not int or not 0 <= d < 2**31:
+            return None
+        count *= d
+    if count * dt.itemsize != len(data):
+        return None
+    a = np.frombuffer(data, dtype=dt).reshape(shape)
+    return a.copy() if copy else a
+
+
 def encode(kind: str, body: dict[str, Any]) -> bytes:
     """Pack one message into its envelope."""
     return msgpack.packb({"v": WIRE_VERSION, "k": kind, "b": body}, use_bin_type=True)
