@@ -168,6 +168,9 @@ class LearnerConfig(Section):
     train_batch_size: int = Field(512, ge=1, le=65_536, description="transitions per learner update")
     learning_starts: int = Field(50_000, ge=1, description="transitions in replay before training starts")
     requests_in_flight: int = Field(2, ge=1, le=64, description="sample queries kept outstanding")
+    sample_timeout_s: float = Field(
+        2.0, gt=0.0, le=60.0, description="a sample query unanswered this long is given up (its slot reused)"
+    )
     max_replay_ratio: float | None = Field(
         None, gt=0.0, description="cap on trained samples per env step (None: train as fast as possible)"
     )

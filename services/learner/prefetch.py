@@ -68,10 +68,11 @@ class LearnerHelper:
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
-    def handler(self) -> zenoh.handlers.Callback:
-        """The reply handler of one sample query (runs on Zenoh's thread: it only enqueues)."""
+    def handler(self, query_id: int) -> zenoh.handlers.Callback:
+        """The reply handler of sample query `query_id` (runs on Zenoh's thread: it only enqueues). Its
+        end marker reaches the inbox as (`done_tag`, query_id)."""
         q = self._q
-        return zenoh.handlers.Callback(q.put, lambda: q.put(_DONE), indirect=False)
+        return zenoh.handlers.Callback(q.put, lambda: q.put((_DONE, query_id)), indirect=False)
 
     def send_priorities(
         self, pub: Any, shard: int, indices: np.ndarray, uids: np.ndarray, td: np.ndarray
@@ -85,10 +86,11 @@ class LearnerHelper:
             item = q.get()
             if item is _STOP:
                 return
-            if item is _DONE:
-                inbox.put(self._done_tag, None, control=True)
-            elif type(item) is tuple:
-                self._publish(*item)
+            if type(item) is tuple:
+                if item[0] is _DONE:
+                    inbox.put(self._done_tag, item[1], control=True)
+                else:
+                    self._publish(*item)
             else:
                 size = payload_size(item)
                 inbox.put(

@@ -69,7 +69,8 @@ class LearnerService(Service):
         self.rng = random.Random(cfg.seed + 99)
         self.version = 0
         self.weights_bytes = b""
-        self.in_flight = 0
+        self._pending: dict[int, str] = {}  # sample query id -> the shard it went to
+        self._next_query = 0
         self.training = False
         self.env_steps = 0
         self.episodes = 0
@@ -192,22 +193,36 @@ class LearnerService(Service):
         cap = self.cfg.learner.max_replay_ratio
         return cap is None or self.ddpg.samples_trained < cap * max(self.env_steps, 1)
 
-    def _request_batch(self) -> bool:
-        live = self.shards.members()
+    @property
+    def in_flight(self) -> int:
+        return len(self._pending)
+
+    def _request_batch(self, live: list[str]) -> bool:
         if not live:
             return False
-        shard = int(self.rng.choice(live))
+        shard = self.rng.choice(live)
+        qid = self._next_query = self._next_query + 1
+        self._pending[qid] = shard
         self.session.get(
             self.keys.shard_sample(shard),
-            handler=self.helper.handler(),
+            handler=self.helper.handler(qid),
             payload=SampleRequest(batch_size=self.cfg.learner.train_batch_size).encode(),
-            timeout=5.0,
+            timeout=self.cfg.learner.sample_timeout_s,
         )
-        self.in_flight += 1
         return True
 
-    def on_batch_done(self, _: Any) -> None:
-        self.in_flight -= 1
+    def _abandon_lost(self, live: list[str]) -> None:
+        """Free the slots of queries to shards that left: a shard killed with queries pending never
+        answers them, and waiting for their timeout would stall training while other shards are up. A
+        late reply is still trained on; its end marker finds nothing to free."""
+        lost = [q for q, shard in self._pending.items() if shard not in live]
+        for q in lost:
+            del self._pending[q]
+        if lost:
+            self.counters["sample_abandoned"] += len(lost)
+
+    def on_batch_done(self, query_id: int) -> None:
+        self._pending.pop(query_id, None)
 
     def on_batch(self, decoded: Decoded) -> None:
         """A sample reply, decoded, validated and normalised by self.helper on its thread."""
@@ -282,12 +297,15 @@ class LearnerService(Service):
             self.training = True
             self.log.info("learning starts: %d transitions in replay", self.replay_size())
         if self.training:
+            live = self.shards.members()
+            if self._pending:
+                self._abandon_lost(live)
             while (
-                self.in_flight < self.cfg.learner.requests_in_flight
+                len(self._pending) < self.cfg.learner.requests_in_flight
                 and self._ratio_ok()
                 and now >= self._hold_until
             ):
-                if not self._request_batch():
+                if not self._request_batch(live):
                     break
                 worked = True
         if now - self.iter_start >= self.cfg.learner.min_iter_time_s:

@@ -351,6 +351,46 @@ def test_services_stop_within_5s(bus: Bus) -> None:
     assert (bus.cfg.run_dir / "summary.json").is_file()
 
 
+def test_the_learner_gives_up_queries_to_a_shard_that_left_and_trains_on(
+    make_cfg: Callable[..., RunConfig],
+) -> None:
+    """A shard killed with sample queries pending never answers them. The learner frees their slots as
+    soon as the shard's liveliness token goes, not at their (here 60 s) timeout, and trains on shard 0."""
+    cfg = make_cfg("learner.learning_starts=200", "learner.train_batch_size=32",
+                   "learner.sample_timeout_s=60", "learner.requests_in_flight=2")  # fmt: skip
+    spec, keys = run_spec(cfg), Keys(cfg.run_id)
+    held: list[Any] = []  # queries the silent shard keeps pending (a dropped Query would be answered)
+    with client_session(cfg) as session, running(session, cfg, [ReplayService(cfg, spec, 0)]) as cluster:
+        sender = AckedSender(session, "a", keys, timeout_s=1.0, max_unacked=16, max_attempts=5)
+        try:
+            for _ in range(10):
+                seq = sender.next_seq()
+                sender.send(seq, make_fragment("a", seq, rows=50, incarnation=sender.incarnation).encode(),
+                            keys.shard_insert(0))  # fmt: skip
+            assert sender.flush(20.0), sender.counts
+        finally:
+            sender.close()
+        silent = session.declare_queryable(keys.shard_sample(1), held.append)
+        token = session.liveliness().declare_token(keys.alive("replay", "1"))
+        learner = cluster.start(LearnerService(cfg, spec))
+        try:
+            # Queries to the silent shard never end, so once two are held both slots are: training stalls.
+            wait_for(lambda: len(held) >= 2, 30.0, what="two queries pending at the silent shard")
+            stalled = stats(session, keys, "learner", "0")["updates"]
+            time.sleep(0.5)
+            assert stats(session, keys, "learner", "0")["updates"] == stalled
+            token.undeclare()
+            t0 = time.monotonic()
+            wait_stat(session, keys, "learner", "0", lambda d: d["updates"] >= stalled + 20, 10.0,
+                      what="training on shard 0 after shard 1 left")  # fmt: skip
+            assert time.monotonic() - t0 < 10.0
+            s = stats(session, keys, "learner", "0")
+            assert s.get("sample_abandoned", 0) == 2 and len(held) == 2, s
+        finally:
+            cluster.stop(learner)
+            silent.undeclare()
+
+
 def test_rate_control_defers_inserts_until_the_learner_samples(make_cfg: Callable[..., RunConfig]) -> None:
     """replay.samples_per_insert: an actor far ahead of the learner is slowed (its inserts deferred, not
     lost), a learner far ahead is refused for a moment; the ratio stays within the tolerance."""
