@@ -8,18 +8,22 @@
    foreach, fused), measured here first.
 2. learner_service256 (`--service`): the LearnerService end to end in a spawned process, fed over Zenoh
    by real ReplayService shard processes filled past learning_starts, ddpg.updates/s over a fixed window
-   (read from its stats over the wire) against the same bare loop, and a cProfile breakdown of the
-   learner process (update, decoding replies, normalising, sending priorities, waiting).
+   (read from its stats over the wire) against the same bare loop, the CPU of the learner and of its
+   feeder process (which samples, decodes and normalises the batches and sends the priorities), and a
+   cProfile breakdown of the learner's training thread.
 
 Each figure is the median of ROUNDS rounds taken in turn with its baseline (bench/timing.py); for the
 service, a window of it and a round of the bare loop (the learner paused with SIGSTOP, so the shards
-are idle too) alternate. Comment lines (#) give every round, the CPU each process used (from /proc) and
+are idle too) alternate. "When it has a core to itself" (issue 7): unless --no-pin, every thread of
+the learner's process is pinned to the last CPU and everything else (shards, the learner's feeder,
+this process) to the others; the bare loop runs on the learner's CPU while the learner is paused. Comment lines (#) give every round, the CPU each process used (from /proc) and
 the profile.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import cProfile
 import multiprocessing as mp
@@ -38,6 +42,7 @@ import numpy as np
 import torch
 from timing import (
     bench_line,
+    child_pids,
     free_port,
     interleaved_median_rates,
     join_or_terminate,
@@ -154,12 +159,9 @@ FRAG = 50
 # name) inside the profiled window, as a share of the main loop's (Service.run) time in that window.
 CATEGORIES = {
     "update (DDPG.update)": [("ddpg.py", "update")],
-    "decoding replies (reply_message)": [("service.py", "reply_message")],
-    "normalising (RunningMeanStd.normalize)": [("normalize.py", "normalize")],
-    "sending priorities (_send_priorities)": [("service.py", "_send_priorities")],
+    "handing |TD| back to the feeder (_tell_feeder)": [("service.py", "_tell_feeder")],
     "publishing weights (_publish_weights)": [("service.py", "_publish_weights")],
-    "requesting batches (_request_batch, mostly inside session.get)": [("service.py", "_request_batch")],
-    "waiting for replies (Inbox.get)": [("bus.py", "get")],
+    "waiting for batches (Inbox.get)": [("bus.py", "get")],
 }
 
 
@@ -279,7 +281,22 @@ def _print_breakdown(path: str) -> None:
     st.sort_stats("tottime").print_stats(15)
 
 
-def service_bench(rounds: int, shards: int) -> None:
+def _cmdline(pid: int) -> bytes:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read()
+    except OSError:
+        return b""
+
+
+def _pin_all(pid: int, cpus: set[int]) -> None:
+    """Every thread of a process onto `cpus` (threads started later inherit it from theirs)."""
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        with contextlib.suppress(OSError):  # a thread that just ended
+            os.sched_setaffinity(int(tid), cpus)
+
+
+def service_bench(rounds: int, shards: int, extra: list[str], pin: bool) -> None:
     from shared.bus import open_session
     from shared.config import load_config
     from shared.keys import Keys
@@ -294,6 +311,7 @@ def service_bench(rounds: int, shards: int) -> None:
         f"learner.learning_starts={LEARNING_STARTS}",
         "learner.hidden=[64,64]", "learner.torch_threads=1", "stop.success_rate=null",
         "bus.lease_ms=10000",  # the learner is paused (SIGSTOP) during the bare loop's rounds
+        *extra,
     ]  # fmt: skip
     cfg = load_config(None, overrides)
     keys = Keys(cfg.run_id)
@@ -324,18 +342,31 @@ def service_bench(rounds: int, shards: int) -> None:
         learner.start()
         procs.append(learner)
         _wait(lambda: (_learner_stats(session, keys) or {}).get("updates", 0) >= 100, 180, "training", procs)
+        feeders = [c for c in child_pids(learner.pid) if b"spawn_main" in _cmdline(c)]  # not its tracker
+        pids = [p.pid for p in procs[:-1]] + feeders[:1] + [learner.pid]
+        cpus = sorted(os.sched_getaffinity(0))
+        own = {cpus[-1]} if pin and len(cpus) > 1 else set(cpus)
+        rest = set(cpus) - own or own
+        if own != rest:  # the learner's process gets a core to itself; the rest share the others
+            for pid in pids[:-1] + [os.getpid()]:
+                _pin_all(pid, rest)
+            _pin_all(learner.pid, own)
+            where = f"CPU {sorted(own)}"
+            print(f"# pinned: the learner (all its threads) on {where}, everything else on {sorted(rest)};"
+                  f" the bare loop on {where} while the learner is paused")  # fmt: skip
         for _ in range(rounds):
             # the service over a window, everything running
             a = _learner_stats(session, keys)
-            t0, c0 = time.monotonic(), [proc_cpu_s(p.pid) for p in procs]
+            t0, c0 = time.monotonic(), [proc_cpu_s(p) for p in pids]
             time.sleep(WINDOW_S)
             b = _learner_stats(session, keys)
-            t1, c1 = time.monotonic(), [proc_cpu_s(p.pid) for p in procs]
+            t1, c1 = time.monotonic(), [proc_cpu_s(p) for p in pids]
             n = b["updates"] - a["updates"]
             ours_r.append(n / (t1 - t0))
             cpu.append([(y - x) / (t1 - t0) for x, y in zip(c0, c1, strict=True)] + [c1[-1] - c0[-1], n])
             # the bare loop, the learner paused (so the shards are idle too)
             os.kill(learner.pid, signal.SIGSTOP)
+            os.sched_setaffinity(0, own)  # this thread only: the learner's core, while it is paused
             try:
                 n, t0 = 0, time.perf_counter()
                 while time.perf_counter() - t0 < 1.5:
@@ -343,17 +374,19 @@ def service_bench(rounds: int, shards: int) -> None:
                     n += 1
                 bare_r.append(n / (time.perf_counter() - t0))
             finally:
+                os.sched_setaffinity(0, rest)
                 os.kill(learner.pid, signal.SIGCONT)
             time.sleep(1.0)  # its in-flight queries settle
         o, bb = statistics.median(ours_r), statistics.median(bare_r)
         print(bench_line(f"learner_service{BATCH}_{shards}shard", o, bb, "updates/s"))
         print(f"#   service windows: {', '.join(f'{x:.0f}' for x in ours_r)}")
         print(f"#   bare rounds: {', '.join(f'{x:.0f}' for x in bare_r)}")
-        use = [statistics.median(w[i] for w in cpu) for i in range(len(procs))]
+        use = [statistics.median(w[i] for w in cpu) for i in range(len(pids))]
         per_update = statistics.median(1e6 * w[-2] / max(w[-1], 1) for w in cpu)
+        feeder = f", its feeder {use[shards]:.2f}" if feeders else ""
         print(
-            f"#   CPU in use during the windows (cores, median): learner {use[-1]:.2f}, shards "
-            f"{', '.join(f'{u:.2f}' for u in use[:-1])}; learner CPU per update {per_update:.0f} us "
+            f"#   CPU in use during the windows (cores, median): learner {use[-1]:.2f}{feeder}, shards "
+            f"{', '.join(f'{u:.2f}' for u in use[:shards])}; learner CPU per update {per_update:.0f} us "
             f"(the bare loop: {1e6 / statistics.median(bare_r):.0f} us)"
         )
         # one profiled window (cProfile slows it; not timed)
@@ -380,11 +413,15 @@ def main() -> None:
     ap.add_argument("--service", action="store_true", help="also the LearnerService end to end over Zenoh")
     ap.add_argument("--shards", type=int, default=2, help="shard processes feeding the service")
     ap.add_argument("--only-service", action="store_true", help="skip the update bench")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a service-run config override, e.g. learner.requests_in_flight=4")  # fmt: skip
+    ap.add_argument("--no-pin", action="store_true",
+                    help="do not give the learner (and the bare loop) the last CPU to itself")  # fmt: skip
     args = ap.parse_args()
     if not args.only_service:
         update_bench(args.rounds)
     if args.service or args.only_service:
-        service_bench(args.rounds, args.shards)
+        service_bench(args.rounds, args.shards, args.set, pin=not args.no_pin)
 
 
 if __name__ == "__main__":

@@ -73,6 +73,15 @@ def proc_cpu_s(pid: int) -> float:
     return 0.0 if cpu is None else cpu[1]
 
 
+def child_pids(pid: int) -> list[int]:
+    """The direct children of a process (Linux /proc; [] elsewhere or when it is gone)."""
+    try:
+        with open(f"/proc/{pid}/task/{pid}/children") as f:
+            return [int(x) for x in f.read().split()]
+    except OSError:
+        return []
+
+
 def _stat_cpu_s(path: str) -> tuple[str, float] | None:
     """(name, utime + stime in seconds) of a /proc stat file; None when it cannot be read."""
     try:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -109,20 +108,7 @@ class RunningMeanStd:
         arr = np.asarray(x, dtype=np.float64)
         if arr.shape[-1:] != (self.dim,):
             raise ValueError(f"x: expected last axis of size {self.dim}, got shape {arr.shape}")
-        return np.clip((arr - self.mean) / self.std, -self.clip, self.clip).astype(np.float32)
-
-    def snapshot(self) -> Callable[[np.ndarray], np.ndarray]:
-        """`normalize` with the statistics of now, frozen: safe to call from another thread while this
-        one keeps merging (the learner's decoder thread normalises batches with it)."""
-        mean, std, clip, dim = self.mean.copy(), self.std.copy(), self.clip, self.dim
-
-        def normalize(x: np.ndarray) -> np.ndarray:
-            arr = np.asarray(x, dtype=np.float64)
-            if arr.shape[-1:] != (dim,):
-                raise ValueError(f"x: expected last axis of size {dim}, got shape {arr.shape}")
-            return np.clip((arr - mean) / std, -clip, clip).astype(np.float32)
-
-        return normalize
+        return normalize_with(arr, self.mean, self.std, self.clip)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-python snapshot (lists and numbers), e.g. for checkpoints or a weights message."""
@@ -170,3 +156,9 @@ class ObsStatsAccumulator:
         out = (self.count, self._mean, self._m2)
         self._reset()
         return out
+
+
+def normalize_with(x: np.ndarray, mean: np.ndarray, std: np.ndarray, clip: float) -> np.ndarray:
+    """clip((x - mean) / std, -clip, clip) in float64, as float32: what `RunningMeanStd.normalize` does
+    with given statistics (the learner's feeder process gets them from the trainer)."""
+    return np.clip((np.asarray(x, dtype=np.float64) - mean) / std, -clip, clip).astype(np.float32)

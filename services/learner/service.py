@@ -1,9 +1,15 @@
-"""Learner service: samples shards with several queries in flight, trains DDPG, sends priorities and
-serves versioned weights. Iterations and stop rules are in progress.py, its files in checkpoint.py."""
+"""Learner service: trains DDPG on the batches its feeder process (feeder.py) samples from the shards,
+hands |TD| back to it as priorities, and serves versioned weights. Iterations and stop rules are in
+progress.py, its files in checkpoint.py."""
 
 from __future__ import annotations
 
+import contextlib
+import logging
+import multiprocessing as mp
+import os
 import random
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -14,20 +20,17 @@ import zenoh
 
 from services.learner.checkpoint import VersionLease, load_resume_state, save_checkpoint, write_summary
 from services.learner.ddpg import DDPG, DDPGConfig
-from services.learner.prefetch import Decoded, LearnerHelper
+from services.learner.feeder import FeedSlots, feeder_main
 from services.learner.progress import IterationLog
 from shared.bus import LiveSet, blocking_publisher, payload_bytes, reply_handler
 from shared.config import RunConfig, config_to_yaml
 from shared.messages import (
     Done,
-    Empty,
     EpisodeMetrics,
-    ErrorReply,
     Message,
     NotModified,
     Progress,
     RunSpec,
-    SampleRequest,
     Stats,
     StatsRequest,
     Weights,
@@ -36,9 +39,16 @@ from shared.messages import (
 )
 from shared.normalize import RunningMeanStd
 from shared.service import Service
+from shared.transitions import PackedColumns
 from shared.wire import WireError
 
 STATS_POLL_S = 2.0
+FEEDER_START_S = 60.0  # the feeder process must report ready within this (imports, its session)
+FEEDER_STOP_S = 3.0
+
+
+class FeederDied(RuntimeError):
+    """The feeder process exited or failed: the learner stops with an error (der run restarts it)."""
 
 
 class LearnerService(Service):
@@ -69,8 +79,6 @@ class LearnerService(Service):
         self.rng = random.Random(cfg.seed + 99)
         self.version = 0
         self.weights_bytes = b""
-        self._pending: dict[int, str] = {}  # sample query id -> the shard it went to
-        self._next_query = 0
         self.training = False
         self.env_steps = 0
         self.episodes = 0
@@ -83,8 +91,13 @@ class LearnerService(Service):
         self.versions = VersionLease(self.run_dir / "checkpoints" / "weights_version")
         self.resumed: dict[str, Any] | None = None
         self._elapsed0 = 0.0  # training time of earlier lives (resume)
-        self._prio_pubs: dict[int, Any] = {}
-        self._hold_until = 0.0  # no sample requests before this (a shard said it is rate-limited)
+        self.feed_counts: dict[str, int] = {}  # the feeder's counters, as it last sent them
+        self._feeder: Any = None
+        self._slots: FeedSlots | None = None
+        self._feed_out: Any = None
+        self._feeder_failure: str | None = None
+        self._want = False
+        self._norm_dirty = True
 
     @property
     def iteration(self) -> int:
@@ -100,10 +113,7 @@ class LearnerService(Service):
                 self.log.info("nothing to resume in %s; starting fresh", self.run_dir / "checkpoints")
             (self.run_dir / "config.yaml").write_text(config_to_yaml(self.cfg))
             self.iterations.open()
-        self.helper = LearnerHelper(
-            self.inbox, self.spec, self.cfg.bus.max_payload_bytes, self.norm.snapshot(), "batch",
-            "batch_done", name=f"der-learner-{self.instance}-helper",
-        )  # fmt: skip
+        self._start_feeder()
         self.shards = LiveSet(self.session, self.keys, "replay")
         self.declare(self.shards)
         self.subscribe(self.keys.episode_metrics, "metrics")
@@ -149,11 +159,100 @@ class LearnerService(Service):
 
     def close(self) -> None:
         try:
-            super().close()  # the session first: no reply reaches the decoder after this
+            super().close()
         finally:
-            helper = getattr(self, "helper", None)
-            if helper is not None:
-                helper.close()
+            self._stop_feeder()
+
+    # ---- the feeder process ------------------------------------------------------------------------
+    def _start_feeder(self) -> None:
+        lc = self.cfg.learner
+        # Enough slots for every query in flight, as many batches ready, and queries given up on a shard
+        # that left (their slots stay reserved until the query times out).
+        n_slots = 3 * lc.requests_in_flight + 1
+        self._slots = FeedSlots(n_slots, lc.train_batch_size, self.spec.obs_dim, self.spec.act_dim)
+        ctx = mp.get_context("spawn")  # ZENOH.md: never fork once a session exists
+        from_feeder, to_trainer = ctx.Pipe(duplex=False)
+        from_trainer, self._feed_out = ctx.Pipe(duplex=False)
+        level = logging.getLevelName(logging.getLogger().getEffectiveLevel())
+        self._feeder = ctx.Process(
+            target=feeder_main,
+            args=(self.cfg.model_dump_json(), self.spec, self._slots.name, n_slots,
+                  to_trainer, from_trainer, os.getpid(), level),
+            name=f"der-learner-{self.instance}-feeder", daemon=True,
+        )  # fmt: skip
+        self._feeder.start()
+        to_trainer.close()
+        from_trainer.close()
+        if not from_feeder.poll(FEEDER_START_S):
+            raise FeederDied(f"the feeder process did not start within {FEEDER_START_S:.0f} s")
+        try:
+            first = from_feeder.recv()
+        except EOFError:
+            raise FeederDied(f"the feeder process exited at start (code {self._feeder.exitcode})") from None
+        if first[0] != "ready":
+            raise FeederDied(f"the feeder process failed at start: {first[-1]}")
+        self._send_norm()
+        name = f"der-learner-{self.instance}-feed"
+        threading.Thread(target=self._read_feeder, args=(from_feeder,), name=name, daemon=True).start()
+
+    def _read_feeder(self, conn: Any) -> None:
+        """The feeder's messages into the inbox (this thread only waits on the pipe; never dropped)."""
+        while True:
+            try:
+                msg = conn.recv()
+            except (EOFError, OSError):
+                msg = ("exit",)
+            self.inbox.put("feed", msg, control=True)
+            if msg[0] in ("exit", "fatal"):
+                conn.close()
+                return
+
+    def _tell_feeder(self, *msg: Any) -> None:
+        try:
+            self._feed_out.send(msg)
+        except (OSError, ValueError) as e:  # its pipe broke: it died
+            self._feeder_failure = self._feeder_failure or self._feeder_exited(f"its pipe: {e}")
+
+    def _feeder_exited(self, detail: str = "") -> str:
+        proc = self._feeder
+        if proc is not None:
+            proc.join(1.0)  # reap it, for its exit code
+        code = None if proc is None else proc.exitcode
+        return f"the feeder process exited (code {code}{'; ' + detail if detail else ''})"
+
+    def _send_norm(self) -> None:
+        self._norm_dirty = False
+        self._tell_feeder("norm", self.norm.mean.copy(), self.norm.std.copy(), float(self.norm.clip))
+
+    def _stop_feeder(self) -> None:
+        proc, self._feeder = self._feeder, None
+        if proc is not None:
+            with contextlib.suppress(OSError, ValueError):
+                self._feed_out.send(("stop",))
+            proc.join(FEEDER_STOP_S)
+            if proc.is_alive():
+                self.log.warning("the feeder did not stop within %.0f s; terminating it", FEEDER_STOP_S)
+                proc.terminate()
+                proc.join(FEEDER_STOP_S)
+            self._feed_out.close()
+        if self._slots is not None:
+            self._slots.close()
+            self._slots = None
+
+    def on_feed(self, msg: tuple[Any, ...]) -> None:
+        kind = msg[0]
+        if kind == "batch":
+            self._train(*msg[1:])
+        elif kind == "counts":
+            self.feed_counts = msg[1]
+        elif kind == "rejected":
+            self.reject("batch", WireError(msg[1], msg[2]))
+        elif kind == "refused":
+            self.log.warning("sample refused: %s: %s", msg[1], msg[2])
+        elif kind == "fatal":
+            self._feeder_failure = f"the feeder process failed:\n{msg[1]}"
+        elif kind == "exit" and not self._feeder_failure:
+            self._feeder_failure = self._feeder_exited()
 
     # ---- weights -----------------------------------------------------------------------------------
     def _publish_weights(self) -> None:
@@ -183,7 +282,7 @@ class LearnerService(Service):
                 self.norm.merge(m.obs_count, m.obs_mean, m.obs_m2)
             except ValueError as e:
                 raise WireError("episode_metrics.obs_m2", str(e)) from None
-            self.helper.normalize = self.norm.snapshot()  # batches decoded from now on use the new stats
+            self._norm_dirty = True  # the feeder gets the new statistics at the next tick
         self.env_steps += m.length
         self.episodes += 1
         self.iterations.add_episode(m.episode_return, m.length, m.success)
@@ -195,68 +294,26 @@ class LearnerService(Service):
 
     @property
     def in_flight(self) -> int:
-        return len(self._pending)
+        return int(self.feed_counts.get("in_flight", 0))
 
-    def _request_batch(self, live: list[str]) -> bool:
-        if not live:
-            return False
-        shard = self.rng.choice(live)
-        qid = self._next_query = self._next_query + 1
-        self._pending[qid] = shard
-        self.session.get(
-            self.keys.shard_sample(shard),
-            handler=self.helper.handler(qid),
-            payload=SampleRequest(batch_size=self.cfg.learner.train_batch_size).encode(),
-            timeout=self.cfg.learner.sample_timeout_s,
-        )
-        return True
-
-    def _abandon_lost(self, live: list[str]) -> None:
-        """Free the slots of queries to shards that left: a shard killed with queries pending never
-        answers them, and waiting for their timeout would stall training while other shards are up. A
-        late reply is still trained on; its end marker finds nothing to free."""
-        lost = [q for q, shard in self._pending.items() if shard not in live]
-        for q in lost:
-            del self._pending[q]
-        if lost:
-            self.counters["sample_abandoned"] += len(lost)
-
-    def on_batch_done(self, query_id: int) -> None:
-        self._pending.pop(query_id, None)
-
-    def on_batch(self, decoded: Decoded) -> None:
-        """A sample reply, decoded, validated and normalised by self.helper on its thread."""
-        outcome, msg, cols = decoded
-        if outcome == "failed":
-            self.counters["sample_errors"] += 1
-            self.log.debug("sample query failed: %s", msg)
+    def _train(self, slot: int, rows: int, shard: int) -> None:
+        """One update on the batch in `slot` (normalised and validated by the feeder); its |TD| goes back
+        into the slot, and the feeder sends it to `shard` as priorities."""
+        slots = self._slots
+        assert slots is not None
+        try:
+            metrics, td_abs = self.ddpg.update(
+                PackedColumns(slots.rows(slot, rows), self.spec.obs_dim), slots.weights(slot, rows)
+            )
+        except ValueError as e:  # e.g. negative importance weights: refused, never trained on
+            self._tell_feeder("skip", slot)
+            self.reject("batch", WireError("sample_batch", str(e)))
             return
-        if outcome == "rejected":
-            self.reject("batch", msg)
-            return
-        if isinstance(msg, ErrorReply):
-            self.counters["sample_errors"] += 1
-            self.log.warning("sample refused: %s: %s", msg.field, msg.reason)
-            return
-        if isinstance(msg, Empty):
-            self.counters["sample_empty"] += 1
-            if msg.retry_after_ms:  # a rate-limited shard: ask again a little later, never spin
-                self.counters["sample_rate_limited"] += 1
-                self._hold_until = max(self._hold_until, time.monotonic() + msg.retry_after_ms / 1000.0)
-            return
-        metrics, td_abs = self.ddpg.update(cols, msg.weights)
+        slots.td(slot, rows)[:] = td_abs
+        self._tell_feeder("done", slot)
         self.last_metrics = metrics
-        self._send_priorities(msg.shard_id, msg.indices, msg.uids, td_abs)
         if self.ddpg.updates % self.cfg.learner.publish_every_updates == 0:
             self._publish_weights()
-
-    def _send_priorities(self, shard: int, indices: np.ndarray, uids: np.ndarray, td: np.ndarray) -> None:
-        pub = self._prio_pubs.get(shard)
-        if pub is None:
-            pub = self._prio_pubs[shard] = self.declare(
-                blocking_publisher(self.session, self.keys.shard_priorities(shard))
-            )
-        self.helper.send_priorities(pub, shard, indices, uids, td)
 
     # ---- stats polling -----------------------------------------------------------------------------
     def _poll_stats(self) -> None:
@@ -296,18 +353,14 @@ class LearnerService(Service):
         if not self.training and self.replay_size() >= self.cfg.learner.learning_starts:
             self.training = True
             self.log.info("learning starts: %d transitions in replay", self.replay_size())
-        if self.training:
-            live = self.shards.members()
-            if self._pending:
-                self._abandon_lost(live)
-            while (
-                len(self._pending) < self.cfg.learner.requests_in_flight
-                and self._ratio_ok()
-                and now >= self._hold_until
-            ):
-                if not self._request_batch(live):
-                    break
-                worked = True
+        if self._feeder_failure:
+            raise FeederDied(self._feeder_failure)
+        if self._norm_dirty:
+            self._send_norm()
+        want = self.training and self._ratio_ok()
+        if want != self._want:
+            self._want = want
+            self._tell_feeder("want", want)
         if now - self.iter_start >= self.cfg.learner.min_iter_time_s:
             self.close_iteration(now)
             worked = True
@@ -360,12 +413,13 @@ class LearnerService(Service):
             "pool": self.pool_stats,
             "shards": {k: v.get("shard", {}) for k, v in sorted(self.shard_stats.items())},
             "checkpoint": str(self.run_dir / "checkpoints" / "final.pt"),
-            "counters": dict(self.counters),
+            "counters": {**self.feed_counts, **self.counters},
         }
         write_summary(self.run_dir, summary)
 
     def stats(self) -> dict[str, Any]:
         return {
+            **self.feed_counts,
             **super().stats(),
             "iteration": self.iteration,
             "updates": self.ddpg.updates,

@@ -3,12 +3,15 @@ stale priority updates and prompt shutdown."""
 
 from __future__ import annotations
 
+import os
+import signal
 import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
+import msgpack
 import numpy as np
 import pytest
 import zenoh
@@ -21,6 +24,7 @@ from shared.config import RunConfig
 from shared.keys import Keys
 from shared.messages import Ack, PriorityUpdate, RunSpec, SampleBatch, SampleRequest, decode_message
 from shared.spec import run_spec
+from shared.transitions import PackedColumns
 from tests.integration.conftest import (
     TEST_INCARNATION,
     alive,
@@ -351,6 +355,18 @@ def test_services_stop_within_5s(bus: Bus) -> None:
     assert (bus.cfg.run_dir / "summary.json").is_file()
 
 
+def _fill_shard0(session: zenoh.Session, keys: Keys, fragments: int = 10) -> None:
+    sender = AckedSender(session, "a", keys, timeout_s=1.0, max_unacked=16, max_attempts=5)
+    try:
+        for _ in range(fragments):
+            seq = sender.next_seq()
+            sender.send(seq, make_fragment("a", seq, rows=50, incarnation=sender.incarnation).encode(),
+                        keys.shard_insert(0))  # fmt: skip
+        assert sender.flush(20.0), sender.counts
+    finally:
+        sender.close()
+
+
 def test_the_learner_gives_up_queries_to_a_shard_that_left_and_trains_on(
     make_cfg: Callable[..., RunConfig],
 ) -> None:
@@ -361,15 +377,7 @@ def test_the_learner_gives_up_queries_to_a_shard_that_left_and_trains_on(
     spec, keys = run_spec(cfg), Keys(cfg.run_id)
     held: list[Any] = []  # queries the silent shard keeps pending (a dropped Query would be answered)
     with client_session(cfg) as session, running(session, cfg, [ReplayService(cfg, spec, 0)]) as cluster:
-        sender = AckedSender(session, "a", keys, timeout_s=1.0, max_unacked=16, max_attempts=5)
-        try:
-            for _ in range(10):
-                seq = sender.next_seq()
-                sender.send(seq, make_fragment("a", seq, rows=50, incarnation=sender.incarnation).encode(),
-                            keys.shard_insert(0))  # fmt: skip
-            assert sender.flush(20.0), sender.counts
-        finally:
-            sender.close()
+        _fill_shard0(session, keys)
         silent = session.declare_queryable(keys.shard_sample(1), held.append)
         token = session.liveliness().declare_token(keys.alive("replay", "1"))
         learner = cluster.start(LearnerService(cfg, spec))
@@ -384,11 +392,74 @@ def test_the_learner_gives_up_queries_to_a_shard_that_left_and_trains_on(
             wait_stat(session, keys, "learner", "0", lambda d: d["updates"] >= stalled + 20, 10.0,
                       what="training on shard 0 after shard 1 left")  # fmt: skip
             assert time.monotonic() - t0 < 10.0
-            s = stats(session, keys, "learner", "0")
-            assert s.get("sample_abandoned", 0) == 2 and len(held) == 2, s
+            # The feeder's counters reach the learner's stats every 0.5 s.
+            wait_stat(session, keys, "learner", "0", lambda d: d.get("sample_abandoned") == 2, 5.0)
+            assert len(held) == 2
         finally:
             cluster.stop(learner)
             silent.undeclare()
+
+
+def test_bad_sample_replies_are_counted_and_the_learner_trains_on(make_cfg: Callable[..., RunConfig]) -> None:
+    """A shard answering garbage, a NaN batch, rows of another layout or more rows than asked for: each
+    reply is refused by the learner's feeder and counted as `rejected.batch`; training goes on with the
+    good shard."""
+    cfg = make_cfg("learner.learning_starts=200", "learner.train_batch_size=32")
+    spec, keys = run_spec(cfg), Keys(cfg.run_id)
+    width = 2 * spec.obs_dim + spec.act_dim + 3
+
+    def batch(rows: int = 32, nan_at: int | None = None, obs_dim: int = spec.obs_dim) -> bytes:
+        block = np.zeros((rows, width), np.float32)
+        if nan_at is not None:
+            block[nan_at, 0] = np.nan
+        good = SampleBatch(
+            shard_id=1, indices=np.arange(rows), uids=np.arange(rows), weights=np.ones(rows, np.float32),
+            source=np.zeros(rows, np.uint8), columns=PackedColumns(block, spec.obs_dim),
+        )  # fmt: skip
+        body = msgpack.unpackb(good.encode(), raw=False)
+        body["b"]["columns"]["obs_dim"] = obs_dim  # a sender with another layout
+        return msgpack.packb(body, use_bin_type=True)
+
+    bad = [b"\x00not msgpack", batch(nan_at=3), batch(obs_dim=spec.obs_dim + 1), batch(rows=40)]
+    served: list[int] = []
+
+    def answer(q: zenoh.Query) -> None:
+        q.reply(q.key_expr, bad[len(served) % len(bad)])
+        served.append(1)
+        q.drop()
+
+    with client_session(cfg) as session, running(session, cfg, [ReplayService(cfg, spec, 0)]) as cluster:
+        _fill_shard0(session, keys)
+        liar = session.declare_queryable(keys.shard_sample(1), answer)
+        token = session.liveliness().declare_token(keys.alive("replay", "1"))
+        learner = cluster.start(LearnerService(cfg, spec))
+        try:
+            s = wait_stat(session, keys, "learner", "0",
+                          lambda d: d.get("rejected.batch", 0) >= 4 and d["updates"] >= 50, 30.0)  # fmt: skip
+            assert s["rejected"] == s["rejected.batch"] and s.get("errors.feed", 0) == 0, s
+            assert s["rejected.batch"] <= len(served)
+        finally:
+            token.undeclare()
+            cluster.stop(learner)
+            liar.undeclare()
+
+
+def test_a_learner_whose_feeder_dies_stops_with_an_error(make_cfg: Callable[..., RunConfig]) -> None:
+    """The feeder process is part of the learner: when it dies, the learner fails (a restartable crash,
+    `der run` restarts it) instead of waiting for batches for good."""
+    from services.learner.service import FeederDied
+
+    cfg = make_cfg("learner.learning_starts=200", "learner.train_batch_size=32")
+    spec, keys = run_spec(cfg), Keys(cfg.run_id)
+    with client_session(cfg) as session, running(session, cfg, [ReplayService(cfg, spec, 0)]) as cluster:
+        _fill_shard0(session, keys)
+        svc = LearnerService(cfg, spec)
+        learner = cluster.start(svc)
+        wait_stat(session, keys, "learner", "0", lambda d: d["updates"] >= 10, 30.0)
+        os.kill(svc._feeder.pid, signal.SIGKILL)
+        wait_for(lambda: not alive(session, keys, "learner", "0"), 10.0, what="the learner gone")
+        with pytest.raises(FeederDied, match="feeder process exited"):
+            cluster.stop(learner)
 
 
 def test_rate_control_defers_inserts_until_the_learner_samples(make_cfg: Callable[..., RunConfig]) -> None:

@@ -1,0 +1,118 @@
+"""The learner feeder's pure parts: shared-memory slots and what it writes into them (no Zenoh: a Feeder
+opens its session only in run())."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import pytest
+
+from services.learner.feeder import Feeder, FeedSlots
+from shared.config import load_config
+from shared.messages import RunSpec, SampleBatch
+from shared.normalize import RunningMeanStd
+from shared.transitions import PackedColumns, pack_columns, row_width
+from shared.wire import WireError
+
+pytestmark = pytest.mark.unit
+OBS, ACT, B = 5, 2, 8
+
+
+@pytest.fixture
+def slots() -> Iterator[FeedSlots]:
+    s = FeedSlots(3, B, OBS, ACT)
+    try:
+        yield s
+    finally:
+        s.close()
+
+
+def _batch(rows: int, seed: int = 0) -> SampleBatch:
+    rng = np.random.default_rng(seed)
+    cols = {
+        "obs": rng.normal(3.0, 2.0, (rows, OBS)), "action": rng.uniform(-1, 1, (rows, ACT)),
+        "reward": rng.normal(size=rows), "next_obs": rng.normal(-1.0, 4.0, (rows, OBS)),
+        "done": (rng.random(rows) < 0.3).astype(float), "discount": np.full(rows, 0.97),
+    }  # fmt: skip
+    return SampleBatch(
+        shard_id=1, indices=np.arange(rows, dtype=np.int64), uids=np.arange(rows, dtype=np.int64) + 100,
+        weights=rng.uniform(0.1, 1, rows).astype(np.float32), source=np.zeros(rows, np.uint8),
+        columns=pack_columns({k: v.astype(np.float32) for k, v in cols.items()}),
+    )  # fmt: skip
+
+
+def test_slots_do_not_overlap_and_an_attached_view_sees_the_same_memory(slots: FeedSlots) -> None:
+    for k in range(slots.n):
+        slots.rows(k, B)[:] = k + 1
+        slots.weights(k, B)[:] = 10 * (k + 1)
+        slots.td(k, B)[:] = 100 * (k + 1)
+    other = FeedSlots(3, B, OBS, ACT, name=slots.name)
+    try:
+        for k in range(slots.n):
+            assert (other.rows(k, B) == k + 1).all() and other.rows(k, B).shape == (B, row_width(OBS, ACT))
+            assert (other.weights(k, B) == 10 * (k + 1)).all()
+            assert (other.td(k, B) == 100 * (k + 1)).all()
+    finally:
+        other.close()
+    with pytest.raises(IndexError, match="slot 3 not in"):
+        slots.rows(3, B)
+
+
+def test_attaching_to_a_block_too_small_for_the_slots_is_refused(slots: FeedSlots) -> None:
+    with pytest.raises(ValueError, match="bytes <"):
+        FeedSlots(4, B, OBS, ACT, name=slots.name)
+
+
+class _Conn:
+    """Collects what the feeder would send to the trainer."""
+
+    def __init__(self) -> None:
+        self.sent: list[tuple[Any, ...]] = []
+
+    def send(self, msg: tuple[Any, ...]) -> None:
+        self.sent.append(msg)
+
+
+def _feeder(slots: FeedSlots) -> tuple[Feeder, _Conn]:
+    cfg = load_config(None, [f"learner.train_batch_size={B}"])
+    out = _Conn()
+    _, ctl = mp.Pipe(duplex=False)
+    return Feeder(cfg, RunSpec(obs_dim=OBS, act_dim=ACT), slots, out, ctl, parent_pid=0), out  # type: ignore[arg-type]
+
+
+def test_a_batch_lands_in_its_slot_normalised_like_the_learners_normaliser(slots: FeedSlots) -> None:
+    feeder, out = _feeder(slots)
+    norm = RunningMeanStd(OBS, clip=5.0)
+    norm.update(np.random.default_rng(1).normal(2.0, 3.0, (500, OBS)))
+    feeder.on_control(("norm", norm.mean.copy(), norm.std.copy(), norm.clip))
+    msg = _batch(6)
+    feeder.free.remove(2)  # as a query reserves its slot
+    feeder._fill("1", 2, msg)
+    assert out.sent == [("batch", 2, 6, 1)]
+    got = PackedColumns(slots.rows(2, 6), OBS)
+    for key, want in msg.columns.items():
+        if key in ("obs", "next_obs"):
+            want = norm.normalize(want)
+        np.testing.assert_array_equal(got[key], want, err_msg=key)
+    np.testing.assert_array_equal(slots.weights(2, 6), msg.weights)
+    # The trainer answers with |TD|: it goes out as the shard's priorities and the slot is free again.
+    assert 2 in feeder.filled and 2 not in feeder.free
+    feeder.on_control(("skip", 2))
+    assert 2 not in feeder.filled and 2 in feeder.free
+
+
+def test_a_batch_larger_than_requested_or_a_second_one_per_query_is_refused(slots: FeedSlots) -> None:
+    feeder, out = _feeder(slots)
+    with pytest.raises(WireError, match=f"9 rows > the {B} requested"):
+        feeder._fill("0", 0, _batch(B + 1))
+    feeder._fill("0", 0, _batch(4))
+    with pytest.raises(WireError, match="a second batch"):
+        feeder._fill("0", 0, _batch(4, seed=2))
+    negative = _batch(4)
+    negative.weights[1] = -0.5
+    with pytest.raises(WireError, match="weights must be >= 0"):
+        feeder._fill("0", 1, negative)
+    assert [m[0] for m in out.sent] == ["batch"]
