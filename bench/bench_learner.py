@@ -5,7 +5,8 @@
    pre-made tensors: target Q without grad, critic Huber loss with IS weights, Adam step, actor loss
    -mean(Q(s, pi(s))), Adam step; no validation, no L2, no target-copy bookkeeping, no metrics, no
    priorities out. The bare loop's Adam is the fastest of torch's CPU implementations (for-loop,
-   foreach, fused), measured here first.
+   foreach, fused), measured here first. learner_update256_trusted: `DDPG.update` as the learner calls
+   it (packed-row views its feeder validated, `checked=True`, losses read every few updates).
 2. learner_service256 (`--service`): the LearnerService end to end in a spawned process, fed over Zenoh
    by real ReplayService shard processes filled past learning_starts, ddpg.updates/s over a fixed window
    (read from its stats over the wire) against the same bare loop, the CPU of the learner and of its
@@ -16,8 +17,8 @@ Each figure is the median of ROUNDS rounds taken in turn with its baseline (benc
 service, a window of it and a round of the bare loop (the learner paused with SIGSTOP, so the shards
 are idle too) alternate. "When it has a core to itself" (issue 7): unless --no-pin, every thread of
 the learner's process is pinned to the last CPU and everything else (shards, the learner's feeder,
-this process) to the others; the bare loop runs on the learner's CPU while the learner is paused. Comment lines (#) give every round, the CPU each process used (from /proc) and
-the profile.
+this process) to the others; the bare loop runs on the learner's CPU while the learner is paused.
+Comment lines (#) give every round, the CPU each process used (from /proc) and the profile.
 """
 
 from __future__ import annotations
@@ -49,11 +50,14 @@ from timing import (
     local_stop,
     proc_cpu_s,
     quiet_logs,
+    thread_cpu_s,
 )
 from torch.nn import functional as F
 
 from services.learner.ddpg import DDPG, DDPGConfig
+from services.learner.service import METRICS_EVERY_UPDATES
 from shared.nets import Actor, Critic
+from shared.transitions import pack_columns
 
 OBS, ACT, HIDDEN, BATCH = 13, 6, (64, 64), 256
 ROUNDS, REPS, N_BATCHES = 7, 200, 16
@@ -142,12 +146,25 @@ def update_bench(rounds: int) -> None:
         f"# bare loop Adam variants (updates/s): {', '.join(f'{k} {v:.0f}' for k, v in adam_rates.items())}"
     )
     ours = DDPG(OBS, ACT, DDPGConfig(hidden=HIDDEN), seed=0)
+    trusted = DDPG(OBS, ACT, DDPGConfig(hidden=HIDDEN), seed=0)
     bare = BareDDPG(ADAMS[adam])
+    packed = [(dict(pack_columns(b)), w) for b, w in batches]  # the packed-row views the learner trains on
+    count = [0]
+
+    def as_the_service_calls_it(b: tuple[dict[str, np.ndarray], np.ndarray]) -> None:
+        count[0] += 1
+        trusted.update(*b, checked=True, metrics=count[0] % METRICS_EVERY_UPDATES == 0)
+
     rates = interleaved_median_rates(
-        {"ours": cycle(lambda b: ours.update(*b), batches), "bare": cycle(bare.step, tensors)},
+        {"ours": cycle(lambda b: ours.update(*b), batches), "trusted": cycle(as_the_service_calls_it, packed),
+         "bare": cycle(bare.step, tensors)},
         reps=REPS, rounds=rounds, warmup=20,
     )  # fmt: skip
+    print("# learner_update256: DDPG.update validating its input and reading its losses every update;")
+    print(f"# learner_update256_trusted: as the learner calls it (validated by the feeder, losses read every "
+          f"{METRICS_EVERY_UPDATES} updates), on packed-row views")  # fmt: skip
     print(bench_line("learner_update256", rates["ours"], rates["bare"], "updates/s"))
+    print(bench_line("learner_update256_trusted", rates["trusted"], rates["bare"], "updates/s"))
 
 
 # ---- the LearnerService end to end ------------------------------------------------------------------
@@ -331,6 +348,7 @@ def service_bench(rounds: int, shards: int, extra: list[str], pin: bool) -> None
     ours_r: list[float] = []
     bare_r: list[float] = []
     cpu: list[list[float]] = []  # per window: cores used by each process, learner CPU s, updates
+    threads: list[dict[str, float]] = []  # per window: cores used by each thread (by name) of the learner
     try:
         for p in procs:
             p.start()
@@ -357,10 +375,11 @@ def service_bench(rounds: int, shards: int, extra: list[str], pin: bool) -> None
         for _ in range(rounds):
             # the service over a window, everything running
             a = _learner_stats(session, keys)
-            t0, c0 = time.monotonic(), [proc_cpu_s(p) for p in pids]
+            t0, c0, th0 = time.monotonic(), [proc_cpu_s(p) for p in pids], thread_cpu_s(learner.pid)
             time.sleep(WINDOW_S)
             b = _learner_stats(session, keys)
-            t1, c1 = time.monotonic(), [proc_cpu_s(p) for p in pids]
+            t1, c1, th1 = time.monotonic(), [proc_cpu_s(p) for p in pids], thread_cpu_s(learner.pid)
+            threads.append({k: (th1[k] - th0.get(k, 0.0)) / (t1 - t0) for k in th1})
             n = b["updates"] - a["updates"]
             ours_r.append(n / (t1 - t0))
             cpu.append([(y - x) / (t1 - t0) for x, y in zip(c0, c1, strict=True)] + [c1[-1] - c0[-1], n])
@@ -389,6 +408,11 @@ def service_bench(rounds: int, shards: int, extra: list[str], pin: bool) -> None
             f"{', '.join(f'{u:.2f}' for u in use[:shards])}; learner CPU per update {per_update:.0f} us "
             f"(the bare loop: {1e6 / statistics.median(bare_r):.0f} us)"
         )
+        names = sorted(
+            {k for w in threads for k in w}, key=lambda k: -statistics.median(w.get(k, 0) for w in threads)
+        )
+        print("#   the learner's threads (cores, median): " + ", ".join(
+            f"{k} {statistics.median(w.get(k, 0.0) for w in threads):.3f}" for k in names))  # fmt: skip
         # one profiled window (cProfile slows it; not timed)
         os.kill(learner.pid, signal.SIGUSR1)
         time.sleep(WINDOW_S)

@@ -484,6 +484,13 @@ class SampleBatch(Message):
         values["columns"] = _plain_packed(body["columns"], copy=True)
         return None if values["columns"] is None else _construct(cls, values)
 
+    @classmethod
+    def trusted(cls, **values: Any) -> SampleBatch:
+        """A batch built by a shard from its own storage, without validation: the receiver validates."""
+        if values.keys() != cls._KEYS:
+            raise TypeError(f"SampleBatch.trusted: expected the fields {sorted(cls._KEYS)}")
+        return _construct(cls, values)  # type: ignore[no-any-return]
+
     def check(self, spec: RunSpec) -> None:
         rows = check_columns(self.columns, _batch_spec(spec))
         _check_shape(self.indices, "sample_batch.indices", (rows,), "int64")

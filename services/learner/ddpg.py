@@ -79,6 +79,12 @@ def _raise_non_finite(arrays: dict[str, np.ndarray]) -> None:
             raise ValueError(f"batch: column {key!r} contains non-finite values")
 
 
+def _as_tensors(batch: dict[str, np.ndarray], weights: np.ndarray) -> dict[str, torch.Tensor]:
+    out = {k: torch.from_numpy(batch[k]) for k in COLUMNS}
+    out["weights"] = torch.from_numpy(weights)
+    return out
+
+
 class DDPG:
     """Actor, critic, their hard-updated targets and Adam optimisers; update() is one learner step."""
 
@@ -176,10 +182,19 @@ class DDPG:
             return reward + discount * (1.0 - done) * q_next
 
     def update(
-        self, batch: dict[str, np.ndarray], weights: np.ndarray
+        self,
+        batch: dict[str, np.ndarray],
+        weights: np.ndarray,
+        *,
+        checked: bool = False,
+        metrics: bool = True,
     ) -> tuple[dict[str, float], np.ndarray]:
-        """One critic and one actor Adam step on a normalised batch; returns metrics and |TD| priorities."""
-        t = self._check_batch(batch, weights)
+        """One critic and one actor Adam step on a normalised batch; returns metrics and |TD| priorities.
+
+        `checked`: the caller guarantees float32 columns of the right shapes, finite, with finite weights
+        >= 0 (the learner's feeder validated them), so they go to torch without another pass. `metrics`:
+        False returns {} and skips reading the losses (the learner reads them every few updates)."""
+        t = _as_tensors(batch, weights) if checked else self._check_batch(batch, weights)
         cfg = self.cfg
         y = self.td_targets(t["reward"], t["next_obs"], t["done"], t["discount"])
         q = self.critic(t["obs"], t["action"])
@@ -191,13 +206,13 @@ class DDPG:
         if cfg.critic_loss_coeff != 1.0:
             critic_data_loss = cfg.critic_loss_coeff * critic_data_loss
         zero = torch.zeros(())
-        critic_l2 = _l2_value(self._critic_l2) if cfg.l2_reg > 0 else zero
+        critic_l2 = _l2_value(self._critic_l2) if metrics and cfg.l2_reg > 0 else zero
         self._step(self.critic_opt, self._critic_params, critic_data_loss, self._critic_l2)
 
         # The actor is trained against the just-updated critic (one step each, critic first).
         q_pi = self.critic(t["obs"], self.actor(t["obs"]))
         actor_data_loss = -cfg.actor_loss_coeff * q_pi.mean()
-        actor_l2 = _l2_value(self._actor_l2) if cfg.l2_reg > 0 else zero
+        actor_l2 = _l2_value(self._actor_l2) if metrics and cfg.l2_reg > 0 else zero
         self._step(self.actor_opt, self._actor_params, actor_data_loss, self._actor_l2)
 
         rows = int(td.shape[0])
@@ -207,6 +222,8 @@ class DDPG:
         if self.samples_trained // cfg.target_update_samples > before:
             self.update_targets()
         td_abs = td.detach().abs().numpy()  # a fresh float32 tensor's memory: no copy needed
+        if not metrics:
+            return {}, td_abs
         with torch.no_grad():  # every scalar metric in one read, not one .item() each
             c_data, c_l2, a_data, a_l2, mean_q = torch.stack(
                 [critic_data_loss, critic_l2, actor_data_loss, actor_l2, q.mean()]

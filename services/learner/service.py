@@ -45,6 +45,7 @@ from shared.wire import WireError
 STATS_POLL_S = 2.0
 FEEDER_START_S = 60.0  # the feeder process must report ready within this (imports, its session)
 FEEDER_STOP_S = 3.0
+METRICS_EVERY_UPDATES = 10  # progress.csv's losses are those of the last update that read them
 
 
 class FeederDied(RuntimeError):
@@ -301,17 +302,22 @@ class LearnerService(Service):
         into the slot, and the feeder sends it to `shard` as priorities."""
         slots = self._slots
         assert slots is not None
+        # The feeder validated the batch (finite float32 rows of the run's layout, finite weights >= 0) and
+        # only it writes the slot: no second pass here. The losses are read every few updates.
+        read_metrics = not self.last_metrics or (self.ddpg.updates + 1) % METRICS_EVERY_UPDATES == 0
         try:
             metrics, td_abs = self.ddpg.update(
-                PackedColumns(slots.rows(slot, rows), self.spec.obs_dim), slots.weights(slot, rows)
-            )
+                PackedColumns(slots.rows(slot, rows), self.spec.obs_dim), slots.weights(slot, rows),
+                checked=True, metrics=read_metrics,
+            )  # fmt: skip
         except ValueError as e:  # e.g. negative importance weights: refused, never trained on
             self._tell_feeder("skip", slot)
             self.reject("batch", WireError("sample_batch", str(e)))
             return
         slots.td(slot, rows)[:] = td_abs
         self._tell_feeder("done", slot)
-        self.last_metrics = metrics
+        if metrics:
+            self.last_metrics = metrics
         if self.ddpg.updates % self.cfg.learner.publish_every_updates == 0:
             self._publish_weights()
 

@@ -209,16 +209,14 @@ class ReplayService(DurableService):
         if self.rate is not None and not self.rate.try_sample(req.batch_size):
             self.counters["samples_refused"] += 1
             return Empty(reason="rate limited: samples per insert", retry_after_ms=self.RATE_RETRY_MS)
-        s = self.shard.sample(req.batch_size)
+        columns, s = self.shard.sample_packed(req.batch_size)
         self.counters["batches_sampled"] += 1
-        return SampleBatch(
-            shard_id=self.shard_id,
-            indices=s["indices"],
-            uids=s["uids"],
-            weights=s["weights"],
-            source=s["source"],
-            columns={k: s[k] for k in ("obs", "action", "reward", "next_obs", "done", "discount")},
-        )
+        # The shard's own arrays, of the wire's dtypes and shapes: built without validation, and the rows
+        # go out as they were taken (one block, no repacking).
+        return SampleBatch.trusted(
+            shard_id=self.shard_id, indices=s["indices"], uids=s["uids"], weights=s["weights"],
+            source=s["source"], columns=columns,
+        )  # fmt: skip
 
     def on_priorities(self, payload: bytes) -> None:
         upd = self.decode(payload, PriorityUpdate)

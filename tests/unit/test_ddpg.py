@@ -181,3 +181,25 @@ def test_rejects_bad_batches_and_config() -> None:
         DDPGConfig(target_update_samples=0)
     with pytest.raises(ValueError, match="grad_clip"):
         DDPGConfig(grad_clip=-1.0)
+
+
+def test_a_trusted_update_on_packed_rows_trains_exactly_like_a_checked_one() -> None:
+    """checked=True (the learner's feeder validated the batch) and metrics=False skip work, never maths:
+    the same parameters and |TD| after each of three steps on packed-row views as on plain arrays (to
+    float32 rounding: a strided view may take another BLAS path)."""
+    from shared.transitions import pack_columns
+
+    cfg = DDPGConfig(hidden=(16, 8), l2_reg=1e-3, target_update_samples=40)
+    a, b = DDPG(OBS, ACT, cfg, seed=5), DDPG(OBS, ACT, cfg, seed=5)
+    for step in range(3):
+        batch, weights = _batch(32, seed=step)
+        metrics_a, td_a = a.update(batch, weights)
+        metrics_b, td_b = b.update(dict(pack_columns(batch)), weights, checked=True, metrics=step == 2)
+        np.testing.assert_allclose(td_a, td_b, rtol=1e-5, atol=1e-6)
+        assert (metrics_b == {}) == (step != 2)
+    assert metrics_a == pytest.approx(metrics_b, rel=1e-5, abs=1e-6)
+    assert a.target_updates == b.target_updates == 2
+    for (name, pa), pb in zip(a.critic.state_dict().items(), b.critic.state_dict().values(), strict=True):
+        torch.testing.assert_close(pa, pb, rtol=1e-5, atol=1e-6, msg=name)
+    for (name, pa), pb in zip(a.actor.state_dict().items(), b.actor.state_dict().values(), strict=True):
+        torch.testing.assert_close(pa, pb, rtol=1e-5, atol=1e-6, msg=name)

@@ -187,6 +187,18 @@ def test_a_hot_message_decodes_the_same_on_the_fast_path_and_through_pydantic(ms
     _same(decode_message(msg.encode(), (type(msg),), SPEC), fast)
 
 
+def test_a_trusted_sample_batch_encodes_as_the_validated_one_and_needs_every_field() -> None:
+    """SampleBatch.trusted (a shard's reply from its own storage) skips validation, never bytes."""
+    validated = next(m for m in _hot_messages() if isinstance(m, SampleBatch))
+    fields = {name: getattr(validated, name) for name in type(validated).model_fields}
+    trusted = SampleBatch.trusted(**{**fields, "columns": pack_columns(validated.columns)})
+    assert trusted.encode() == validated.encode()
+    _same(decode_message(trusted.encode(), (SampleBatch,), SPEC), validated)
+    fields.pop("source")
+    with pytest.raises(TypeError, match="expected the fields"):
+        SampleBatch.trusted(**fields)
+
+
 @pytest.mark.parametrize(
     ("kind", "change"),
     [
