@@ -130,7 +130,12 @@ class Feeder:
         self.session = open_session(self.cfg.bus)
         try:
             self.shards = LiveSet(self.session, self.keys, "replay")
-            threading.Thread(target=self._read_control, name="der-feeder-control", daemon=True).start()
+            threading.Thread(
+                target=forward_pipe,
+                args=(self.ctl, self.inbox, "control", ("stop",), ("stop",)),
+                name="der-feeder-control",
+                daemon=True,
+            ).start()
             self.out.send(("ready",))
             while not self.stopping:
                 self._request()
@@ -151,17 +156,6 @@ class Feeder:
                 pub.undeclare()
             self.shards.close()
             self.session.close()
-
-    def _read_control(self) -> None:
-        """The trainer's messages into the inbox (this thread only waits on the pipe)."""
-        while True:
-            try:
-                msg = self.ctl.recv()
-            except (EOFError, OSError):
-                msg = ("stop",)
-            self.inbox.put("control", msg, control=True)
-            if msg[0] == "stop":
-                return
 
     def _send_counts(self) -> None:
         counts = {**self.counters, "in_flight": len(self.pending)}
@@ -298,6 +292,23 @@ class Feeder:
         except Exception as e:  # a lost update only leaves the old priorities
             self.counters["priority_errors"] += 1
             log.debug("priority update to shard %d not sent: %s", shard, e)
+
+
+def forward_pipe(
+    conn: Connection, inbox: Inbox, tag: str, on_eof: tuple[Any, ...], last: tuple[str, ...]
+) -> None:
+    """A pipe's messages into `inbox` as control items (never dropped); `on_eof` when the other end is gone.
+    Returns after a message whose kind is in `last`, or `on_eof`. Run it in a thread of its own: it only
+    waits on the pipe."""
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            msg = on_eof
+        inbox.put(tag, msg, control=True)
+        if msg is on_eof or msg[0] in last:
+            conn.close()
+            return
 
 
 def _reply_size(reply: Any) -> int:

@@ -20,7 +20,7 @@ import zenoh
 
 from services.learner.checkpoint import VersionLease, load_resume_state, save_checkpoint, write_summary
 from services.learner.ddpg import DDPG, DDPGConfig
-from services.learner.feeder import FeedSlots, feeder_main
+from services.learner.feeder import FeedSlots, feeder_main, forward_pipe
 from services.learner.progress import IterationLog
 from shared.bus import LiveSet, blocking_publisher, payload_bytes, reply_handler
 from shared.config import RunConfig, config_to_yaml
@@ -193,20 +193,12 @@ class LearnerService(Service):
         if first[0] != "ready":
             raise FeederDied(f"the feeder process failed at start: {first[-1]}")
         self._send_norm()
-        name = f"der-learner-{self.instance}-feed"
-        threading.Thread(target=self._read_feeder, args=(from_feeder,), name=name, daemon=True).start()
-
-    def _read_feeder(self, conn: Any) -> None:
-        """The feeder's messages into the inbox (this thread only waits on the pipe; never dropped)."""
-        while True:
-            try:
-                msg = conn.recv()
-            except (EOFError, OSError):
-                msg = ("exit",)
-            self.inbox.put("feed", msg, control=True)
-            if msg[0] in ("exit", "fatal"):
-                conn.close()
-                return
+        threading.Thread(
+            target=forward_pipe,
+            args=(from_feeder, self.inbox, "feed", ("exit",), ("fatal",)),
+            name=f"der-learner-{self.instance}-feed",
+            daemon=True,
+        ).start()
 
     def _tell_feeder(self, *msg: Any) -> None:
         try:
