@@ -178,7 +178,8 @@ CATEGORIES = {
     "update (DDPG.update)": [("ddpg.py", "update")],
     "handing |TD| back to the feeder (_tell_feeder)": [("service.py", "_tell_feeder")],
     "publishing weights (_publish_weights)": [("service.py", "_publish_weights")],
-    "waiting for batches (Inbox.get)": [("bus.py", "get")],
+    "reading the feeder's pipe (FeederLink.messages)": [("feeder_link.py", "messages")],
+    "waiting for batches (FeederLink.wait, Inbox.get)": [("feeder_link.py", "wait"), ("bus.py", "get")],
 }
 
 

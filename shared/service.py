@@ -100,12 +100,16 @@ class Service:
                 if now >= next_tick:
                     worked = self.tick()
                     next_tick = now + self.TICK_EVERY_S
-                item = self.inbox.get(0.0 if worked else self.IDLE_WAIT_S)
+                item = self.next_item(0.0 if worked else self.IDLE_WAIT_S)
                 if item is not None:
                     self.handle(self.inbox.drain(item, self.MAX_BURST))
             self.finish()
         finally:
             self.close()
+
+    def next_item(self, timeout: float) -> tuple[str, Any] | None:
+        """The next inbox item, waiting up to `timeout` s (a service with another source overrides it)."""
+        return self.inbox.get(timeout)
 
     def handle(self, items: list[tuple[str, Any]]) -> None:
         """Dispatch items in order; consecutive items of a tag with a batch handler go to it together."""

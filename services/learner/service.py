@@ -4,12 +4,7 @@ progress.py, its files in checkpoint.py."""
 
 from __future__ import annotations
 
-import contextlib
-import logging
-import multiprocessing as mp
-import os
 import random
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -20,7 +15,7 @@ import zenoh
 
 from services.learner.checkpoint import VersionLease, load_resume_state, save_checkpoint, write_summary
 from services.learner.ddpg import DDPG, DDPGConfig
-from services.learner.feeder import FeedSlots, feeder_main, forward_pipe
+from services.learner.feeder_link import FeederDied, FeederLink
 from services.learner.progress import IterationLog
 from shared.bus import LiveSet, blocking_publisher, payload_bytes, reply_handler
 from shared.config import RunConfig, config_to_yaml
@@ -43,13 +38,9 @@ from shared.transitions import PackedColumns
 from shared.wire import WireError
 
 STATS_POLL_S = 2.0
-FEEDER_START_S = 60.0  # the feeder process must report ready within this (imports, its session)
-FEEDER_STOP_S = 3.0
+FEED_WAIT_S = 0.001  # while training, the loop waits on the feeder's pipe this long at most (queries wait)
+FEED_MESSAGES = 8  # feeder messages handled per pass, at most one of them a batch
 METRICS_EVERY_UPDATES = 10  # progress.csv's losses are those of the last update that read them
-
-
-class FeederDied(RuntimeError):
-    """The feeder process exited or failed: the learner stops with an error (der run restarts it)."""
 
 
 class LearnerService(Service):
@@ -93,9 +84,7 @@ class LearnerService(Service):
         self.resumed: dict[str, Any] | None = None
         self._elapsed0 = 0.0  # training time of earlier lives (resume)
         self.feed_counts: dict[str, int] = {}  # the feeder's counters, as it last sent them
-        self._feeder: Any = None
-        self._slots: FeedSlots | None = None
-        self._feed_out: Any = None
+        self.feeder: FeederLink | None = None
         self._feeder_failure: str | None = None
         self._want = False
         self._norm_dirty = True
@@ -164,73 +153,44 @@ class LearnerService(Service):
         finally:
             self._stop_feeder()
 
-    # ---- the feeder process ------------------------------------------------------------------------
+    # ---- the feeder process (feeder_link.py) -------------------------------------------------------
     def _start_feeder(self) -> None:
-        lc = self.cfg.learner
-        # Enough slots for every query in flight, as many batches ready, and queries given up on a shard
-        # that left (their slots stay reserved until the query times out).
-        n_slots = 3 * lc.requests_in_flight + 1
-        self._slots = FeedSlots(n_slots, lc.train_batch_size, self.spec.obs_dim, self.spec.act_dim)
-        ctx = mp.get_context("spawn")  # ZENOH.md: never fork once a session exists
-        from_feeder, to_trainer = ctx.Pipe(duplex=False)
-        from_trainer, self._feed_out = ctx.Pipe(duplex=False)
-        level = logging.getLevelName(logging.getLogger().getEffectiveLevel())
-        self._feeder = ctx.Process(
-            target=feeder_main,
-            args=(self.cfg.model_dump_json(), self.spec, self._slots.name, n_slots,
-                  to_trainer, from_trainer, os.getpid(), level),
-            name=f"der-learner-{self.instance}-feeder", daemon=True,
-        )  # fmt: skip
-        self._feeder.start()
-        to_trainer.close()
-        from_trainer.close()
-        if not from_feeder.poll(FEEDER_START_S):
-            raise FeederDied(f"the feeder process did not start within {FEEDER_START_S:.0f} s")
-        try:
-            first = from_feeder.recv()
-        except EOFError:
-            raise FeederDied(f"the feeder process exited at start (code {self._feeder.exitcode})") from None
-        if first[0] != "ready":
-            raise FeederDied(f"the feeder process failed at start: {first[-1]}")
+        self.feeder = FeederLink(self.cfg, self.spec, f"learner-{self.instance}")
         self._send_norm()
-        threading.Thread(
-            target=forward_pipe,
-            args=(from_feeder, self.inbox, "feed", ("exit",), ("fatal",)),
-            name=f"der-learner-{self.instance}-feed",
-            daemon=True,
-        ).start()
 
     def _tell_feeder(self, *msg: Any) -> None:
-        try:
-            self._feed_out.send(msg)
-        except (OSError, ValueError) as e:  # its pipe broke: it died
-            self._feeder_failure = self._feeder_failure or self._feeder_exited(f"its pipe: {e}")
-
-    def _feeder_exited(self, detail: str = "") -> str:
-        proc = self._feeder
-        if proc is not None:
-            proc.join(1.0)  # reap it, for its exit code
-        code = None if proc is None else proc.exitcode
-        return f"the feeder process exited (code {code}{'; ' + detail if detail else ''})"
+        failure = self.feeder.send(*msg) if self.feeder is not None else None
+        if failure:  # its pipe broke: it died
+            self._feeder_failure = self._feeder_failure or failure
 
     def _send_norm(self) -> None:
         self._norm_dirty = False
         self._tell_feeder("norm", self.norm.mean.copy(), self.norm.std.copy(), float(self.norm.clip))
 
     def _stop_feeder(self) -> None:
-        proc, self._feeder = self._feeder, None
-        if proc is not None:
-            with contextlib.suppress(OSError, ValueError):
-                self._feed_out.send(("stop",))
-            proc.join(FEEDER_STOP_S)
-            if proc.is_alive():
-                self.log.warning("the feeder did not stop within %.0f s; terminating it", FEEDER_STOP_S)
-                proc.terminate()
-                proc.join(FEEDER_STOP_S)
-            self._feed_out.close()
-        if self._slots is not None:
-            self._slots.close()
-            self._slots = None
+        feeder, self.feeder = self.feeder, None
+        if feeder is not None:
+            feeder.stop()
+
+    def next_item(self, timeout: float) -> tuple[str, Any] | None:
+        """The feeder's pipe first (read here, on the training thread: no hand-over between threads per
+        batch), one batch per pass at most; then the inbox. While training, the wait is on the pipe,
+        FEED_WAIT_S at most, so an inbox item waits no longer than that."""
+        feeder = self.feeder
+        if feeder is None:
+            return self.inbox.get(timeout)
+        for msg in feeder.messages(FEED_MESSAGES):
+            self.dispatch("feed", msg)
+            timeout = 0.0
+            if msg[0] == "batch":
+                break
+        item = self.inbox.get(0.0)
+        if item is not None or timeout <= 0.0:
+            return item
+        if not self._want:
+            return self.inbox.get(timeout)
+        feeder.wait(min(timeout, FEED_WAIT_S))
+        return self.inbox.get(0.0)
 
     def on_feed(self, msg: tuple[Any, ...]) -> None:
         kind = msg[0]
@@ -245,7 +205,7 @@ class LearnerService(Service):
         elif kind == "fatal":
             self._feeder_failure = f"the feeder process failed:\n{msg[1]}"
         elif kind == "exit" and not self._feeder_failure:
-            self._feeder_failure = self._feeder_exited()
+            self._feeder_failure = self.feeder.describe_exit() if self.feeder else "the feeder process exited"
 
     # ---- weights -----------------------------------------------------------------------------------
     def _publish_weights(self) -> None:
@@ -292,8 +252,8 @@ class LearnerService(Service):
     def _train(self, slot: int, rows: int, shard: int) -> None:
         """One update on the batch in `slot` (normalised and validated by the feeder); its |TD| goes back
         into the slot, and the feeder sends it to `shard` as priorities."""
-        slots = self._slots
-        assert slots is not None
+        assert self.feeder is not None
+        slots = self.feeder.slots
         # The feeder validated the batch (finite float32 rows of the run's layout, finite weights >= 0) and
         # only it writes the slot: no second pass here. The losses are read every few updates.
         read_metrics = not self.last_metrics or (self.ddpg.updates + 1) % METRICS_EVERY_UPDATES == 0

@@ -456,7 +456,7 @@ def test_a_learner_whose_feeder_dies_stops_with_an_error(make_cfg: Callable[...,
         svc = LearnerService(cfg, spec)
         learner = cluster.start(svc)
         wait_stat(session, keys, "learner", "0", lambda d: d["updates"] >= 10, 30.0)
-        os.kill(svc._feeder.pid, signal.SIGKILL)
+        os.kill(svc.feeder.proc.pid, signal.SIGKILL)
         wait_for(lambda: not alive(session, keys, "learner", "0"), 10.0, what="the learner gone")
         with pytest.raises(FeederDied, match="feeder process exited"):
             cluster.stop(learner)
