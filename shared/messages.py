@@ -81,12 +81,32 @@ Array = Annotated[Any, BeforeValidator(_to_array)]
 Columns = Annotated[dict[str, Any], BeforeValidator(_to_columns)]
 # Transition columns: a dict of the six arrays in Python, packed rows on the wire (encode_packed).
 Packed = Annotated[dict[str, Any], BeforeValidator(_to_packed)]
-_SENDER = re.compile(r"^[A-Za-z0-9_.\-]{1,200}$")
 SENDER_PATTERN = r"^[A-Za-z0-9_.\-]{1,200}$"
 # A sender's incarnation: 16 hex digits drawn afresh at every start (shared.bus.new_incarnation), so
 # sequence numbers that restart at 1 after a restart never collide with the previous life's.
 INCARNATION_PATTERN = r"^[0-9a-f]{16}$"
-_INCARNATION = re.compile(INCARNATION_PATTERN)
+# The fast paths' checks of the same patterns: fullmatch, because re's "$" also matches before a final
+# newline (pydantic's patterns do not).
+_SENDER = re.compile(r"[A-Za-z0-9_.\-]{1,200}")
+_INCARNATION = re.compile(r"[0-9a-f]{16}")
+_ID_CACHE_MAX = 4096
+_valid_ids_cache: set[tuple[str, str]] = set()
+
+
+def _valid_ids(sender: Any, incarnation: Any) -> bool:
+    """`sender` and `incarnation` are strings of their patterns (the pairs seen valid are remembered:
+    a shard hears the same few senders all the time, and two regex matches per message add up)."""
+    if type(sender) is not str or type(incarnation) is not str:
+        return False
+    key = (sender, incarnation)
+    if key in _valid_ids_cache:
+        return True
+    if _SENDER.fullmatch(sender) is None or _INCARNATION.fullmatch(incarnation) is None:
+        return False
+    if len(_valid_ids_cache) >= _ID_CACHE_MAX:
+        _valid_ids_cache.clear()
+    _valid_ids_cache.add(key)
+    return True
 
 
 @dataclass(frozen=True)
@@ -273,8 +293,8 @@ def peek_sender(payload: bytes) -> tuple[str | None, str | None, int]:
         isinstance(sender, str)
         and isinstance(inc, str)
         and type(seq) is int
-        and _SENDER.match(sender)
-        and _INCARNATION.match(inc)
+        and _SENDER.fullmatch(sender)
+        and _INCARNATION.fullmatch(inc)
     ):
         return sender, inc, seq
     return None, None, -1
@@ -308,8 +328,7 @@ class ExperienceFragment(Message):
             body["sender"], body["incarnation"], body["seq"], body["worker"], body["policy_version"]
         )  # fmt: skip
         if not (
-            type(sender) is str and _SENDER.match(sender) and type(inc) is str and _INCARNATION.match(inc)
-            and _plain_int(seq, 0, 2**63) and _plain_int(worker, 0, 2**63)
+            _valid_ids(sender, inc) and _plain_int(seq, 0, 2**63) and _plain_int(worker, 0, 2**63)
             and _plain_int(pv, -1, 2**63)
         ):  # fmt: skip
             return None
@@ -320,6 +339,67 @@ class ExperienceFragment(Message):
             "sender": sender, "incarnation": inc, "seq": seq, "worker": worker, "policy_version": pv,
             "columns": columns,
         })  # fmt: skip
+
+    @classmethod
+    def encode_rows(
+        cls, sender: str, incarnation: str, seq: int, worker: int, policy_version: int,
+        columns: dict[str, np.ndarray],
+    ) -> bytes:  # fmt: skip
+        """`cls(...).encode()`, the same bytes, without building the message: the workers' send path. The
+        scalars are checked as the model checks them (a WireError names the field); the rows are
+        packed (no copy when they are already) and go out without a copy of their own."""
+        if not _valid_ids(sender, incarnation):
+            raise WireError("experience.sender", f"{sender!r} / {incarnation!r} do not match their patterns")
+        for name, v, lo in (("seq", seq, 0), ("worker", worker, 0), ("policy_version", policy_version, -1)):
+            if not _plain_int(v, lo, 2**63):
+                raise WireError(f"experience.{name}", f"{v!r} is not an int in [{lo}, 2**63)")
+        try:
+            p = pack_columns(columns)
+        except ValueError as e:
+            raise WireError("experience.columns", str(e)) from None
+        b = p.block if p.block.flags.c_contiguous else np.ascontiguousarray(p.block)
+        body = {
+            "sender": sender, "incarnation": incarnation, "seq": seq, "worker": worker,
+            "policy_version": policy_version,
+            "columns": {"obs_dim": p.obs_dim, "dtype": "float32", "shape": list(b.shape), "data": b.data},
+        }  # fmt: skip
+        return encode(cls.KIND, body)
+
+
+_FRAGMENT_KEYS = ExperienceFragment._KEYS
+
+
+def decode_fragment(
+    payload: bytes, spec: RunSpec, max_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES
+) -> tuple[str, str, int, np.ndarray]:
+    """An ExperienceFragment's (sender, incarnation, seq, packed rows): a shard's insert path.
+
+    It accepts what `decode_message(payload, (ExperienceFragment,), spec, max_bytes)` accepts, with the
+    same values, without building the message; the rows are a read-only view of the payload, of the
+    run's row layout, finite. Anything not plainly well-formed goes through decode_message, which
+    raises the WireError naming the field (tests/unit/test_wire.py checks that both agree)."""
+    kind, body = decode_envelope(payload, max_bytes)
+    if kind == "experience" and body.keys() == _FRAGMENT_KEYS:
+        sender, inc, seq, cols = body["sender"], body["incarnation"], body["seq"], body["columns"]
+        if (
+            _valid_ids(sender, inc) and _plain_int(seq, 0, 2**63) and _plain_int(body["worker"], 0, 2**63)
+            and _plain_int(body["policy_version"], -1, 2**63)
+            and type(cols) is dict and cols.keys() == _PACKED_KEYS and cols["dtype"] == "float32"
+        ):  # fmt: skip
+            obs_dim, shape, data = cols["obs_dim"], cols["shape"], cols["data"]
+            width = 2 * spec.obs_dim + spec.act_dim + 3
+            if (
+                type(obs_dim) is int and obs_dim == spec.obs_dim and type(shape) is list and len(shape) == 2
+                and type(shape[0]) is int and 1 <= shape[0] <= spec.max_fragment_rows
+                and type(shape[1]) is int and shape[1] == width
+                and type(data) is bytes and len(data) == 4 * width * shape[0]
+            ):  # fmt: skip
+                block = np.frombuffer(data, np.float32).reshape(shape[0], width)
+                if np.isfinite(block).all():
+                    return sender, inc, seq, block
+    msg = decode_message(payload, (ExperienceFragment,), spec, max_bytes)
+    assert isinstance(msg, ExperienceFragment)  # noqa: S101 (decode_message checked the kind)
+    return msg.sender, msg.incarnation, msg.seq, pack_columns(msg.columns).block
 
 
 class Ack(Message):
@@ -346,7 +426,7 @@ class Ack(Message):
         receiver, inc, acc, rej, dfr, retry = (body[k] for k in (
             "receiver", "incarnation", "accepted", "rejected", "deferred", "retry_after_ms"))  # fmt: skip
         if not (
-            type(receiver) is str and type(inc) is str and _INCARNATION.match(inc)
+            type(receiver) is str and type(inc) is str and _INCARNATION.fullmatch(inc)
             and _plain_int(retry, 0, 60_001) and type(acc) is list and type(dfr) is list
             and type(rej) is list and not rej
             and all(type(x) is int for x in acc) and all(type(x) is int for x in dfr)

@@ -18,6 +18,7 @@ Pure file I/O on numpy arrays and msgpack metadata; no Zenoh.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import logging
 import os
@@ -37,6 +38,12 @@ MAGIC = b"DERCKPT\x01"
 _HEAD = struct.Struct("<8sQ")  # magic, header length
 _DIGEST = 32  # BLAKE2b-256 over everything before it
 _WAL_FRAME = struct.Struct("<II")  # record length, CRC32 of the record
+
+
+@functools.lru_cache(maxsize=16)
+def _tag_crc(tag: bytes) -> int:
+    """CRC32 of a record tag, the start of its record's CRC (a burst's records share a few tags)."""
+    return zlib.crc32(tag)
 MAX_WAL_RECORD = 1 << 30
 _NAME = re.compile(r"^(?P<stem>[A-Za-z0-9_.\-]+)-(?P<gen>\d{6,})\.(?P<ext>ckpt|wal)$")
 
@@ -176,7 +183,7 @@ class WalWriter:
             n = len(tag) + len(payload)
             if n > MAX_WAL_RECORD:
                 raise ValueError(f"WAL record of {n} bytes exceeds {MAX_WAL_RECORD}")
-            parts += (_WAL_FRAME.pack(n, zlib.crc32(payload, zlib.crc32(tag))), tag, payload)
+            parts += (_WAL_FRAME.pack(n, zlib.crc32(payload, _tag_crc(tag))), tag, payload)
             total += _WAL_FRAME.size + n
         for i in range(0, len(parts), _IOV_MAX):
             chunk = parts[i : i + _IOV_MAX]

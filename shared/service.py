@@ -152,9 +152,12 @@ class Service:
     # ---- declarations ------------------------------------------------------------------------------
     def subscribe(self, key: str, tag: str) -> None:
         inbox = self.inbox
-        self._declared.append(
-            self.session.declare_subscriber(key, lambda s: inbox.put(tag, payload_bytes(s)))
-        )
+
+        def enqueue(sample: Any) -> None:
+            data = payload_bytes(sample)
+            inbox.put(tag, data, len(data))
+
+        self._declared.append(self.session.declare_subscriber(key, enqueue))
 
     def queryable(self, key: str, tag: str) -> None:
         inbox = self.inbox
@@ -246,10 +249,18 @@ class Service:
         try:
             return self.decode(payload, cls)
         except WireError as e:
-            sender, incarnation, seq = peek_sender(payload)
-            if sender is not None and incarnation is not None:
-                self.ack(sender, incarnation, [], [(seq, str(e))])
+            self._tell_rejected(payload, e)
             raise
+
+    def reject_acked(self, tag: str, payload: bytes, err: WireError) -> None:
+        """Count an acknowledged message that failed validation and tell its sender (if readable)."""
+        self.reject(tag, err)
+        self._tell_rejected(payload, err)
+
+    def _tell_rejected(self, payload: bytes, err: WireError) -> None:
+        sender, incarnation, seq = peek_sender(payload)
+        if sender is not None and incarnation is not None:
+            self.ack(sender, incarnation, [], [(seq, str(err))])
 
     # ---- stats -------------------------------------------------------------------------------------
     def on_stats(self, payload: bytes, query: zenoh.Query) -> Message:

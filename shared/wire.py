@@ -22,6 +22,7 @@ ALLOWED_DTYPES = ("float32", "float64", "int64", "int32", "uint8", "bool")
 _DTYPES = {name: np.dtype(name) for name in ALLOWED_DTYPES}
 _NAMES = {dt: name for name, dt in _DTYPES.items()}
 _ARRAY_KEYS = frozenset(("dtype", "shape", "data"))
+_ENVELOPE_KEYS = frozenset(("v", "k", "b"))
 
 
 def dtype_name(dt: np.dtype) -> str:
@@ -106,7 +107,7 @@ def decode_envelope(payload: bytes, max_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES) 
         env = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as e:  # msgpack raises several unrelated types for bad input
         raise WireError("payload", f"not valid msgpack ({type(e).__name__}: {e})") from None
-    if not isinstance(env, dict) or not {"v", "k", "b"} <= set(env):
+    if type(env) is not dict or not env.keys() >= _ENVELOPE_KEYS:
         raise WireError("envelope", "expected a map with keys v, k, b")
     if type(env["v"]) is not int or env["v"] != WIRE_VERSION:  # True and 1.0 are not version 1
         raise WireError(

@@ -201,13 +201,23 @@ class ReplayShard:
         else:
             columns, n = self._check_columns(columns, "add")
         self._demos_loaded = True  # the zone size is fixed from now on
-        ring = self.agent_capacity
-        if n > ring:  # earlier rows would be overwritten by later ones within this very call
-            columns = {k: v[n - ring :] for k, v in columns.items()}  # (no longer packed: column copies)
-            self.inserted["agent"] += n - ring
-            n = ring
-        self._write_ring(self._zone_capacity, ring, self._agent_ptr, n, columns, SOURCE_AGENT)
-        self._agent_ptr = (self._agent_ptr + n) % ring
+        ring, ptr = self.agent_capacity, self._agent_ptr
+        if n > ring:  # earlier rows would be overwritten by later ones within this very call: only the
+            skip = n - ring  # last `ring` rows are written, each where one add per row would leave it
+            columns = _rows_slice(columns, skip, n)
+            self.inserted["agent"] += skip
+            ptr, n = (ptr + skip) % ring, ring
+        self._write_ring(self._zone_capacity, ring, ptr, n, columns, SOURCE_AGENT)
+        self._agent_ptr = (ptr + n) % ring
+
+    def add_rows(self, blocks: list[np.ndarray]) -> None:
+        """`add` of several packed-row blocks in order (a shard's burst of fragments), as one write: one
+        copy into the ring (two at its wrap), one priority fill. Each block is (rows, row width) float32,
+        finite: a validated fragment's rows (shared.messages.decode_fragment), not checked again."""
+        if not blocks:
+            return
+        block = blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
+        self.add(PackedColumns(block, self.obs_dim), checked=True)
 
     def add_demo_episode(self, columns: dict[str, np.ndarray], source: int = SOURCE_POOL) -> None:
         """One whole demo episode (DER refresh) into the zone FIFO, evicting its oldest unpinned rows."""

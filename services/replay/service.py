@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
+import numpy as np
 import zenoh
 
 from services.actor.rollout import nstep_episode
@@ -24,6 +25,7 @@ from shared.messages import (
     RunSpec,
     SampleBatch,
     SampleRequest,
+    decode_fragment,
 )
 from shared.persist import iter_records
 from shared.spec import human_demos
@@ -161,38 +163,56 @@ class ReplayService(DurableService):
         self.on_insert_batch([payload])
 
     def on_insert_batch(self, payloads: list[bytes]) -> None:
-        """A burst of fragments: each decoded, de-duplicated and stored; then one WAL write for those
-        stored, and then one ack per sender incarnation (never an ack before its fragment is logged)."""
+        """A burst of fragments: each decoded and de-duplicated; then those new stored in one write
+        (ReplayShard.add_rows), logged in one WAL write, recorded as seen, and acked, one ack per sender
+        incarnation (never an ack before its fragment is stored and logged)."""
         acks: dict[tuple[str, str], tuple[list[int], list[int]]] = {}
-        logged: list[bytes] = []
+        new: list[tuple[tuple[str, str], int, np.ndarray, bytes]] = []
+        burst: set[tuple[str, str, int]] = set()  # a fragment resent within this very burst
+        dedup, rate, counters = self.dedup, self.rate, self.counters
+        spec, max_bytes = self.spec, self.cfg.bus.max_payload_bytes
+        counters["insert_bursts"] += 1  # fragments_inserted / insert_bursts: how many a pass takes
         try:
             for payload in payloads:
                 try:
-                    frag = self.decode_acked(payload, ExperienceFragment)
+                    sender, inc, seq, rows = decode_fragment(payload, spec, max_bytes)
                 except WireError as e:
-                    self.reject("insert", e)
+                    self.reject_acked("insert", payload, e)
                     continue
-                accepted, deferred = acks.setdefault((frag.sender, frag.incarnation), ([], []))
-                if self.dedup.contains(frag.sender, frag.incarnation, frag.seq):
-                    self.counters["duplicates"] += 1
-                    accepted.append(frag.seq)
+                key = (sender, inc)
+                entry = acks.get(key)
+                if entry is None:
+                    entry = acks[key] = ([], [])
+                if dedup.contains(sender, inc, seq) or (sender, inc, seq) in burst:
+                    counters["duplicates"] += 1
+                    entry[0].append(seq)
                     continue
-                if self.rate is not None and not self.rate.try_insert(int(frag.columns["reward"].shape[0])):
-                    self.counters["inserts_deferred"] += 1
-                    deferred.append(frag.seq)
+                if rate is not None and not rate.try_insert(int(rows.shape[0])):
+                    counters["inserts_deferred"] += 1
+                    entry[1].append(seq)
                     continue
-                self._store_fragment(frag)
-                self.counters["fragments_inserted"] += 1
-                logged.append(payload)
-                accepted.append(frag.seq)
-        finally:  # what was stored is logged and acked even if a later message broke the handler
+                burst.add((sender, inc, seq))
+                new.append((key, seq, rows, payload))
+                entry[0].append(seq)  # acked only once it is stored and logged (_store_burst)
+        finally:  # what was decoded is stored, logged and acked even if a later message broke the handler
+            self._store_burst(new, acks)
+
+    def _store_burst(self, new: list[tuple[tuple[str, str], int, np.ndarray, bytes]],
+                     acks: dict[tuple[str, str], tuple[list[int], list[int]]]) -> None:  # fmt: skip
+        """Store, record and log a burst's new fragments, then ack every sender of the burst (nothing is
+        acked when storing fails: the senders resend)."""
+        if new:
+            self.shard.add_rows([rows for _, _, rows, _ in new])
+            for (sender, inc), seq, _, _ in new:  # stored: a resend is a duplicate from now on
+                self.dedup.seen(sender, inc, seq)
+            self.counters["fragments_inserted"] += len(new)
             if self.durable is not None:
-                self.durable.log_records(WAL_FRAGMENT, logged)
-            for (sender, inc), (accepted, deferred) in acks.items():
-                self.ack(
-                    sender, inc, accepted, [], deferred=deferred,
-                    retry_after_ms=self.RATE_RETRY_MS if deferred else 0,
-                )  # fmt: skip
+                self.durable.log_records(WAL_FRAGMENT, [payload for *_, payload in new])
+        for (sender, inc), (accepted, deferred) in acks.items():
+            self.ack(
+                sender, inc, accepted, [], deferred=deferred,
+                retry_after_ms=self.RATE_RETRY_MS if deferred else 0,
+            )  # fmt: skip
 
     def _store_fragment(self, frag: ExperienceFragment) -> bool:
         """Store a fragment unless it is a duplicate (the caller logs what it stored before acking)."""

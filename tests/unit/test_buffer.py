@@ -405,3 +405,28 @@ def test_refresh_schedule_retries_soon_after_an_empty_attempt() -> None:
     assert not s.due(1500, 100.0) and s.due(2001, 100.0)
     with pytest.raises(ValueError):
         s.retry(0.0, 0.0)
+
+
+@pytest.mark.parametrize(("sizes", "capacity"), [([5, 7, 3], 100), ([30, 40, 25], 100), ([60, 80], 100)])
+def test_add_rows_of_a_burst_stores_what_one_add_each_stores(sizes: list[int], capacity: int) -> None:
+    """A shard's burst (add_rows: one write) and the same fragments added one by one: the same rows
+    in the same slots, the same sources, sizes and counts, and the same priorities; across the ring's
+    end and for a burst larger than the ring (90 slots here) alike."""
+    from shared.transitions import pack_columns
+
+    one, burst = _shard(capacity=capacity), _shard(capacity=capacity)
+    frags = [_cols(n, tag=1000.0 * (i + 1)) for i, n in enumerate(sizes)]
+    one.add(_cols(50, tag=-1000.0))
+    burst.add(_cols(50, tag=-1000.0))  # the ring's write pointer is past its start
+    for f in frags:
+        one.add(f)
+    burst.add_rows([pack_columns(f).block for f in frags])
+    np.testing.assert_array_equal(burst._rows, one._rows)
+    np.testing.assert_array_equal(burst.source, one.source)
+    np.testing.assert_array_equal(burst.uid >= 0, one.uid >= 0)
+    assert burst.size == one.size and burst.inserted == one.inserted
+    np.testing.assert_allclose(burst._tree.values(np.arange(capacity)), one._tree.values(np.arange(capacity)))
+    live = burst.uid[burst.uid >= 0]
+    assert len(np.unique(live)) == live.size  # uids stay unique
+    burst.add_rows([])
+    assert burst.size == one.size

@@ -14,6 +14,7 @@ from shared.messages import (
     SampleBatch,
     SampleRequest,
     WeightsRequest,
+    decode_fragment,
     decode_message,
     peek_sender,
 )
@@ -241,3 +242,95 @@ def test_packed_rows_round_trip_as_views_of_one_block() -> None:
     msg = decode_message(_fragment(rows=4, **c).encode(), (ExperienceFragment,), SPEC)
     assert isinstance(msg.columns, PackedColumns)
     assert np.array_equal(msg.columns.block, p.block)
+
+
+# ---- a fragment's send and insert paths (ExperienceFragment.encode_rows, decode_fragment) -------------
+def _finite_fragment(rows: int = 6) -> ExperienceFragment:
+    rng = np.random.default_rng(5)
+    c = empty_columns(13, 6, rows)
+    for k in c:
+        c[k][:] = rng.standard_normal(c[k].shape)
+    return ExperienceFragment(
+        sender="a.w0", incarnation="0123456789abcdef", seq=11, worker=2, policy_version=-1, columns=c
+    )
+
+
+@pytest.mark.parametrize("packed", [False, True])
+def test_encode_rows_gives_the_bytes_of_the_encoded_message(packed: bool) -> None:
+    msg = _finite_fragment()
+    cols = pack_columns(msg.columns) if packed else dict(msg.columns)
+    fast = ExperienceFragment.encode_rows("a.w0", "0123456789abcdef", 11, 2, -1, cols)
+    assert fast == msg.encode()
+
+
+@pytest.mark.parametrize(
+    ("args", "field"),
+    [
+        (("a w0", "0123456789abcdef", 1, 0, 0), "experience.sender"),
+        (("a.w0\n", "0123456789abcdef", 1, 0, 0), "experience.sender"),  # re's "$" would let it by
+        (("a.w0", "0123456789ABCDEF", 1, 0, 0), "experience.sender"),
+        (("a.w0", "0123456789abcdef", -1, 0, 0), "experience.seq"),
+        (("a.w0", "0123456789abcdef", True, 0, 0), "experience.seq"),
+        (("a.w0", "0123456789abcdef", 1, 0, -2), "experience.policy_version"),
+    ],
+)
+def test_encode_rows_refuses_what_the_model_refuses(args: tuple, field: str) -> None:
+    with pytest.raises(WireError, match=field.replace(".", r"\.")):
+        ExperienceFragment.encode_rows(*args, _finite_fragment().columns)
+    with pytest.raises(Exception):  # noqa: B017 (pydantic's ValidationError)
+        ExperienceFragment(sender=args[0], incarnation=args[1], seq=args[2], worker=args[3],
+                           policy_version=args[4], columns=_finite_fragment().columns)  # fmt: skip
+
+
+def test_decode_fragment_gives_what_decode_message_gives() -> None:
+    msg = _finite_fragment()
+    sender, inc, seq, rows = decode_fragment(msg.encode(), SPEC)
+    assert (sender, inc, seq) == ("a.w0", "0123456789abcdef", 11)
+    assert rows.dtype == np.float32 and rows.shape == (6, 35)
+    assert np.array_equal(rows, pack_columns(msg.columns).block)
+
+
+def _variants() -> list[tuple[str, bytes]]:
+    """Fragments that decode_fragment's fast path does not take: each must get decode_message's answer."""
+    good = _finite_fragment()
+    _, body = decode_envelope(good.encode())
+    out = []
+    for name, change in [
+        ("newline in sender", {"sender": "a.w0\n"}),
+        ("bool seq", {"seq": True}),
+        ("float worker", {"worker": 1.0}),
+        ("extra field", {"extra": 1}),
+        ("policy_version -2", {"policy_version": -2}),
+    ]:
+        out.append((name, _raw("experience", {**body, **change})))
+    cols = body["columns"]
+    for name, change in [
+        ("obs_dim of another run", {"obs_dim": 12}),
+        ("float obs_dim", {"obs_dim": 13.0}),
+        ("float64 rows", {"dtype": "float64", "data": np.zeros((6, 35)).tobytes()}),
+        ("a float width", {"shape": [6, 35.0]}),
+        ("too few bytes", {"data": cols["data"][:-4]}),
+        ("too many rows", {"shape": [201, 35], "data": np.zeros((201, 35), np.float32).tobytes()}),
+        ("no rows", {"shape": [0, 35], "data": b""}),
+    ]:
+        out.append((name, _raw("experience", {**body, "columns": {**cols, **change}})))
+    nan = np.frombuffer(cols["data"], np.float32).copy()
+    nan[40] = np.nan
+    out.append(("a NaN", _raw("experience", {**body, "columns": {**cols, "data": nan.tobytes()}})))
+    out.append(("another kind", SampleRequest(batch_size=4).encode()))
+    out.append(("garbage", b"\x93garbage"))
+    return out
+
+
+@pytest.mark.parametrize(("name", "payload"), _variants(), ids=[n for n, _ in _variants()])
+def test_decode_fragment_agrees_with_decode_message_off_its_fast_path(name: str, payload: bytes) -> None:
+    try:
+        expected = decode_message(payload, (ExperienceFragment,), SPEC)
+    except WireError as e:
+        with pytest.raises(WireError) as got:
+            decode_fragment(payload, SPEC)
+        assert str(got.value) == str(e)
+        return
+    sender, inc, seq, rows = decode_fragment(payload, SPEC)
+    assert (sender, inc, seq) == (expected.sender, expected.incarnation, expected.seq)
+    assert np.array_equal(rows, pack_columns(expected.columns).block)
