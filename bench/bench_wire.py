@@ -51,7 +51,7 @@ from timing import (
 )
 
 from shared.bus import AckedSender, blocking_publisher, open_session, payload_bytes
-from shared.config import RunConfig, load_config
+from shared.config import ActorConfig, RunConfig, load_config
 from shared.keys import Keys
 from shared.messages import (
     Ack,
@@ -72,7 +72,7 @@ FRAG_ROWS, BATCH = 50, 512
 ROUNDS = 7
 FRAGS_PER_ROUND = 1500
 BATCHES_PER_ROUND = 200
-MAX_UNACKED = 64  # actor.max_unacked's default
+MAX_UNACKED = ActorConfig.model_fields["max_unacked"].default  # the workers' window (--max-unacked)
 CAPACITY = 400_000
 
 
@@ -126,7 +126,7 @@ def serve_shard(overrides: list[str], stop: Any, profile_path: str | None) -> No
         print(
             f"# shard {cfg.run_id}: CPU {all_s:.2f} s in all ({main_s:.2f} s in its main thread, the rest "
             f"in Zenoh's and the callbacks' threads) for {c['fragments_inserted']} fragments inserted "
-            f"and {c['batches_sampled']} batches sampled",
+            f"in {c['insert_bursts']} bursts, and {c['batches_sampled']} batches sampled",
             flush=True,
         )
 
@@ -254,11 +254,9 @@ class OursInsert:
         for _ in range(n):
             s.wait_capacity(self.stop)
             seq = s.next_seq()
-            frag = ExperienceFragment(
-                sender=s.sender_id, incarnation=s.incarnation, seq=seq, worker=0, policy_version=0,
-                columns=self.cols,
-            )  # fmt: skip
-            s.send(seq, frag.encode(), self.key)
+            # as the workers encode them (the same bytes as ExperienceFragment(...).encode())
+            payload = ExperienceFragment.encode_rows(s.sender_id, s.incarnation, seq, 0, 0, self.cols)
+            s.send(seq, payload, self.key)
             s.poll()
         if not s.flush(60.0):
             raise RuntimeError(f"{s.sender_id}: not all acknowledged: {s.counts}")
@@ -474,11 +472,16 @@ def zenoh_benches(rounds: int, profile_dir: str | None) -> None:
 
 
 def main() -> None:
+    global MAX_UNACKED
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=ROUNDS)
     ap.add_argument("--profile", metavar="DIR", help="profile the shard processes into DIR and print")
     ap.add_argument("--skip-codec", action="store_true", help="only the Zenoh benches")
+    ap.add_argument("--max-unacked", type=int, default=MAX_UNACKED,
+                    help="messages in flight, ours and raw alike (default: actor.max_unacked's default)")
     args = ap.parse_args()
+    MAX_UNACKED = args.max_unacked
+    print(f"# max_unacked: {MAX_UNACKED}")
     if not args.skip_codec:
         codec_bench()
     if args.profile:

@@ -6,6 +6,7 @@ callbacks only enqueue; put() never reports loss, so experience is acknowledged 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -266,10 +267,16 @@ class AckedSender:
         }  # fmt: skip
         self.ack_key = keys.ack(sender_id, self.incarnation)
         acks = self._acks
+        # Rung by each ack that arrives (a raw lock held while there is no news, as Inbox's): a sender
+        # waiting for room wakes when the acks come, not at the next tick of a sleep.
+        self._bell = bell = threading.Lock()
+        bell.acquire()
 
         def on_ack(sample: Any) -> None:
             if acks.qsize() < self.MAX_QUEUED_ACKS:
                 acks.put(payload_bytes(sample))
+                with contextlib.suppress(RuntimeError):  # rung already
+                    bell.release()
             else:  # a flood on this incarnation's ack key: never let it grow memory
                 self.counts["bad_acks"] += 1
 
@@ -339,12 +346,8 @@ class AckedSender:
     def poll(self) -> None:
         """Apply received acks; resend or drop what timed out."""
         acks = self._acks
-        while True:
-            try:
-                raw = acks.get_nowait()
-            except queue.Empty:
-                break
-            self._apply(raw)
+        while not acks.empty():  # this is its only reader: not empty means get_nowait has an item
+            self._apply(acks.get_nowait())
         pending = self._pending
         if not pending:
             return
@@ -370,13 +373,20 @@ class AckedSender:
     def wait_capacity(self, stop: threading.Event) -> None:
         """Backpressure: block while too many messages are unacknowledged.
 
-        It sleeps 1 ms between polls rather than waking at every ack: the acks of that millisecond
-        free several slots at once, so the sender goes on in bursts that a receiver takes in one pass
-        and answers with one ack (waking per ack was 30-40% slower in bench/bench_wire.py)."""
-        while len(self._pending) >= self._max_unacked and not stop.is_set():
+        Once the window is full it waits until a quarter of it is free again, woken by each ack that
+        arrives (1 ms at most, for the resend timers): the sender then goes on in bursts that a receiver
+        takes in one pass and answers with one ack. Going on at the first free slot made the receiver
+        take one fragment per pass (30-40% slower in bench/bench_wire.py); sleeping 1 ms between polls
+        left the sender idle while acks were waiting (~0.5 ms per window)."""
+        pending, full = self._pending, self._max_unacked
+        if len(pending) < full:
+            return
+        low = full - max(1, full // 4)
+        while not stop.is_set():
             self.poll()
-            if len(self._pending) >= self._max_unacked:
-                time.sleep(0.001)
+            if len(pending) <= low:
+                return
+            self._bell.acquire(timeout=0.001)
 
     def flush(self, timeout_s: float) -> bool:
         """Wait until everything is acknowledged (or dropped); True when nothing is pending."""

@@ -166,15 +166,10 @@ class ActorWorker:
         if key is None:
             return
         seq = self.sender.next_seq()
-        msg = ExperienceFragment(
-            sender=self.sender_id,
-            incarnation=self.sender.incarnation,
-            seq=seq,
-            worker=self.worker_index,
-            policy_version=self.version,
-            columns=cols,
+        payload = ExperienceFragment.encode_rows(
+            self.sender_id, self.sender.incarnation, seq, self.worker_index, self.version, cols
         )
-        self.sender.send(seq, msg.encode(), key, rekey=self._resend_key)
+        self.sender.send(seq, payload, key, rekey=self._resend_key)
 
     def _end_episode(self, ep: dict[str, list], terminated: bool, truncated: bool, success: bool,
                      obs_stats: ObsStatsAccumulator, ep_seed: int) -> None:  # fmt: skip
@@ -263,10 +258,10 @@ class ActorWorker:
             # At shutdown never wait for capacity: the shards may be stopping too.
             if rest is not None and live_key is not None and self.sender.in_flight < a.max_unacked:
                 seq = self.sender.next_seq()
-                msg = ExperienceFragment(sender=self.sender_id, incarnation=self.sender.incarnation, seq=seq,
-                                         worker=self.worker_index,
-                                         policy_version=self.version, columns=rest)  # fmt: skip
-                self.sender.send(seq, msg.encode(), live_key)
+                payload = ExperienceFragment.encode_rows(
+                    self.sender_id, self.sender.incarnation, seq, self.worker_index, self.version, rest
+                )
+                self.sender.send(seq, payload, live_key)
             if not self.sender.flush(timeout_s=1.5):
                 self.log.warning("%d messages unacknowledged at shutdown", self.sender.in_flight)
             self.log.info("worker %d stopped (incarnation %s): %d steps, %d episodes, %s",
