@@ -99,7 +99,9 @@ class EpisodeStore:
         """(meta, arrays): the episodes' bytes back to back, their lengths, counters and the RNG."""
         sizes = np.array([len(e) for _, e in self._episodes], dtype=np.int64)
         lengths = np.array([n for n, _ in self._episodes], dtype=np.int64)
-        blob = np.frombuffer(b"".join(e for _, e in self._episodes), dtype=np.uint8).copy()
+        # A read-only view of one join: one transient copy of the episodes per checkpoint, not two (each
+        # is megabytes; glibc's heap keeps such buffers after they are freed, see docs/benchmarks.md).
+        blob = np.frombuffer(b"".join(e for _, e in self._episodes), dtype=np.uint8)
         meta = {
             "format": self.STATE_FORMAT,
             "added": self.added,
