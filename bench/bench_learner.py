@@ -348,6 +348,7 @@ def service_bench(rounds: int, shards: int, extra: list[str], pin: bool) -> None
         bare_step()
     ours_r: list[float] = []
     bare_r: list[float] = []
+    bare_cpu: list[float] = []  # per round: the bare loop's CPU seconds per update (steal not counted)
     cpu: list[list[float]] = []  # per window: cores used by each process, learner CPU s, updates
     threads: list[dict[str, float]] = []  # per window: cores used by each thread (by name) of the learner
     try:
@@ -388,11 +389,12 @@ def service_bench(rounds: int, shards: int, extra: list[str], pin: bool) -> None
             os.kill(learner.pid, signal.SIGSTOP)
             os.sched_setaffinity(0, own)  # this thread only: the learner's core, while it is paused
             try:
-                n, t0 = 0, time.perf_counter()
+                n, t0, c0 = 0, time.perf_counter(), time.thread_time()
                 while time.perf_counter() - t0 < 1.5:
                     bare_step()
                     n += 1
                 bare_r.append(n / (time.perf_counter() - t0))
+                bare_cpu.append((time.thread_time() - c0) / n)
             finally:
                 os.sched_setaffinity(0, rest)
                 os.kill(learner.pid, signal.SIGCONT)
@@ -409,6 +411,11 @@ def service_bench(rounds: int, shards: int, extra: list[str], pin: bool) -> None
             f"{', '.join(f'{u:.2f}' for u in use[:shards])}; learner CPU per update {per_update:.0f} us "
             f"(the bare loop: {1e6 / statistics.median(bare_r):.0f} us)"
         )
+        # CPU time per update, the learner's against the bare loop's on the same core: what the software
+        # costs, whatever share of the core the host lets each have (this VM's steal time varies a lot)
+        bare_us = 1e6 * statistics.median(bare_cpu)
+        print(f"#   CPU per update: learner {per_update:.0f} us, bare loop {bare_us:.0f} us (CPU time); "
+              f"bare / learner = {bare_us / per_update:.3f}")  # fmt: skip
         names = sorted(
             {k for w in threads for k in w}, key=lambda k: -statistics.median(w.get(k, 0) for w in threads)
         )
