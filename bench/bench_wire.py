@@ -477,8 +477,12 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=ROUNDS)
     ap.add_argument("--profile", metavar="DIR", help="profile the shard processes into DIR and print")
     ap.add_argument("--skip-codec", action="store_true", help="only the Zenoh benches")
-    ap.add_argument("--max-unacked", type=int, default=MAX_UNACKED,
-                    help="messages in flight, ours and raw alike (default: actor.max_unacked's default)")
+    ap.add_argument(
+        "--max-unacked",
+        type=int,
+        default=MAX_UNACKED,
+        help="messages in flight, ours and raw alike (default: actor.max_unacked's default)",
+    )
     args = ap.parse_args()
     MAX_UNACKED = args.max_unacked
     print(f"# max_unacked: {MAX_UNACKED}")

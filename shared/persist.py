@@ -44,6 +44,8 @@ _WAL_FRAME = struct.Struct("<II")  # record length, CRC32 of the record
 def _tag_crc(tag: bytes) -> int:
     """CRC32 of a record tag, the start of its record's CRC (a burst's records share a few tags)."""
     return zlib.crc32(tag)
+
+
 MAX_WAL_RECORD = 1 << 30
 _NAME = re.compile(r"^(?P<stem>[A-Za-z0-9_.\-]+)-(?P<gen>\d{6,})\.(?P<ext>ckpt|wal)$")
 
