@@ -321,24 +321,23 @@ class ExperienceFragment(Message):
     )
 
     @classmethod
-    def from_plain_body(cls, body: dict[str, Any]) -> Message | None:
-        if body.keys() != cls._KEYS:
-            return None
-        sender, inc, seq, worker, pv = (
-            body["sender"], body["incarnation"], body["seq"], body["worker"], body["policy_version"]
+    def _plain_header(cls, body: dict[str, Any]) -> bool:
+        """The body has exactly the fields, and every one but `columns` is plainly well-formed."""
+        return (
+            body.keys() == cls._KEYS and _valid_ids(body["sender"], body["incarnation"])
+            and _plain_int(body["seq"], 0, 2**63) and _plain_int(body["worker"], 0, 2**63)
+            and _plain_int(body["policy_version"], -1, 2**63)
         )  # fmt: skip
-        if not (
-            _valid_ids(sender, inc) and _plain_int(seq, 0, 2**63) and _plain_int(worker, 0, 2**63)
-            and _plain_int(pv, -1, 2**63)
-        ):  # fmt: skip
+
+    @classmethod
+    def from_plain_body(cls, body: dict[str, Any]) -> Message | None:
+        if not cls._plain_header(body):
             return None
         columns = _plain_packed(body["columns"], copy=False)  # the shard copies it into its rows
         if columns is None:
             return None
-        return _construct(cls, {
-            "sender": sender, "incarnation": inc, "seq": seq, "worker": worker, "policy_version": pv,
-            "columns": columns,
-        })  # fmt: skip
+        values = {k: body[k] for k in ("sender", "incarnation", "seq", "worker", "policy_version")}
+        return _construct(cls, {**values, "columns": columns})  # in field order, whatever the body's
 
     @classmethod
     def encode_rows(
@@ -366,9 +365,6 @@ class ExperienceFragment(Message):
         return encode(cls.KIND, body)
 
 
-_FRAGMENT_KEYS = ExperienceFragment._KEYS
-
-
 def decode_fragment(
     payload: bytes, spec: RunSpec, max_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES
 ) -> tuple[str, str, int, np.ndarray]:
@@ -379,15 +375,11 @@ def decode_fragment(
     run's row layout, finite. Anything not plainly well-formed goes through decode_message, which
     raises the WireError naming the field (tests/unit/test_wire.py checks that both agree)."""
     kind, body = decode_envelope(payload, max_bytes)
-    if kind == "experience" and body.keys() == _FRAGMENT_KEYS:
-        sender, inc, seq, cols = body["sender"], body["incarnation"], body["seq"], body["columns"]
-        if (
-            _valid_ids(sender, inc) and _plain_int(seq, 0, 2**63) and _plain_int(body["worker"], 0, 2**63)
-            and _plain_int(body["policy_version"], -1, 2**63)
-            and type(cols) is dict and cols.keys() == _PACKED_KEYS and cols["dtype"] == "float32"
-        ):  # fmt: skip
+    if kind == "experience" and ExperienceFragment._plain_header(body):
+        cols = body["columns"]
+        if type(cols) is dict and cols.keys() == _PACKED_KEYS and cols["dtype"] == "float32":
             obs_dim, shape, data = cols["obs_dim"], cols["shape"], cols["data"]
-            width = 2 * spec.obs_dim + spec.act_dim + 3
+            width = row_width(spec.obs_dim, spec.act_dim)
             if (
                 type(obs_dim) is int and obs_dim == spec.obs_dim and type(shape) is list and len(shape) == 2
                 and type(shape[0]) is int and 1 <= shape[0] <= spec.max_fragment_rows
@@ -396,7 +388,7 @@ def decode_fragment(
             ):  # fmt: skip
                 block = np.frombuffer(data, np.float32).reshape(shape[0], width)
                 if np.isfinite(block).all():
-                    return sender, inc, seq, block
+                    return body["sender"], body["incarnation"], body["seq"], block
     msg = decode_message(payload, (ExperienceFragment,), spec, max_bytes)
     assert isinstance(msg, ExperienceFragment)  # noqa: S101 (decode_message checked the kind)
     return msg.sender, msg.incarnation, msg.seq, pack_columns(msg.columns).block

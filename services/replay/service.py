@@ -164,7 +164,7 @@ class ReplayService(DurableService):
 
     def on_insert_batch(self, payloads: list[bytes]) -> None:
         """A burst of fragments: each decoded and de-duplicated; then those new stored in one write
-        (ReplayShard.add_rows), logged in one WAL write, recorded as seen, and acked, one ack per sender
+        (ReplayShard.add_rows), recorded as seen, logged in one WAL write, and acked, one ack per sender
         incarnation (never an ack before its fragment is stored and logged)."""
         acks: dict[tuple[str, str], tuple[list[int], list[int]]] = {}
         new: list[tuple[tuple[str, str], int, np.ndarray, bytes]] = []
