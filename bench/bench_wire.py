@@ -55,14 +55,13 @@ from shared.config import ActorConfig, RunConfig, load_config
 from shared.keys import Keys
 from shared.messages import (
     Ack,
-    Empty,
-    ErrorReply,
     ExperienceFragment,
     PriorityUpdate,
     RunSpec,
     SampleBatch,
     SampleRequest,
     decode_message,
+    decode_sample_reply,
 )
 from shared.transitions import empty_columns, pack_columns
 
@@ -321,7 +320,7 @@ class OursBatch:
                 raise RuntimeError(f"sample query failed: {payload_bytes(r.err)!r}")
             raw = payload_bytes(r.ok)
             self.reply_sizes.add(len(raw))
-            msg = decode_message(raw, (SampleBatch, Empty, ErrorReply), self.spec, self.max_bytes)
+            msg = decode_sample_reply(raw, self.spec, self.max_bytes)  # as the learner's feeder does
         if not isinstance(msg, SampleBatch):
             raise RuntimeError(f"expected a SampleBatch, got {msg!r}")
         upd = PriorityUpdate(shard_id=msg.shard_id, indices=msg.indices, uids=msg.uids, priorities=self.td)

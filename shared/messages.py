@@ -17,6 +17,7 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictInt, V
 
 from shared.transitions import COLUMNS, PackedColumns, column_shapes, pack_columns, row_width
 from shared.wire import (
+    _ARRAY_KEYS,
     DEFAULT_MAX_PAYLOAD_BYTES,
     WireError,
     decode_array,
@@ -570,6 +571,59 @@ class SampleBatch(Message):
         _check_shape(self.weights, "sample_batch.weights", (rows,), "float32")
         _check_shape(self.source, "sample_batch.source", (rows,), "uint8")
         _check_finite(self.weights, "sample_batch.weights")
+
+
+# A SampleBatch's vectors: name, dtype, item size
+_REPLY_ARRAYS = (
+    ("indices", "int64", 8), ("uids", "int64", 8), ("weights", "float32", 4), ("source", "uint8", 1),
+)  # fmt: skip
+
+
+def _plain_vector(obj: Any, dtype: str, itemsize: int, n: int) -> np.ndarray | None:
+    """A read-only view of a plainly well-formed 1-D array of `n` values of `dtype`, else None."""
+    if type(obj) is not dict or obj.keys() != _ARRAY_KEYS or obj["dtype"] != dtype:
+        return None
+    shape, data = obj["shape"], obj["data"]
+    if type(shape) is not list or len(shape) != 1 or shape[0] != n or type(shape[0]) is not int:
+        return None
+    if type(data) is not bytes or len(data) != n * itemsize:
+        return None
+    return np.frombuffer(data, dtype)
+
+
+def decode_sample_reply(payload: bytes, spec: RunSpec, max_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES) -> Message:
+    """A shard's reply to a sample query (SampleBatch, Empty or ErrorReply): the learner's feeder's path.
+
+    It accepts what `decode_message(payload, (SampleBatch, Empty, ErrorReply), spec, max_bytes)` accepts,
+    with the same values, but a SampleBatch's arrays and rows are read-only views of the payload (the
+    feeder copies them into its slots), not copies. Anything not plainly well-formed goes through
+    decode_message, which raises the WireError naming the field (tests/unit/test_wire.py checks both)."""
+    kind, body = decode_envelope(payload, max_bytes)
+    plain = body.keys() == SampleBatch._KEYS and _plain_int(body.get("shard_id"), -(2**63), 2**63)
+    if kind == "sample_batch" and plain:
+        cols = body["columns"]
+        if type(cols) is dict and cols.keys() == _PACKED_KEYS and cols["dtype"] == "float32":
+            obs_dim, shape, data = cols["obs_dim"], cols["shape"], cols["data"]
+            width = row_width(spec.obs_dim, spec.act_dim)
+            if (
+                type(obs_dim) is int and obs_dim == spec.obs_dim and type(shape) is list and len(shape) == 2
+                and type(shape[0]) is int and 1 <= shape[0] <= spec.max_sample_batch
+                and type(shape[1]) is int and shape[1] == width
+                and type(data) is bytes and len(data) == 4 * width * shape[0]
+            ):  # fmt: skip
+                n = shape[0]
+                values: dict[str, Any] = {"shard_id": body["shard_id"]}
+                for name, dtype, size in _REPLY_ARRAYS:
+                    a = _plain_vector(body[name], dtype, size, n)
+                    if a is None:
+                        break
+                    values[name] = a
+                else:
+                    block = np.frombuffer(data, np.float32).reshape(n, width)
+                    if np.isfinite(block).all() and np.isfinite(values["weights"]).all():
+                        values["columns"] = PackedColumns(block, obs_dim)
+                        return _construct(SampleBatch, {k: values[k] for k in SampleBatch.model_fields})
+    return decode_message(payload, (SampleBatch, Empty, ErrorReply), spec, max_bytes)
 
 
 class PriorityUpdate(Message):

@@ -48,7 +48,7 @@ from shared.messages import (
     RunSpec,
     SampleBatch,
     SampleRequest,
-    decode_message,
+    decode_sample_reply,
 )
 from shared.normalize import normalize_with
 from shared.transitions import pack_columns, row_layout, row_width
@@ -57,7 +57,6 @@ from shared.wire import WireError
 log = logging.getLogger("der.learner.feeder")
 COUNTS_EVERY_S = 0.5
 IDLE_WAIT_S = 0.005
-_EXPECT = (SampleBatch, Empty, ErrorReply)
 
 
 class FeedSlots:
@@ -221,7 +220,7 @@ class Feeder:
             log.debug("sample query to shard %s failed: %s", shard, payload_bytes(reply.err))
             return
         try:
-            msg = decode_message(payload_bytes(reply.ok), _EXPECT, self.spec, self.cfg.bus.max_payload_bytes)
+            msg = decode_sample_reply(payload_bytes(reply.ok), self.spec, self.cfg.bus.max_payload_bytes)
             if isinstance(msg, SampleBatch):
                 self._fill(shard, slot, msg)
         except WireError as e:

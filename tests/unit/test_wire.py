@@ -8,6 +8,8 @@ import pytest
 
 from shared.messages import (
     Ack,
+    Empty,
+    ErrorReply,
     ExperienceFragment,
     PriorityUpdate,
     RunSpec,
@@ -16,6 +18,7 @@ from shared.messages import (
     WeightsRequest,
     decode_fragment,
     decode_message,
+    decode_sample_reply,
     peek_sender,
 )
 from shared.transitions import COLUMNS, PackedColumns, empty_columns, pack_columns
@@ -334,3 +337,83 @@ def test_decode_fragment_agrees_with_decode_message_off_its_fast_path(name: str,
     sender, inc, seq, rows = decode_fragment(payload, SPEC)
     assert (sender, inc, seq) == (expected.sender, expected.incarnation, expected.seq)
     assert np.array_equal(rows, pack_columns(expected.columns).block)
+
+
+# ---- the learner's feeder's path for sample replies (decode_sample_reply) ---------------------------
+def _finite_batch(rows: int = 7) -> SampleBatch:
+    rng = np.random.default_rng(9)
+    c = empty_columns(13, 6, rows)
+    for k in c:
+        c[k][:] = rng.standard_normal(c[k].shape)
+    return SampleBatch(
+        shard_id=1, indices=np.arange(rows, dtype=np.int64) + 40, uids=np.arange(rows, dtype=np.int64) + 900,
+        weights=rng.uniform(0.1, 1.0, rows).astype(np.float32), source=np.ones(rows, np.uint8),
+        columns=pack_columns(c),
+    )  # fmt: skip
+
+
+def _same_batch(a: SampleBatch, b: SampleBatch) -> None:
+    assert a.shard_id == b.shard_id
+    for k in ("indices", "uids", "weights", "source"):
+        x, y = getattr(a, k), getattr(b, k)
+        assert x.dtype == y.dtype and np.array_equal(x, y), k
+    assert np.array_equal(pack_columns(a.columns).block, pack_columns(b.columns).block)
+    assert a.columns["obs"].shape == b.columns["obs"].shape
+
+
+def test_decode_sample_reply_gives_what_decode_message_gives() -> None:
+    raw = _finite_batch().encode()
+    got = decode_sample_reply(raw, SPEC)
+    assert isinstance(got, SampleBatch)
+    _same_batch(got, decode_message(raw, (SampleBatch,), SPEC))
+    for other in (Empty(reason="shard is empty", retry_after_ms=5), ErrorReply(field="x", reason="y")):
+        assert decode_sample_reply(other.encode(), SPEC) == other
+
+
+def _batch_variants() -> list[tuple[str, bytes]]:
+    """Replies that decode_sample_reply's fast path does not take: each must get decode_message's answer."""
+    _, body = decode_envelope(_finite_batch().encode())
+    out = [
+        ("bool shard_id", _raw("sample_batch", {**body, "shard_id": True})),
+        ("extra field", _raw("sample_batch", {**body, "extra": 1})),
+        ("missing source", _raw("sample_batch", {k: v for k, v in body.items() if k != "source"})),
+        (
+            "int32 indices",
+            _raw("sample_batch", {**body, "indices": encode_array(np.arange(7, dtype=np.int32))}),
+        ),
+        ("short uids", _raw("sample_batch", {**body, "uids": encode_array(np.arange(6, dtype=np.int64))})),
+        ("2-D weights", _raw("sample_batch", {**body, "weights": encode_array(np.ones((7, 1), np.float32))})),
+        (
+            "NaN weight",
+            _raw("sample_batch", {**body, "weights": encode_array(np.full(7, np.nan, np.float32))}),
+        ),
+        ("float64 source", _raw("sample_batch", {**body, "source": encode_array(np.zeros(7))})),
+    ]
+    cols = body["columns"]
+    nan = np.frombuffer(cols["data"], np.float32).copy()
+    nan[3] = np.inf
+    for name, change in [
+        ("obs_dim of another run", {"obs_dim": 12}),
+        ("float64 rows", {"dtype": "float64", "data": np.zeros((7, 35)).tobytes()}),
+        ("too few bytes", {"data": cols["data"][:-4]}),
+        ("too many rows", {"shape": [1025, 35], "data": np.zeros((1025, 35), np.float32).tobytes()}),
+        ("an inf", {"data": nan.tobytes()}),
+    ]:
+        out.append((name, _raw("sample_batch", {**body, "columns": {**cols, **change}})))
+    out.append(("another kind", SampleRequest(batch_size=4).encode()))
+    out.append(("garbage", b"\x93garbage"))
+    return out
+
+
+@pytest.mark.parametrize(("name", "payload"), _batch_variants(), ids=[n for n, _ in _batch_variants()])
+def test_decode_sample_reply_agrees_with_decode_message_off_its_fast_path(name: str, payload: bytes) -> None:
+    try:
+        expected = decode_message(payload, (SampleBatch, Empty, ErrorReply), SPEC)
+    except WireError as e:
+        with pytest.raises(WireError) as got:
+            decode_sample_reply(payload, SPEC)
+        assert str(got.value) == str(e)
+        return
+    got = decode_sample_reply(payload, SPEC)
+    assert isinstance(got, SampleBatch) and isinstance(expected, SampleBatch)
+    _same_batch(got, expected)
