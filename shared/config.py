@@ -56,6 +56,13 @@ class ReplayConfig(Section):
         "transition inserted near this, deferring inserts (actors slow down) or refusing samples (the "
         "learner waits) beyond the tolerance; None: off",
     )  # fmt: skip
+    prefetch: bool = Field(
+        True,
+        description="sample the learner's next batch while idle and apply its priority updates while idle, "
+        "so a sample query is answered at once; a batch may then be sampled before the previous update's "
+        "priorities are applied (one more batch of staleness than the learner's requests in flight). "
+        "False: each batch sampled when asked, after every update received",
+    )
     rate_tolerance: float | None = Field(
         None, gt=0.0,
         description="samples the ratio may drift either way; None: 2 x (train batch + SPI x fragment), the "

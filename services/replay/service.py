@@ -69,6 +69,9 @@ class ReplayService(DurableService):
         )
         self._refresh_in_flight = False
         self._refresh_got = 0
+        self._prefetched: tuple[int, bytes] | None = None  # (batch size, an encoded SampleBatch)
+        self._want_batch = 0  # the batch size last asked for (replay.prefetch)
+        self._pending_updates: list[bytes] = []  # priority updates received, not yet applied
         self.rate = rate_limiter(cfg)
         self.durable = (
             Durability(cfg, f"replay-{shard_id}", self._snapshot, self.log) if cfg.persist.enabled else None
@@ -81,6 +84,7 @@ class ReplayService(DurableService):
 
     # ---- durability --------------------------------------------------------------------------------
     def _snapshot(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        self.apply_pending_priorities()
         meta, arrays = self.shard.state_dict()
         state = {
             "service": "replay", "run_id": self.cfg.run_id, "shard_id": self.shard_id, "shard": meta,
@@ -222,15 +226,31 @@ class ReplayService(DurableService):
         return True
 
     # ---- sampling and priorities -------------------------------------------------------------------
-    def on_sample(self, payload: bytes, query: zenoh.Query) -> Message:
+    # With replay.prefetch, a shard does the tree work of the learner's loop while it has nothing else
+    # to do (next_item): it applies the priority updates it queued, then samples and encodes the next
+    # batch of the size last asked for, so a query is answered with bytes already made. The cost is
+    # staleness: a served batch may have been sampled before the previous update's priorities were in.
+    MAX_PENDING_UPDATES = 16  # queued priority updates applied at once beyond this, idle or not
+
+    def on_sample(self, payload: bytes, query: zenoh.Query) -> Message | bytes:
         req = self.decode(payload, SampleRequest)
         if self.shard.size == 0:
             return Empty(reason="shard is empty")
         if self.rate is not None and not self.rate.try_sample(req.batch_size):
             self.counters["samples_refused"] += 1
             return Empty(reason="rate limited: samples per insert", retry_after_ms=self.RATE_RETRY_MS)
-        columns, s = self.shard.sample_packed(req.batch_size)
         self.counters["batches_sampled"] += 1
+        ready, self._prefetched = self._prefetched, None
+        if self.cfg.replay.prefetch:
+            self._want_batch = req.batch_size
+            if ready is not None and ready[0] == req.batch_size:
+                self.counters["batches_prefetched"] += 1
+                return ready[1]
+        self.apply_pending_priorities()
+        return self._sample_batch(req.batch_size)
+
+    def _sample_batch(self, batch_size: int) -> SampleBatch:
+        columns, s = self.shard.sample_packed(batch_size)
         # The shard's own arrays, of the wire's dtypes and shapes: built without validation, and the rows
         # go out as they were taken (one block, no repacking).
         return SampleBatch.trusted(
@@ -239,6 +259,14 @@ class ReplayService(DurableService):
         )  # fmt: skip
 
     def on_priorities(self, payload: bytes) -> None:
+        if not self.cfg.replay.prefetch:
+            self._apply_priorities(payload)
+            return
+        self._pending_updates.append(payload)  # decoded, checked and applied when idle
+        if len(self._pending_updates) >= self.MAX_PENDING_UPDATES:
+            self.apply_pending_priorities()
+
+    def _apply_priorities(self, payload: bytes) -> None:
         upd = self.decode(payload, PriorityUpdate)
         if upd.shard_id != self.shard_id:
             raise WireError("priority_update.shard_id", f"{upd.shard_id} sent to shard {self.shard_id}")
@@ -248,6 +276,35 @@ class ReplayService(DurableService):
             raise WireError("priority_update", str(e)) from None
         self.counters["priorities_applied"] += applied
         self.counters["priorities_stale"] += len(upd.indices) - applied
+
+    def apply_pending_priorities(self) -> bool:
+        """Apply the queued priority updates in arrival order (a bad one is rejected and counted, as it
+        would have been on arrival); True when there were any."""
+        pending, self._pending_updates = self._pending_updates, []
+        for payload in pending:
+            try:
+                self._apply_priorities(payload)
+            except WireError as e:
+                self.reject("priorities", e)
+        return bool(pending)
+
+    def idle_work(self) -> bool:
+        """What a shard does with an empty inbox: queued priorities first, then the next batch; True when
+        it did something (the loop then looks at its inbox again before waiting)."""
+        if self.apply_pending_priorities():
+            return True
+        if self._want_batch and self._prefetched is None and self.shard.size > 0:
+            self._prefetched = (self._want_batch, self._sample_batch(self._want_batch).encode())
+            return True
+        return False
+
+    def next_item(self, timeout: float) -> tuple[str, Any] | None:
+        item = self.inbox.get(0.0)
+        if item is not None or timeout <= 0.0:
+            return item
+        if self.idle_work():
+            return self.inbox.get(0.0)
+        return self.inbox.get(timeout)
 
     # ---- DER refresh from the pool -----------------------------------------------------------------
     def tick(self) -> bool:
@@ -298,6 +355,7 @@ class ReplayService(DurableService):
         self.shard.add_demo_episode(cols, source=SOURCE_POOL)
 
     def stats(self) -> dict[str, Any]:
+        self.apply_pending_priorities()  # what a caller reads is what the tree holds
         data = super().stats()
         data["shard"] = self.shard.stats()
         data["human_demo_ids"] = self.demo_ids
