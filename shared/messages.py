@@ -366,6 +366,23 @@ class ExperienceFragment(Message):
         return encode(cls.KIND, body)
 
 
+def _plain_rows(cols: Any, spec: RunSpec, max_rows: int) -> np.ndarray | None:
+    """The fast paths' packed rows: a read-only (rows, width) float32 view of a plainly well-formed block
+    of the run's layout with 1..max_rows rows (not yet checked for finiteness), else None."""
+    if type(cols) is not dict or cols.keys() != _PACKED_KEYS or cols["dtype"] != "float32":
+        return None
+    obs_dim, shape, data = cols["obs_dim"], cols["shape"], cols["data"]
+    width = row_width(spec.obs_dim, spec.act_dim)
+    if (
+        type(obs_dim) is int and obs_dim == spec.obs_dim and type(shape) is list and len(shape) == 2
+        and type(shape[0]) is int and 1 <= shape[0] <= max_rows
+        and type(shape[1]) is int and shape[1] == width
+        and type(data) is bytes and len(data) == 4 * width * shape[0]
+    ):  # fmt: skip
+        return np.frombuffer(data, np.float32).reshape(shape[0], width)
+    return None
+
+
 def decode_fragment(
     payload: bytes, spec: RunSpec, max_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES
 ) -> tuple[str, str, int, np.ndarray]:
@@ -377,19 +394,9 @@ def decode_fragment(
     raises the WireError naming the field (tests/unit/test_wire.py checks that both agree)."""
     kind, body = decode_envelope(payload, max_bytes)
     if kind == "experience" and ExperienceFragment._plain_header(body):
-        cols = body["columns"]
-        if type(cols) is dict and cols.keys() == _PACKED_KEYS and cols["dtype"] == "float32":
-            obs_dim, shape, data = cols["obs_dim"], cols["shape"], cols["data"]
-            width = row_width(spec.obs_dim, spec.act_dim)
-            if (
-                type(obs_dim) is int and obs_dim == spec.obs_dim and type(shape) is list and len(shape) == 2
-                and type(shape[0]) is int and 1 <= shape[0] <= spec.max_fragment_rows
-                and type(shape[1]) is int and shape[1] == width
-                and type(data) is bytes and len(data) == 4 * width * shape[0]
-            ):  # fmt: skip
-                block = np.frombuffer(data, np.float32).reshape(shape[0], width)
-                if np.isfinite(block).all():
-                    return body["sender"], body["incarnation"], body["seq"], block
+        block = _plain_rows(body["columns"], spec, spec.max_fragment_rows)
+        if block is not None and np.isfinite(block).all():
+            return body["sender"], body["incarnation"], body["seq"], block
     msg = decode_message(payload, (ExperienceFragment,), spec, max_bytes)
     assert isinstance(msg, ExperienceFragment)  # noqa: S101 (decode_message checked the kind)
     return msg.sender, msg.incarnation, msg.seq, pack_columns(msg.columns).block
@@ -601,28 +608,18 @@ def decode_sample_reply(payload: bytes, spec: RunSpec, max_bytes: int = DEFAULT_
     kind, body = decode_envelope(payload, max_bytes)
     plain = body.keys() == SampleBatch._KEYS and _plain_int(body.get("shard_id"), -(2**63), 2**63)
     if kind == "sample_batch" and plain:
-        cols = body["columns"]
-        if type(cols) is dict and cols.keys() == _PACKED_KEYS and cols["dtype"] == "float32":
-            obs_dim, shape, data = cols["obs_dim"], cols["shape"], cols["data"]
-            width = row_width(spec.obs_dim, spec.act_dim)
-            if (
-                type(obs_dim) is int and obs_dim == spec.obs_dim and type(shape) is list and len(shape) == 2
-                and type(shape[0]) is int and 1 <= shape[0] <= spec.max_sample_batch
-                and type(shape[1]) is int and shape[1] == width
-                and type(data) is bytes and len(data) == 4 * width * shape[0]
-            ):  # fmt: skip
-                n = shape[0]
-                values: dict[str, Any] = {"shard_id": body["shard_id"]}
-                for name, dtype, size in _REPLY_ARRAYS:
-                    a = _plain_vector(body[name], dtype, size, n)
-                    if a is None:
-                        break
-                    values[name] = a
-                else:
-                    block = np.frombuffer(data, np.float32).reshape(n, width)
-                    if np.isfinite(block).all() and np.isfinite(values["weights"]).all():
-                        values["columns"] = PackedColumns(block, obs_dim)
-                        return _construct(SampleBatch, {k: values[k] for k in SampleBatch.model_fields})
+        block = _plain_rows(body["columns"], spec, spec.max_sample_batch)
+        if block is not None:
+            values: dict[str, Any] = {"shard_id": body["shard_id"]}
+            for name, dtype, size in _REPLY_ARRAYS:
+                a = _plain_vector(body[name], dtype, size, block.shape[0])
+                if a is None:
+                    break
+                values[name] = a
+            else:
+                if np.isfinite(block).all() and np.isfinite(values["weights"]).all():
+                    values["columns"] = PackedColumns(block, spec.obs_dim)
+                    return _construct(SampleBatch, {k: values[k] for k in SampleBatch.model_fields})
     return decode_message(payload, (SampleBatch, Empty, ErrorReply), spec, max_bytes)
 
 
