@@ -2,8 +2,9 @@
 
 Starts `der run configs/point-insertion.yaml` for SOAK_S seconds (no success stop, a small replay so the
 shards fill early, a checkpoint a minute so periodic checkpoints happen during the soak) and every
-SAMPLE_S seconds records VmRSS (and PSS) of each of the launcher's children (pool, replay-k, learner,
-actor-0) and of the actor's worker processes into <run_dir>/soak_rss.csv. It also polls the shards'
+SAMPLE_S seconds records VmRSS (with its anonymous, file and shared-memory parts, and PSS) of each of
+the launcher's children (pool, replay-k, learner, actor-0) and of the actor's worker processes into
+<run_dir>/soak_rss.csv. It also polls the shards'
 stats (`der/<run>/replay/<k>/stats`) to find the moment every shard is full.
 
 Then prints, per service, the RSS when the buffers became full and at the end, and the slope of a
@@ -53,22 +54,27 @@ def cmdline(pid: int) -> list[str]:
         return []
 
 
-def rss_pss(pid: int) -> tuple[int, int] | None:
-    """(VmRSS, PSS) in bytes of a live process, None once it is gone."""
+_STATUS_FIELDS = {"VmRSS:": "rss_bytes", "RssAnon:": "anon_bytes", "RssFile:": "file_bytes",
+                  "RssShmem:": "shmem_bytes"}  # fmt: skip
+
+
+def memory(pid: int) -> dict[str, int] | None:
+    """VmRSS and its parts (anonymous, file-backed, shared memory: Zenoh's pools and the learner's feed
+    slots are shmem), and PSS, in bytes, of a live process; None once it is gone."""
     try:
-        rss = next(
-            int(ln.split()[1]) * 1024
-            for ln in Path(f"/proc/{pid}/status").read_text().splitlines()
-            if ln.startswith("VmRSS:")
-        )
-        pss = next(
+        out = {}
+        for ln in Path(f"/proc/{pid}/status").read_text().splitlines():
+            key = _STATUS_FIELDS.get(ln.split(maxsplit=1)[0] if ln else "")
+            if key:
+                out[key] = int(ln.split()[1]) * 1024
+        out["pss_bytes"] = next(
             int(ln.split()[1]) * 1024
             for ln in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines()
             if ln.startswith("Pss:")
         )
     except (OSError, StopIteration):
         return None
-    return rss, pss
+    return out if len(out) == len(_STATUS_FIELDS) + 1 else None
 
 
 def service_name(cmd: list[str]) -> str | None:
@@ -197,7 +203,7 @@ def main() -> int:
     t0 = time.monotonic()
     try:
         with open(csv_path, "w", newline="") as f:
-            fields = ["t_s", "service", "pid", "rss_bytes", "pss_bytes", "shards_full"]
+            fields = ["t_s", "service", "pid", *_STATUS_FIELDS.values(), "pss_bytes", "shards_full"]
             w = csv.DictWriter(f, fieldnames=fields)
             w.writeheader()
             next_t = t0
@@ -219,15 +225,16 @@ def main() -> int:
                 for name, pid in pids.items():
                     if first_seen.setdefault(name, pid) != pid and pid not in restarts.setdefault(name, []):
                         restarts[name].append(pid)
-                    m = rss_pss(pid)
+                    m = memory(pid)
                     if m is None:
                         continue
-                    row = {"t_s": round(t, 1), "service": name, "pid": pid, "rss_bytes": m[0],
-                           "pss_bytes": m[1], "shards_full": int(full_t is not None)}  # fmt: skip
+                    row = {"t_s": round(t, 1), "service": name, "pid": pid, **m,
+                           "shards_full": int(full_t is not None)}  # fmt: skip
                     rows.append(row)
                     w.writerow(row)
                 f.flush()
-                brief = "  ".join(f"{n}={rss_pss(p)[0] / MIB:.0f}" for n, p in pids.items() if rss_pss(p))
+                last = {r["service"]: r for r in rows if r["t_s"] == round(t, 1)}
+                brief = "  ".join(f"{n}={r['rss_bytes'] / MIB:.0f}" for n, r in last.items())
                 print(f"[{t:7.0f} s] sizes {sizes}  RSS MiB: {brief}", flush=True)
     finally:
         if launcher.poll() is None:
@@ -254,11 +261,18 @@ def main() -> int:
         t = np.array([r["t_s"] for r in after], dtype=float)
         rss = np.array([r["rss_bytes"] for r in after], dtype=float)
         slope = slope_mib_per_h(t, rss)
+        parts = {
+            k.removesuffix("_bytes"): round(slope_mib_per_h(t, np.array([r[k] for r in after], float)), 2)
+            for k in ("anon_bytes", "file_bytes", "shmem_bytes")
+        }
         results[name] = {"rss_full_mib": round(at_full, 1), "rss_end_mib": round(end, 1),
-                         "slope_mib_per_h": round(slope, 2), "samples_after_full": len(after),
+                         "slope_mib_per_h": round(slope, 2), "slope_parts_mib_per_h": parts,
+                         "samples_after_full": len(after),
                          "pss_end_mib": round(mine[-1]["pss_bytes"] / MIB, 1)}  # fmt: skip
         print(f"{name:<12} RSS when full {at_full:8.1f} MiB  at end {end:8.1f} MiB  "
-              f"slope after full {slope:+8.2f} MiB/h over {len(after)} samples")  # fmt: skip
+              f"slope after full {slope:+8.2f} MiB/h over {len(after)} samples "
+              f"(anon {parts['anon']:+.2f}, file {parts['file']:+.2f}, "
+              f"shmem {parts['shmem']:+.2f})")  # fmt: skip
     for name, r in results.items():
         print(f"bench soak_{name}_rss_slope: ours={r['slope_mib_per_h']:.2f} baseline=0 ratio=n/a unit=MiB/h")
     summary = {"run_id": run_id, "seconds": args.seconds, "full_at_s": full_t,
