@@ -10,17 +10,29 @@ the RSS at the end with the RSS once both the store and the window were full:
     bench pool_rss_after_full: ours=<RSS at the end> baseline=<RSS when full> ratio=<end/full> unit=MiB
 
 A ratio of 1.00 is flat. Run by hand: `python bench/pool_rss.py [--episodes N] [--trace]`.
+
+`--wire` does the same over Zenoh, against a PoolService in its own process: two AckedSenders send the
+episodes (64 unacknowledged each), every episode is followed by a stats query (the learner polls every
+2 s), every 50th by a refresh query (what a shard's DER refresh asks), and the pool checkpoints every
+0.5 s (`persist.checkpoint_every_s`). The pool process's anonymous RSS is the figure there
+(`pool_rss_wire_after_full`; baseline: at 10,000 episodes, once the store and the window are full).
 """
 
 from __future__ import annotations
 
 import argparse
 import gc
+import multiprocessing as mp
+import os
+import shutil
 import tempfile
+import threading
+import time
 import tracemalloc
+from typing import Any
 
 import numpy as np
-from timing import quiet_logs
+from timing import free_port, join_or_terminate, local_stop, quiet_logs
 
 from services.pool.service import PoolService
 from shared.config import load_config
@@ -50,13 +62,97 @@ def episode(rng: np.random.Generator, obs_dim: int, act_dim: int, max_steps: int
     ).encode()  # fmt: skip
 
 
+def serve_pool(config: str, overrides: list[str], stop: Any) -> None:
+    """A PoolService in this (spawned) process until `stop` is set."""
+    quiet_logs()
+    cfg = load_config(config, overrides)
+    PoolService(cfg, run_spec(cfg)).run(local_stop(stop))
+
+
+def anon_mib(pid: int) -> float:
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("RssAnon"):
+                return int(line.split()[1]) / 1024
+    raise RuntimeError(f"no RssAnon in /proc/{pid}/status")
+
+
+def wire(args: argparse.Namespace) -> None:
+    from shared.bus import AckedSender, open_session, payload_bytes
+    from shared.keys import Keys
+    from shared.messages import EpisodeRequest, StatsRequest
+
+    out = tempfile.mkdtemp(prefix="der-pool-rss-wire-")
+    ov = [f"run_id=poolrss{os.getpid()}", f"bus.hub=tcp/127.0.0.1:{free_port()}", f"out_dir={out}",
+          "persist.checkpoint_every_s=0.5"]  # fmt: skip
+    cfg = load_config(args.config, ov)
+    keys, spec = Keys(cfg.run_id), run_spec(cfg)
+    session = open_session(cfg.bus)
+    ctx = mp.get_context("spawn")
+    stop = ctx.Event()
+    proc = ctx.Process(target=serve_pool, args=(args.config, ov, stop), name="pool")
+    proc.start()
+    senders: list[AckedSender] = []
+    try:
+        deadline = time.monotonic() + 120
+        while not any(
+            r.ok is not None for r in session.liveliness().get(keys.alive("pool", "0"), timeout=1.0)
+        ):
+            if time.monotonic() > deadline or proc.exitcode is not None:
+                raise RuntimeError("the pool did not start")
+            time.sleep(0.2)
+        senders = [AckedSender(session, name, keys, timeout_s=5.0, max_unacked=64, max_attempts=5)
+                   for name, _ in SENDERS]  # fmt: skip
+        never, rng, full = threading.Event(), np.random.default_rng(0), None
+        stats_req, sample_req = StatsRequest().encode(), EpisodeRequest().encode()
+        for i in range(1, args.episodes + 1):
+            s = senders[i % 2]
+            s.wait_capacity(never)
+            seq = s.next_seq()
+            payload = episode(rng, spec.obs_dim, spec.act_dim, spec.max_episode_steps, s.sender_id,
+                              s.incarnation, seq)  # fmt: skip
+            s.send(seq, payload, keys.pool_episodes)
+            s.poll()
+            queries = [(keys.stats("pool", "0"), stats_req)] + (
+                [(keys.pool_sample, sample_req)] if i % 50 == 0 else []
+            )
+            for key, req in queries:
+                for r in session.get(key, payload=req, timeout=5.0):
+                    if r.ok is not None:
+                        payload_bytes(r.ok)
+            if i % REPORT_EVERY == 0:
+                print(f"# {i:6d} episodes: pool process RssAnon {anon_mib(proc.pid):.1f} MiB", flush=True)
+                if i == 10_000:
+                    full = anon_mib(proc.pid)
+        for s in senders:
+            if not s.flush(30.0) or s.counts["dropped"] or s.counts["rejected"]:
+                raise RuntimeError(f"{s.sender_id}: {s.counts}")
+        end = anon_mib(proc.pid)
+    finally:
+        for s in senders:
+            s.close()
+        stop.set()
+        join_or_terminate([proc])
+        session.close()
+        shutil.rmtree(out, ignore_errors=True)
+    if full is None:
+        raise SystemExit("--wire needs --episodes >= 10000")
+    print(
+        f"bench pool_rss_wire_after_full: ours={end:.1f} baseline={full:.1f} ratio={end / full:.3f} unit=MiB"
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=30_000)
     ap.add_argument("--checkpoint-every", type=int, default=250, help="episodes between checkpoints")
     ap.add_argument("--config", default="configs/point-insertion.yaml")
     ap.add_argument("--trace", action="store_true", help="also Python's traced allocations (slower)")
+    ap.add_argument("--wire", action="store_true", help="over Zenoh, against a PoolService process")
     args = ap.parse_args()
+    if args.wire:
+        wire(args)
+        return
     quiet_logs()
     cfg = load_config(args.config, [f"out_dir={tempfile.mkdtemp(prefix='der-pool-rss-')}"])
     spec = run_spec(cfg)
