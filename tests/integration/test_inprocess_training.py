@@ -76,4 +76,8 @@ def test_inprocess_training_reaches_success_with_der(tmp_path):
         assert shard.counters["refreshes"] > 0, f"shard {shard.shard_id} never refreshed from the pool"
         assert shard.shard.inserted["pool_demo"] > 0
     assert max(int(r["zone_pool_total"]) for r in rows) > 0
+    # replay.prefetch (on by default): some of the learner's queries were answered with a batch sampled
+    # while the shard was idle, and the updates it queued were applied.
+    assert sum(s.counters["batches_prefetched"] for s in shards) > 0
+    assert all(s.counters["priorities_applied"] > 0 for s in shards)
     assert (cfg.run_dir / "checkpoints" / "final.pt").is_file()
