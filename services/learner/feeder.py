@@ -7,17 +7,17 @@ the normalising and Zenoh's callbacks all take the GIL between the training thre
 thread changed nothing (docs/benchmarks.md); in its own process that work runs on another core.
 
 The slots (`FeedSlots`): each holds one batch as packed rows (observations already normalised), its
-importance weights and the |TD| the trainer writes back. A slot belongs to the feeder until it sends
-("batch", slot, rows, shard), then to the trainer until it answers ("done", slot) or ("skip", slot).
+importance weights and the |TD| the trainer writes back. A slot belongs to the feeder until it posts
+a ready record (slot, rows, shard), then to the trainer until it posts a returned record (slot,
+done): done, the |TD| is written, send it as priorities; not done, free the slot without them.
 
-Messages on the two pipes (pickled tuples, never from the network):
+The per-batch records go over two record pipes (records.py: 8 bytes, one syscall, no wake-up); the
+rest over two Connections (pickled tuples, never from the network):
 - trainer -> feeder: ("want", bool) sample or not; ("norm", mean, std, clip) normaliser statistics
-  for the batches decoded from now on; ("done", slot) the slot's |TD| is written, send it as
-  priorities and free the slot; ("skip", slot) free it without priorities; ("stop",).
-- feeder -> trainer: ("ready",) once its session is open; ("batch", slot, rows, shard);
-  ("rejected", field, reason) a reply that failed validation; ("refused", field, reason) a shard's
-  ErrorReply; ("counts", {...}) its counters, at most every COUNTS_EVERY_S; ("fatal", text) before it
-  exits on an error.
+  for the batches decoded from now on; ("stop",).
+- feeder -> trainer: ("ready",) once its session is open; ("rejected", field, reason) a reply that
+  failed validation; ("refused", field, reason) a shard's ErrorReply; ("counts", {...}) its counters,
+  at most every COUNTS_EVERY_S; ("fatal", text) before it exits on an error.
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from services.learner.records import RecordReader, RecordWriter, pack_ready, unpack_returned
 from shared.bus import Inbox, LiveSet, blocking_publisher, open_session, payload_bytes
 from shared.config import RunConfig
 from shared.keys import Keys
@@ -57,6 +58,9 @@ from shared.wire import WireError
 log = logging.getLogger("der.learner.feeder")
 COUNTS_EVERY_S = 0.5
 IDLE_WAIT_S = 0.005
+# While the trainer holds batches, the loop looks at the returned records at least this often (the
+# trainer never wakes it: a returned slot waits this long at most before its priorities go out).
+RETURN_POLL_S = 0.001
 
 
 class FeedSlots:
@@ -103,10 +107,12 @@ class Feeder:
     """The feeder's loop (in the child process): queries out, decoded batches into slots, priorities out."""
 
     def __init__(self, cfg: RunConfig, spec: RunSpec, slots: FeedSlots, to_trainer: Connection,
-                 from_trainer: Connection, parent_pid: int):  # fmt: skip
+                 from_trainer: Connection, parent_pid: int, ready: RecordWriter,
+                 returned: RecordReader | None):  # fmt: skip
         self.cfg, self.spec, self.slots = cfg, spec, slots
         self.keys = Keys(cfg.run_id)
         self.out, self.ctl = to_trainer, from_trainer
+        self.ready, self.returned = ready, returned
         self.parent_pid = parent_pid
         self.inbox = Inbox(max_bytes=cfg.bus.max_payload_bytes * 4 + 1)
         self.rng = random.Random(cfg.seed + 99)
@@ -137,8 +143,9 @@ class Feeder:
             ).start()
             self.out.send(("ready",))
             while not self.stopping:
+                self._take_returned()
                 self._request()
-                item = self.inbox.get(IDLE_WAIT_S)
+                item = self.inbox.get(RETURN_POLL_S if self.filled else IDLE_WAIT_S)
                 if item is not None:
                     for tag, value in self.inbox.drain(item, 64):
                         getattr(self, f"on_{tag}")(value)
@@ -254,16 +261,30 @@ class Feeder:
         self.slots.weights(slot, n)[:] = msg.weights
         self.filled[slot] = (int(shard), msg.indices, msg.uids)
         self.counters["batches"] += 1
-        self.out.send(("batch", slot, n, int(shard)))
+        self.ready.put(pack_ready(slot, n, int(shard)))
 
     # ---- the trainer's messages ------------------------------------------------------------------
+    def _take_returned(self) -> None:
+        """The slots the trainer gave back since the last look: priorities out, slots free."""
+        if self.returned is None:
+            return
+        records = self.returned.take()
+        if records is None:  # the trainer closed its end: it is stopping ("stop" comes on the control pipe)
+            self.returned = None
+            return
+        for record in records:
+            self.on_returned(record)
+
+    def on_returned(self, record: int) -> None:
+        slot, done = unpack_returned(record)
+        if done:
+            self._send_priorities(slot)
+        else:
+            self._release(slot)
+
     def on_control(self, msg: tuple[Any, ...]) -> None:
         kind = msg[0]
-        if kind == "done":
-            self._send_priorities(msg[1])
-        elif kind == "skip":
-            self._release(msg[1])
-        elif kind == "want":
+        if kind == "want":
             self.want = bool(msg[1])
         elif kind == "norm":
             self.stats_norm = (np.asarray(msg[1], np.float64), np.asarray(msg[2], np.float64), float(msg[3]))
@@ -316,7 +337,8 @@ def _reply_size(reply: Any) -> int:
 
 
 def feeder_main(cfg_json: str, spec: RunSpec, shm_name: str, n_slots: int, to_trainer: Connection,
-                from_trainer: Connection, parent_pid: int, log_level: str) -> None:  # fmt: skip
+                from_trainer: Connection, ready: Connection, returned: Connection, parent_pid: int,
+                log_level: str) -> None:  # fmt: skip
     """Entry point of the spawned feeder process."""
     from shared.service import setup_logging
 
@@ -329,7 +351,8 @@ def feeder_main(cfg_json: str, spec: RunSpec, shm_name: str, n_slots: int, to_tr
     cfg = RunConfig.model_validate_json(cfg_json)
     slots = FeedSlots(n_slots, cfg.learner.train_batch_size, spec.obs_dim, spec.act_dim, name=shm_name)
     try:
-        Feeder(cfg, spec, slots, to_trainer, from_trainer, parent_pid).run()
+        Feeder(cfg, spec, slots, to_trainer, from_trainer, parent_pid, RecordWriter(ready),
+               RecordReader(returned)).run()  # fmt: skip
     except BaseException:
         with contextlib.suppress(OSError):
             to_trainer.send(("fatal", traceback.format_exc()))

@@ -1,8 +1,9 @@
 """The learner's side of its feeder process (feeder.py): start it, talk to it over its pipes, stop it.
 
-The training thread reads the feeder's pipe itself (`messages`, `wait`): a batch goes from the pipe to
-the update with no thread in between. A reader thread that forwarded each message into the inbox cost
-a GIL hand-over per batch while the training thread was mid-update (docs/benchmarks.md).
+The training thread reads the feeder's pipes itself (`batches`, `control`, `wait`): a batch goes from
+the pipe to the update with no thread in between. A reader thread that forwarded each message into the
+inbox cost a GIL hand-over per batch while the training thread was mid-update (docs/benchmarks.md).
+Batches come and slots go back as 8-byte records (records.py); the rest as pickled messages.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from multiprocessing.connection import wait as wait_connections
 from typing import Any
 
 from services.learner.feeder import FeedSlots, feeder_main
+from services.learner.records import RecordReader, RecordWriter, pack_returned, unpack_ready
 from shared.config import RunConfig
 from shared.messages import RunSpec
 
@@ -41,11 +43,13 @@ class FeederLink:
         ctx = mp.get_context("spawn")  # ZENOH.md: never fork once a session exists
         self._in, to_trainer = ctx.Pipe(duplex=False)
         from_trainer, self._out = ctx.Pipe(duplex=False)
+        ready_in, ready_out = ctx.Pipe(duplex=False)
+        returned_in, returned_out = ctx.Pipe(duplex=False)
         level = logging.getLevelName(logging.getLogger().getEffectiveLevel())
         self.proc = ctx.Process(
             target=feeder_main,
             args=(cfg.model_dump_json(), spec, self.slots.name, n_slots, to_trainer, from_trainer,
-                  os.getpid(), level),
+                  ready_out, returned_in, os.getpid(), level),
             name=f"der-{name}-feeder", daemon=True,
         )  # fmt: skip
         try:
@@ -53,9 +57,11 @@ class FeederLink:
         except BaseException:
             self.slots.close()
             raise
-        to_trainer.close()
-        from_trainer.close()
-        self._open = True
+        for end in (to_trainer, from_trainer, ready_out, returned_in):
+            end.close()
+        self._ready, self._returned = RecordReader(ready_in), RecordWriter(returned_out)
+        self._open = True  # the control pipe
+        self._ready_open = True
         try:
             self._wait_ready()
         except BaseException:
@@ -80,9 +86,32 @@ class FeederLink:
             return self.describe_exit(f"its pipe: {e}")
         return None
 
-    def messages(self, limit: int) -> Iterator[tuple[Any, ...]]:
-        """The messages already waiting on the pipe, `limit` at most, without waiting; EXITED once (and
-        nothing after it) when the feeder's end is closed."""
+    def batches(self) -> list[tuple[int, int, int]] | None:
+        """The batches posted since the last look, as (slot, rows, shard), without waiting; None once
+        (then []) when the feeder's end is closed."""
+        if not self._ready_open:
+            return []
+        try:
+            records = self._ready.take()
+        except OSError:
+            records = None
+        if records is None:
+            self._ready_open = False
+            return None
+        return [unpack_ready(r) for r in records]
+
+    def give_back(self, slot: int, done: bool) -> str | None:
+        """Hand a slot back (done: its |TD| is written, send it as priorities); the reason when the pipe is
+        broken (the feeder died), else None."""
+        try:
+            self._returned.put(pack_returned(slot, done))
+        except OSError as e:
+            return self.describe_exit(f"its pipe: {e}")
+        return None
+
+    def control(self, limit: int) -> Iterator[tuple[Any, ...]]:
+        """The control messages already waiting on the pipe, `limit` at most, without waiting; EXITED
+        once (and nothing after it) when the feeder's end is closed."""
         conn = self._in
         for _ in range(limit):
             if not self._open or not conn.poll():
@@ -95,8 +124,11 @@ class FeederLink:
             yield msg
 
     def wait(self, timeout: float) -> bool:
-        """Wait up to `timeout` s for a message; True when one (or the pipe's end) is there."""
-        return self._open and bool(wait_connections([self._in], timeout))
+        """Wait up to `timeout` s for a batch or a message; True when one (or a pipe's end) is there."""
+        waits: list[Any] = [
+            c for c, is_open in ((self._in, self._open), (self._ready, self._ready_open)) if is_open
+        ]
+        return bool(waits) and bool(wait_connections(waits, timeout))
 
     def exited(self) -> int | None:
         """The feeder's exit code (None while it runs), after reaping it."""
@@ -115,7 +147,7 @@ class FeederLink:
             self.log.warning("the feeder did not stop within %.0f s; terminating it", FEEDER_STOP_S)
             self.proc.terminate()
             self.proc.join(FEEDER_STOP_S)
-        self._open = False
-        for conn in (self._out, self._in):
+        self._open = self._ready_open = False
+        for conn in (self._out, self._in, self._ready, self._returned):
             conn.close()
         self.slots.close()

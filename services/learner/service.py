@@ -4,6 +4,7 @@ progress.py, its files in checkpoint.py."""
 
 from __future__ import annotations
 
+import collections
 import random
 import time
 from pathlib import Path
@@ -15,7 +16,7 @@ import zenoh
 
 from services.learner.checkpoint import VersionLease, load_resume_state, save_checkpoint, write_summary
 from services.learner.ddpg import DDPG, DDPGConfig
-from services.learner.feeder_link import FeederDied, FeederLink
+from services.learner.feeder_link import EXITED, FeederDied, FeederLink
 from services.learner.progress import IterationLog
 from shared.bus import LiveSet, blocking_publisher, payload_bytes, reply_handler
 from shared.config import RunConfig, config_to_yaml
@@ -39,7 +40,8 @@ from shared.wire import WireError
 
 STATS_POLL_S = 2.0
 FEED_WAIT_S = 0.001  # while training, the loop waits on the feeder's pipe this long at most (queries wait)
-FEED_MESSAGES = 8  # feeder messages handled per pass, at most one of them a batch
+FEED_MESSAGES = 8  # feeder control messages handled per pass
+CONTROL_POLL_S = 0.01  # while batches keep coming, the feeder's control pipe is read this often
 METRICS_EVERY_UPDATES = 10  # progress.csv's losses are those of the last update that read them
 
 
@@ -88,6 +90,8 @@ class LearnerService(Service):
         self._feeder_failure: str | None = None
         self._want = False
         self._norm_dirty = True
+        self._ready: collections.deque[tuple[int, int, int]] = collections.deque()  # (slot, rows, shard)
+        self._next_control = 0.0
 
     @property
     def iteration(self) -> int:
@@ -163,6 +167,11 @@ class LearnerService(Service):
         if failure:  # its pipe broke: it died
             self._feeder_failure = self._feeder_failure or failure
 
+    def _give_back(self, slot: int, done: bool) -> None:
+        failure = self.feeder.give_back(slot, done) if self.feeder is not None else None
+        if failure:
+            self._feeder_failure = self._feeder_failure or failure
+
     def _send_norm(self) -> None:
         self._norm_dirty = False
         self._tell_feeder("norm", self.norm.mean.copy(), self.norm.std.copy(), float(self.norm.clip))
@@ -173,17 +182,28 @@ class LearnerService(Service):
             feeder.stop()
 
     def next_item(self, timeout: float) -> tuple[str, Any] | None:
-        """The feeder's pipe first (read here, on the training thread: no hand-over between threads per
-        batch), one batch per pass at most; then the inbox. While training, the wait is on the pipe,
-        FEED_WAIT_S at most, so an inbox item waits no longer than that."""
+        """The feeder's batches first (read here, on the training thread: no hand-over between threads
+        per batch), one per pass; its control messages when no batch is waiting, or every
+        CONTROL_POLL_S; then the inbox. While training, the wait is on the feeder's pipes, FEED_WAIT_S
+        at most, so an inbox item waits no longer than that."""
         feeder = self.feeder
         if feeder is None:
             return self.inbox.get(timeout)
-        for msg in feeder.messages(FEED_MESSAGES):
-            self.dispatch("feed", msg)
+        ready = self._ready
+        if not ready:
+            got = feeder.batches()
+            if got is None:
+                self.dispatch("feed", EXITED)
+            else:
+                ready.extend(got)
+        now = time.monotonic()
+        if not ready or now >= self._next_control:
+            self._next_control = now + CONTROL_POLL_S
+            for msg in feeder.control(FEED_MESSAGES):
+                self.dispatch("feed", msg)
+        if ready:
+            self.dispatch("feed", ("batch", *ready.popleft()))
             timeout = 0.0
-            if msg[0] == "batch":
-                break
         item = self.inbox.get(0.0)
         if item is not None or timeout <= 0.0:
             return item
@@ -263,11 +283,11 @@ class LearnerService(Service):
                 checked=True, metrics=read_metrics,
             )  # fmt: skip
         except ValueError as e:  # e.g. negative importance weights: refused, never trained on
-            self._tell_feeder("skip", slot)
+            self._give_back(slot, done=False)
             self.reject("batch", WireError("sample_batch", str(e)))
             return
         slots.td(slot, rows)[:] = td_abs
-        self._tell_feeder("done", slot)
+        self._give_back(slot, done=True)
         if metrics:
             self.last_metrics = metrics
         if self.ddpg.updates % self.cfg.learner.publish_every_updates == 0:

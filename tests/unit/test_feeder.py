@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from services.learner.feeder import Feeder, FeedSlots
+from services.learner.records import pack_returned, unpack_ready
 from shared.config import load_config
 from shared.messages import RunSpec, SampleBatch
 from shared.normalize import RunningMeanStd
@@ -76,22 +77,33 @@ class _Conn:
         self.sent.append(msg)
 
 
-def _feeder(slots: FeedSlots) -> tuple[Feeder, _Conn]:
+class _Ready:
+    """Collects the ready records the feeder posts to the trainer, unpacked."""
+
+    def __init__(self) -> None:
+        self.sent: list[tuple[int, int, int]] = []
+
+    def put(self, *records: int) -> None:
+        self.sent.extend(unpack_ready(r) for r in records)
+
+
+def _feeder(slots: FeedSlots) -> tuple[Feeder, _Conn, _Ready]:
     cfg = load_config(None, [f"learner.train_batch_size={B}"])
-    out = _Conn()
+    out, ready = _Conn(), _Ready()
     _, ctl = mp.Pipe(duplex=False)
-    return Feeder(cfg, RunSpec(obs_dim=OBS, act_dim=ACT), slots, out, ctl, parent_pid=0), out  # type: ignore[arg-type]
+    feeder = Feeder(cfg, RunSpec(obs_dim=OBS, act_dim=ACT), slots, out, ctl, 0, ready, None)  # type: ignore[arg-type]
+    return feeder, out, ready
 
 
 def test_a_batch_lands_in_its_slot_normalised_like_the_learners_normaliser(slots: FeedSlots) -> None:
-    feeder, out = _feeder(slots)
+    feeder, _, ready = _feeder(slots)
     norm = RunningMeanStd(OBS, clip=5.0)
     norm.update(np.random.default_rng(1).normal(2.0, 3.0, (500, OBS)))
     feeder.on_control(("norm", norm.mean.copy(), norm.std.copy(), norm.clip))
     msg = _batch(6)
     feeder.free.remove(2)  # as a query reserves its slot
     feeder._fill("1", 2, msg)
-    assert out.sent == [("batch", 2, 6, 1)]
+    assert ready.sent == [(2, 6, 1)]
     got = PackedColumns(slots.rows(2, 6), OBS)
     for key, want in msg.columns.items():
         if key in ("obs", "next_obs"):
@@ -100,12 +112,12 @@ def test_a_batch_lands_in_its_slot_normalised_like_the_learners_normaliser(slots
     np.testing.assert_array_equal(slots.weights(2, 6), msg.weights)
     # The trainer answers with |TD|: it goes out as the shard's priorities and the slot is free again.
     assert 2 in feeder.filled and 2 not in feeder.free
-    feeder.on_control(("skip", 2))
+    feeder.on_returned(pack_returned(2, done=False))
     assert 2 not in feeder.filled and 2 in feeder.free
 
 
 def test_a_batch_larger_than_requested_or_a_second_one_per_query_is_refused(slots: FeedSlots) -> None:
-    feeder, out = _feeder(slots)
+    feeder, _, ready = _feeder(slots)
     with pytest.raises(WireError, match=f"9 rows > the {B} requested"):
         feeder._fill("0", 0, _batch(B + 1))
     feeder._fill("0", 0, _batch(4))
@@ -115,4 +127,4 @@ def test_a_batch_larger_than_requested_or_a_second_one_per_query_is_refused(slot
     negative.weights[1] = -0.5
     with pytest.raises(WireError, match="weights must be >= 0"):
         feeder._fill("0", 1, negative)
-    assert [m[0] for m in out.sent] == ["batch"]
+    assert [slot for slot, _, _ in ready.sent] == [0]
