@@ -18,6 +18,10 @@ service, a window of it and a round of the bare loop (the learner paused with SI
 are idle too) alternate. "When it has a core to itself" (issue 7): unless --no-pin, every thread of
 the learner's process is pinned to the last CPU and everything else (shards, the learner's feeder,
 this process) to the others; the bare loop runs on the learner's CPU while the learner is paused.
+learner_service256_2shard_unstolen: the same windows and rounds, each divided by the time the host left
+that CPU to this VM (its steal time in /proc/stat taken out): on this VM the hypervisor takes 0-15% of
+a CPU away, more while the other CPU is busy (the service's windows) than while it idles (the bare
+rounds), which wall-clock rates count against the learner.
 Comment lines (#) give every round, the CPU each process used (from /proc) and the profile.
 """
 
@@ -50,6 +54,7 @@ from timing import (
     local_stop,
     proc_cpu_s,
     quiet_logs,
+    steal_s,
     thread_cpu_s,
 )
 from torch.nn import functional as F
@@ -169,6 +174,7 @@ def update_bench(rounds: int) -> None:
 
 # ---- the LearnerService end to end ------------------------------------------------------------------
 WINDOW_S = 6.0  # one timed window of the service
+BARE_ROUND_S = 3.0  # one timed round of the bare loop
 LEARNING_STARTS = 20_000
 FILL_ROWS = 30_000  # over the shards, before the learner may start
 FRAG = 50
@@ -349,6 +355,9 @@ def service_bench(rounds: int, shards: int, extra: list[str], pin: bool) -> None
     ours_r: list[float] = []
     bare_r: list[float] = []
     bare_cpu: list[float] = []  # per round: the bare loop's CPU seconds per update (steal not counted)
+    ours_free: list[float] = []  # per window / round: updates per second the host left the learner's CPU
+    bare_free: list[float] = []
+    steal_share: dict[str, list[float]] = {"service": [], "bare": []}
     cpu: list[list[float]] = []  # per window: cores used by each process, learner CPU s, updates
     threads: list[dict[str, float]] = []  # per window: cores used by each thread (by name) of the learner
     try:
@@ -367,6 +376,7 @@ def service_bench(rounds: int, shards: int, extra: list[str], pin: bool) -> None
         cpus = sorted(os.sched_getaffinity(0))
         own = {cpus[-1]} if pin and len(cpus) > 1 else set(cpus)
         rest = set(cpus) - own or own
+        watched = cpus[-1] if len(own) == 1 else None  # the CPU whose steal time is read
         if own != rest:  # the learner's process gets a core to itself; the rest share the others
             for pid in pids[:-1] + [os.getpid()]:
                 _pin_all(pid, rest)
@@ -378,22 +388,31 @@ def service_bench(rounds: int, shards: int, extra: list[str], pin: bool) -> None
             # the service over a window, everything running
             a = _learner_stats(session, keys)
             t0, c0, th0 = time.monotonic(), [proc_cpu_s(p) for p in pids], thread_cpu_s(learner.pid)
+            s0 = steal_s(watched) if watched is not None else 0.0
             time.sleep(WINDOW_S)
             b = _learner_stats(session, keys)
             t1, c1, th1 = time.monotonic(), [proc_cpu_s(p) for p in pids], thread_cpu_s(learner.pid)
+            stolen = (steal_s(watched) - s0) if watched is not None else 0.0
             threads.append({k: (th1[k] - th0.get(k, 0.0)) / (t1 - t0) for k in th1})
             n = b["updates"] - a["updates"]
             ours_r.append(n / (t1 - t0))
+            ours_free.append(n / max(t1 - t0 - stolen, 1e-9))
+            steal_share["service"].append(stolen / (t1 - t0))
             cpu.append([(y - x) / (t1 - t0) for x, y in zip(c0, c1, strict=True)] + [c1[-1] - c0[-1], n])
             # the bare loop, the learner paused (so the shards are idle too)
             os.kill(learner.pid, signal.SIGSTOP)
             os.sched_setaffinity(0, own)  # this thread only: the learner's core, while it is paused
             try:
+                s0 = steal_s(watched) if watched is not None else 0.0
                 n, t0, c0 = 0, time.perf_counter(), time.thread_time()
-                while time.perf_counter() - t0 < 1.5:
+                while time.perf_counter() - t0 < BARE_ROUND_S:
                     bare_step()
                     n += 1
-                bare_r.append(n / (time.perf_counter() - t0))
+                dt = time.perf_counter() - t0
+                stolen = (steal_s(watched) - s0) if watched is not None else 0.0
+                bare_r.append(n / dt)
+                bare_free.append(n / max(dt - stolen, 1e-9))
+                steal_share["bare"].append(stolen / dt)
                 bare_cpu.append((time.thread_time() - c0) / n)
             finally:
                 os.sched_setaffinity(0, rest)
@@ -401,6 +420,15 @@ def service_bench(rounds: int, shards: int, extra: list[str], pin: bool) -> None
             time.sleep(1.0)  # its in-flight queries settle
         o, bb = statistics.median(ours_r), statistics.median(bare_r)
         print(bench_line(f"learner_service{BATCH}_{shards}shard", o, bb, "updates/s"))
+        if watched is not None:
+            # The same, per second the host left the learner's CPU to this VM: its steal time (the time the
+            # hypervisor ran something else there) taken out of each window and each bare round.
+            print(bench_line(f"learner_service{BATCH}_{shards}shard_unstolen", statistics.median(ours_free),
+                             statistics.median(bare_free), "updates/s"))  # fmt: skip
+            print(
+                f"#   steal on CPU {watched}: "
+                + "; ".join(f"{k} {', '.join(f'{100 * x:.0f}%' for x in v)}" for k, v in steal_share.items())
+            )
         print(f"#   service windows: {', '.join(f'{x:.0f}' for x in ours_r)}")
         print(f"#   bare rounds: {', '.join(f'{x:.0f}' for x in bare_r)}")
         use = [statistics.median(w[i] for w in cpu) for i in range(len(pids))]

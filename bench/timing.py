@@ -73,6 +73,19 @@ def proc_cpu_s(pid: int) -> float:
     return 0.0 if cpu is None else cpu[1]
 
 
+def steal_s(cpu: int) -> float:
+    """Seconds the hypervisor has kept CPU `cpu` from this VM so far (the steal column of /proc/stat; 0.0
+    where there is none). Coarse: counted in clock ticks (usually 10 ms)."""
+    try:
+        with open("/proc/stat") as f:
+            for line in f:
+                if line.startswith(f"cpu{cpu} "):
+                    return int(line.split()[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        pass
+    return 0.0
+
+
 def child_pids(pid: int) -> list[int]:
     """The direct children of a process (Linux /proc; [] elsewhere or when it is gone)."""
     try:
