@@ -320,7 +320,14 @@ def _pin_all(pid: int, cpus: set[int]) -> None:
             os.sched_setaffinity(int(tid), cpus)
 
 
-def service_bench(rounds: int, shards: int, extra: list[str], pin: bool) -> None:
+def _pin_main(pid: int, own: set[int], rest: set[int]) -> None:
+    """A process's main thread onto `own`, its other threads (Zenoh's runtime, ...) onto `rest`."""
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(int(tid), own if int(tid) == pid else rest)
+
+
+def service_bench(rounds: int, shards: int, extra: list[str], pin: bool, main_only: bool = False) -> None:
     from shared.bus import open_session
     from shared.config import load_config
     from shared.keys import Keys
@@ -380,9 +387,13 @@ def service_bench(rounds: int, shards: int, extra: list[str], pin: bool) -> None
         if own != rest:  # the learner's process gets a core to itself; the rest share the others
             for pid in pids[:-1] + [os.getpid()]:
                 _pin_all(pid, rest)
-            _pin_all(learner.pid, own)
+            if main_only:
+                _pin_main(learner.pid, own, rest)
+            else:
+                _pin_all(learner.pid, own)
             where = f"CPU {sorted(own)}"
-            print(f"# pinned: the learner (all its threads) on {where}, everything else on {sorted(rest)};"
+            whom = "its training (main) thread" if main_only else "all its threads"
+            print(f"# pinned: the learner ({whom}) on {where}, everything else on {sorted(rest)};"
                   f" the bare loop on {where} while the learner is paused")  # fmt: skip
         for _ in range(rounds):
             # the service over a window, everything running
@@ -477,11 +488,14 @@ def main() -> None:
                     help="a service-run config override, e.g. learner.requests_in_flight=4")  # fmt: skip
     ap.add_argument("--no-pin", action="store_true",
                     help="do not give the learner (and the bare loop) the last CPU to itself")  # fmt: skip
+    ap.add_argument("--pin-main-only", action="store_true",
+                    help="give the last CPU to the learner's training thread only; its other threads "
+                         "(Zenoh's) share the other CPUs")  # fmt: skip
     args = ap.parse_args()
     if not args.only_service:
         update_bench(args.rounds)
     if args.service or args.only_service:
-        service_bench(args.rounds, args.shards, args.set, pin=not args.no_pin)
+        service_bench(args.rounds, args.shards, args.set, pin=not args.no_pin, main_only=args.pin_main_only)
 
 
 if __name__ == "__main__":
