@@ -403,30 +403,47 @@ class AckedSender:
         self._pubs.clear()
 
 
+class _SeqWindow:
+    """The seqs seen among the last `size` of one sender incarnation's seq space: a ring of bits.
+
+    `hi` is the highest seq seen; seq s (hi - size < s <= hi) is seen when bit s % size is set."""
+
+    __slots__ = ("hi", "bits")
+
+    def __init__(self, size: int):
+        self.hi: int | None = None
+        self.bits = bytearray(size // 8)
+
+
 class Dedup:
     """Remembers recent sequence numbers per sender incarnation, so a resent message is acked, stored once.
 
     Keyed by (sender, incarnation): a restarted sender's seqs start again at 1 under a new incarnation
-    and are never mistaken for its previous life's. Bounded: the last `per_sender` seqs of each of the
-    `max_senders` most recently heard incarnations (an incarnation silent longer than every other one
-    has stopped resending long ago). `stored` counts what each remembered incarnation got stored here.
+    and are never mistaken for its previous life's. Bounded: for each of the `max_senders` most
+    recently heard incarnations (an incarnation silent longer than every other one has stopped
+    resending long ago), which of the last `per_sender` seqs below and at its highest seq it sent
+    (senders number their messages in order and resend only the few they have no ack for yet); a
+    seq older than that is taken as new. A bit per seq: about 0.7 KB per incarnation for 4,096 seqs,
+    where a set of Python ints took about 600 KB. `stored` counts what each remembered incarnation got
+    stored here.
     """
 
     def __init__(self, per_sender: int = 4096, max_senders: int = 1024):
         if per_sender < 1 or max_senders < 1:
             raise ValueError(f"Dedup bounds must be >= 1, got {per_sender}, {max_senders}")
-        self._seen: OrderedDict[tuple[str, str], tuple[set[int], deque[int]]] = OrderedDict()
+        self._seen: OrderedDict[tuple[str, str], _SeqWindow] = OrderedDict()
         self.stored: dict[tuple[str, str], int] = {}
         self._per_sender = per_sender
+        self._size = -(-per_sender // 8) * 8  # the bit ring, whole bytes
         self._max_senders = max_senders
         self.forgotten_senders = 0
 
     def seen(self, sender: str, incarnation: str, seq: int) -> bool:
         """True for a duplicate; otherwise records (sender, incarnation, seq) and returns False."""
         key = (sender, incarnation)
-        entry = self._seen.get(key)
-        if entry is None:
-            entry = self._seen[key] = (set(), deque())
+        w = self._seen.get(key)
+        if w is None:
+            w = self._seen[key] = _SeqWindow(self._size)
             self.stored[key] = 0
             while len(self._seen) > self._max_senders:
                 old, _ = self._seen.popitem(last=False)
@@ -434,23 +451,49 @@ class Dedup:
                 self.forgotten_senders += 1
         else:
             self._seen.move_to_end(key)
-        seen, order = entry
-        if seq in seen:
+        size, bits, hi = self._size, w.bits, w.hi
+        i, bit = (seq % size) >> 3, 1 << (seq & 7)
+        if hi is None or seq > hi:  # the window moves up to seq
+            if hi is None or seq - hi >= size:
+                bits[:] = bytes(len(bits))
+            else:  # the bits of the seqs skipped over are a lap behind: clear them (none when in order)
+                for s in range(hi + 1, seq):
+                    bits[(s % size) >> 3] &= ~(1 << (s & 7)) & 0xFF
+            w.hi = seq
+        elif hi - seq >= self._per_sender:
+            self.stored[key] += 1  # older than the window: nothing known, taken as new (not recorded)
+            return False
+        elif bits[i] & bit:
             return True
-        seen.add(seq)
-        order.append(seq)
+        bits[i] = bits[i] | bit
         self.stored[key] += 1
-        if len(order) > self._per_sender:
-            seen.discard(order.popleft())
         return False
 
     def contains(self, sender: str, incarnation: str, seq: int) -> bool:
         """True when (sender, incarnation, seq) was recorded (nothing is recorded by asking)."""
-        entry = self._seen.get((sender, incarnation))
-        return entry is not None and seq in entry[0]
+        w = self._seen.get((sender, incarnation))
+        if w is None:
+            return False
+        hi = w.hi
+        if hi is None or seq > hi or hi - seq >= self._per_sender:
+            return False
+        return bool(w.bits[(seq % self._size) >> 3] & (1 << (seq & 7)))
 
     def __len__(self) -> int:
         return len(self._seen)
+
+    def recorded(self) -> dict[tuple[str, str], list[int]]:
+        """Every remembered incarnation's recorded seqs, ascending (what a resend is checked against)."""
+        out: dict[tuple[str, str], list[int]] = {}
+        size, n = self._size, self._per_sender
+        for key, w in self._seen.items():
+            if w.hi is None:
+                out[key] = []
+                continue
+            bits = w.bits
+            lo = max(w.hi - n + 1, 0)
+            out[key] = [q for q in range(lo, w.hi + 1) if bits[(q % size) >> 3] & (1 << (q & 7))]
+        return out
 
     def state(self) -> dict[str, Any]:
         """JSON-able state for a checkpoint (restored by `from_state`)."""
@@ -459,8 +502,8 @@ class Dedup:
             "max_senders": self._max_senders,
             "forgotten_senders": self.forgotten_senders,
             "senders": [
-                [sender, inc, list(order), self.stored[(sender, inc)]]
-                for (sender, inc), (_, order) in self._seen.items()
+                [sender, inc, w.hi, w.bits.hex(), self.stored[(sender, inc)]]
+                for (sender, inc), w in self._seen.items()
             ],
         }
 
@@ -468,9 +511,21 @@ class Dedup:
     def from_state(cls, state: dict[str, Any]) -> Dedup:
         d = cls(int(state["per_sender"]), int(state["max_senders"]))
         d.forgotten_senders = int(state["forgotten_senders"])
-        for sender, inc, seqs, stored in state["senders"]:
-            order = deque(int(x) for x in seqs)
-            d._seen[(str(sender), str(inc))] = (set(order), order)
+        for entry in state["senders"]:
+            if len(entry) == 4:  # a checkpoint from before the bit ring: the seqs themselves, oldest first
+                sender, inc, seqs, stored = entry
+                for seq in seqs:
+                    d.seen(str(sender), str(inc), int(seq))
+            else:
+                sender, inc, hi, bits_hex, stored = entry
+                w = d._seen[(str(sender), str(inc))] = _SeqWindow(d._size)
+                w.hi = None if hi is None else int(hi)
+                bits = bytes.fromhex(bits_hex)
+                if len(bits) != len(w.bits):
+                    raise ValueError(
+                        f"dedup state of {sender}/{inc}: {len(bits)} bytes of bits, expected {len(w.bits)}"
+                    )
+                w.bits[:] = bits
             d.stored[(str(sender), str(inc))] = int(stored)
         return d
 

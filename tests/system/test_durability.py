@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from shared.bus import payload_bytes
+from shared.bus import Dedup, payload_bytes
 from shared.config import load_config
 from shared.messages import Ack, CheckpointInfo, CheckpointRequest, Stats, StatsRequest, decode_message
 from shared.persist import StateDir, read_checkpoint
@@ -47,11 +47,11 @@ def _newest_state(run_dir: Path, name: str) -> dict[str, Any]:
 
 
 def _stored(meta: dict[str, Any]) -> dict[tuple[str, str], int]:
-    return {(s, i): n for s, i, _, n in meta["dedup"]["senders"]}
+    return Dedup.from_state(meta["dedup"]).stored
 
 
 def _seqs(meta: dict[str, Any]) -> set[tuple[str, str, int]]:
-    return {(s, i, q) for s, i, seqs, _ in meta["dedup"]["senders"] for q in seqs}
+    return {(s, i, q) for (s, i), seqs in Dedup.from_state(meta["dedup"]).recorded().items() for q in seqs}
 
 
 def test_a_killed_worker_restarts_as_a_new_incarnation_and_all_it_sends_is_stored(tmp_path: Path) -> None:

@@ -7,6 +7,8 @@ import threading
 import time
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from shared.bus import Dedup, Inbox, new_incarnation
 
@@ -123,3 +125,84 @@ def test_inbox_wait_ends_when_a_signal_handler_runs_past_its_deadline() -> None:
         rescue.cancel()
         signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, old)
+
+
+class _NaiveWindow:
+    """The reference: every seq ever recorded, and a seq is known while it is within `size` of the highest."""
+
+    def __init__(self, size: int):
+        self.size, self.got, self.hi = size, set(), None
+
+    def seen(self, seq: int) -> bool:
+        if self.hi is not None and self.hi - seq >= self.size:
+            return False  # too old to know: taken as new, not recorded
+        if seq in self.got:
+            return True
+        self.got.add(seq)
+        self.hi = seq if self.hi is None else max(self.hi, seq)
+        return False
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    size=st.integers(1, 40),
+    steps=st.lists(
+        st.tuples(st.sampled_from(["next", "resend", "jump", "old"]), st.integers(0, 200)), max_size=300
+    ),
+)
+def test_dedup_agrees_with_a_naive_window_on_in_order_sends_resends_and_jumps(
+    size: int, steps: list[tuple[str, int]]
+) -> None:
+    d, ref = Dedup(per_sender=size), _NaiveWindow(size)
+    hi = 0
+    for kind, k in steps:
+        if kind == "next":
+            seq = hi + 1
+        elif kind == "resend":
+            seq = max(0, hi - k % (size + 3))  # around the window's edge
+        elif kind == "jump":
+            seq = hi + 1 + k
+        else:
+            seq = max(0, hi - k)
+        hi = max(hi, seq)
+        assert d.contains("w", "i", seq) == (ref.hi is not None and ref.hi - seq < size and seq in ref.got)
+        assert d.seen("w", "i", seq) == ref.seen(seq), (kind, seq)
+    assert Dedup.from_state(d.state()).state() == d.state()
+
+
+def test_dedup_memory_per_sender_stays_small_however_many_seqs_it_has_seen() -> None:
+    import tracemalloc
+
+    tracemalloc.start()
+    try:
+        d = Dedup()  # 4,096 seqs per sender
+        before = tracemalloc.get_traced_memory()[0]
+        for seq in range(1, 20_001):
+            for w in ("w0", "w1"):
+                d.seen(w, "0123456789abcdef", seq)
+        grown = tracemalloc.get_traced_memory()[0] - before
+    finally:
+        tracemalloc.stop()
+    assert grown < 2 * 4096, f"{grown} bytes for 2 senders"  # a set of ints took ~600 KB per sender
+    assert d.seen("w0", "0123456789abcdef", 20_000 - 4095) and not d.contains(
+        "w0", "0123456789abcdef", 20_000 - 4096
+    )
+
+
+def test_dedup_restores_a_checkpoint_of_the_old_format_and_refuses_a_wrong_bit_count() -> None:
+    old = {"per_sender": 4, "max_senders": 8, "forgotten_senders": 1, "senders": [["w0", "i0", [5, 6, 8], 7]]}
+    d = Dedup.from_state(old)
+    assert d.seen("w0", "i0", 8) and d.seen("w0", "i0", 5) and not d.seen("w0", "i0", 7)
+    assert d.stored[("w0", "i0")] == 8 and d.forgotten_senders == 1
+    bad = d.state()
+    bad["senders"][0][3] = "0000"
+    with pytest.raises(ValueError, match="2 bytes of bits, expected 1"):
+        Dedup.from_state(bad)
+
+
+def test_dedup_lists_what_it_recorded_within_its_window() -> None:
+    d = Dedup(per_sender=5)
+    for seq in (1, 2, 4, 7, 9):
+        d.seen("w0", "i0", seq)
+    d.seen("w1", "i1", 3)
+    assert d.recorded() == {("w0", "i0"): [7, 9], ("w1", "i1"): [3]}  # 5..9 is w0's window
