@@ -213,7 +213,7 @@ class Feeder:
     def on_query_done(self, qid: int) -> None:
         self.pending.pop(qid, None)
         entry = self.reserved.pop(qid, None)
-        if entry is not None and entry[1] not in self.filled:
+        if entry is not None:
             self.free.append(entry[1])  # no batch came into it (empty, refused, failed, timed out)
 
     def on_reply(self, item: tuple[int, Any]) -> None:
@@ -230,6 +230,9 @@ class Feeder:
             msg = decode_sample_reply(payload_bytes(reply.ok), self.spec, self.cfg.bus.max_payload_bytes)
             if isinstance(msg, SampleBatch):
                 self._fill(shard, slot, msg)
+                # The slot is the trainer's now, and comes back free through its returned record only: the
+                # query's end (which may come after the trainer gave the slot back) must not free it again.
+                del self.reserved[qid]
         except WireError as e:
             self.counters["rejected.batch"] += 1
             self.out.send(("rejected", e.field, e.reason))

@@ -128,3 +128,35 @@ def test_a_batch_larger_than_requested_or_a_second_one_per_query_is_refused(slot
     with pytest.raises(WireError, match="weights must be >= 0"):
         feeder._fill("0", 1, negative)
     assert [slot for slot, _, _ in ready.sent] == [0]
+
+
+class _Payload:
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+
+    def to_bytes(self) -> bytes:
+        return self.data
+
+
+class _Reply:
+    """What the feeder reads of a Zenoh reply: `ok.payload.to_bytes()`."""
+
+    def __init__(self, data: bytes) -> None:
+        self.ok = type("Ok", (), {"payload": _Payload(data)})()
+
+
+def test_a_slot_the_trainer_gave_back_before_its_query_ended_is_freed_once(slots: FeedSlots) -> None:
+    """The reply fills the slot, the trainer trains on it and gives it back, and only then does the query's
+    end arrive (a busy host): the slot must be free once, never handed to two queries at a time."""
+    feeder, _, ready = _feeder(slots)
+    slot = feeder.free.popleft()  # as _request reserves it for query 1
+    feeder.pending[1] = feeder.reserved[1] = ("1", slot)
+    feeder.on_reply((1, _Reply(_batch(4).encode())))
+    assert ready.sent == [(slot, 4, 1)] and slot in feeder.filled
+    feeder.on_returned(pack_returned(slot, done=False))  # the trainer was quick
+    assert list(feeder.free).count(slot) == 1
+    feeder.on_query_done(1)  # the query's end, late
+    assert list(feeder.free).count(slot) == 1 and not feeder.pending and not feeder.reserved
+    # A reply to a query whose slot is gone (a second one, or a late one) is ignored, not refused.
+    feeder.on_reply((1, _Reply(_batch(4, seed=2).encode())))
+    assert ready.sent == [(slot, 4, 1)] and feeder.counters["rejected.batch"] == 0
