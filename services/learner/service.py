@@ -163,13 +163,11 @@ class LearnerService(Service):
         self._send_norm()
 
     def _tell_feeder(self, *msg: Any) -> None:
-        failure = self.feeder.send(*msg) if self.feeder is not None else None
-        if failure:  # its pipe broke: it died
-            self._feeder_failure = self._feeder_failure or failure
+        if self.feeder is not None:
+            self._note_feeder_failure(self.feeder.send(*msg))
 
-    def _give_back(self, slot: int, done: bool) -> None:
-        failure = self.feeder.give_back(slot, done) if self.feeder is not None else None
-        if failure:
+    def _note_feeder_failure(self, failure: str | None) -> None:
+        if failure:  # a pipe broke: the feeder died (the first reason is kept)
             self._feeder_failure = self._feeder_failure or failure
 
     def _send_norm(self) -> None:
@@ -283,11 +281,11 @@ class LearnerService(Service):
                 checked=True, metrics=read_metrics,
             )  # fmt: skip
         except ValueError as e:  # e.g. negative importance weights: refused, never trained on
-            self._give_back(slot, done=False)
+            self._note_feeder_failure(self.feeder.give_back(slot, done=False))
             self.reject("batch", WireError("sample_batch", str(e)))
             return
         slots.td(slot, rows)[:] = td_abs
-        self._give_back(slot, done=True)
+        self._note_feeder_failure(self.feeder.give_back(slot, done=True))
         if metrics:
             self.last_metrics = metrics
         if self.ddpg.updates % self.cfg.learner.publish_every_updates == 0:
