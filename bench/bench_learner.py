@@ -22,6 +22,13 @@ learner_service256_2shard_unstolen: the same windows and rounds, each divided by
 that CPU to this VM (its steal time in /proc/stat taken out): on this VM the hypervisor takes 0-15% of
 a CPU away, more while the other CPU is busy (the service's windows) than while it idles (the bare
 rounds), which wall-clock rates count against the learner.
+learner_service256_2shard_inlearner: the same learner process against itself with the bare loop's step
+(BareDDPG.step, |TD| from it going back as priorities) in place of DDPG.update, switched by a signal, a
+window of each per round (which comes first alternates): the same core, feeder, shards, slots and loop,
+so the ratio is what the service costs beyond the step. The bare step runs as slowly inside the
+learner as DDPG.update does there (docs/benchmarks.md, seventh pass): the gap to the bare rounds above
+is in the conditions of the learner's CPU while the data plane runs beside it (on this VM a bare loop
+slowed by 10% when the whole flow ran on the other CPU), not in the learner's code.
 Comment lines (#) give every round, the CPU each process used (from /proc) and the profile.
 """
 
@@ -98,7 +105,8 @@ class BareDDPG:
         self.aopt = torch.optim.Adam(self.actor.parameters(), lr=1e-3, **adam)
         self.copt = torch.optim.Adam(self.critic.parameters(), lr=1e-3, **adam)
 
-    def step(self, t: dict[str, torch.Tensor]) -> None:
+    def step(self, t: dict[str, torch.Tensor]) -> torch.Tensor:
+        """One update; returns q - y (the in-learner arm hands its |TD| back as priorities)."""
         with torch.no_grad():
             q_next = self.critic_t(t["next_obs"], self.actor_t(t["next_obs"]))
             y = t["reward"] + t["discount"] * (1.0 - t["done"]) * q_next
@@ -111,6 +119,7 @@ class BareDDPG:
         self.aopt.zero_grad()
         actor_loss.backward()
         self.aopt.step()
+        return q - y
 
 
 def as_tensors(batches: list[tuple[dict[str, np.ndarray], np.ndarray]]) -> list[dict[str, torch.Tensor]]:
@@ -199,8 +208,43 @@ def serve_shard(overrides: list[str], shard_id: int, stop: Any) -> None:
     ReplayService(cfg, run_spec(cfg), shard_id).run(local_stop(stop))
 
 
+BARE_IN_LEARNER, OURS_IN_LEARNER = signal.SIGRTMIN + 1, signal.SIGRTMIN + 2
+
+
+def _in_learner_step(svc: Any) -> None:
+    """Gives the learner a second step function: after BARE_IN_LEARNER, each of its updates is the bare
+    loop's step (BareDDPG, built here) on the batch the feeder handed it, |TD| from that step going back
+    as priorities; after OURS_IN_LEARNER, DDPG.update again. Everything else (the process, its feeder,
+    the shards, the loop, the slots) stays as it is, so the two arms differ only in the step."""
+    from shared.transitions import COLUMNS
+
+    ddpg, ours = svc.ddpg, svc.ddpg.update
+    bare = BareDDPG(ADAMS["fused"])
+    mode = ["ours"]
+
+    def update(batch: Any, weights: np.ndarray, *, checked: bool = False, metrics: bool = True) -> Any:
+        if mode[0] == "ours":
+            return ours(batch, weights, checked=checked, metrics=metrics)
+        t = {k: torch.from_numpy(batch[k]) for k in COLUMNS}
+        t["weights"] = torch.from_numpy(weights)
+        td_abs = bare.step(t).detach().abs().numpy()
+        ddpg.updates += 1
+        ddpg.samples_trained += int(td_abs.shape[0])
+        m = ("critic_loss", "actor_loss", "mean_q", "td_abs_mean", "samples_trained", "target_updates")
+        return ({k: 0.0 for k in m} if metrics else {}), td_abs
+
+    ddpg.update = update
+
+    def set_mode(signum: int, _frame: Any) -> None:
+        mode[0] = "bare" if signum == BARE_IN_LEARNER else "ours"
+
+    signal.signal(BARE_IN_LEARNER, set_mode)
+    signal.signal(OURS_IN_LEARNER, set_mode)
+
+
 def serve_learner(overrides: list[str], stop: Any, profile_path: str) -> None:
-    """The LearnerService; SIGUSR1 starts cProfile of its main thread, SIGUSR2 stops it and saves it."""
+    """The LearnerService; SIGUSR1 starts cProfile of its main thread, SIGUSR2 stops it and saves it;
+    BARE_IN_LEARNER / OURS_IN_LEARNER switch its step (_in_learner_step)."""
     quiet_logs()
     from services.learner.service import LearnerService
     from shared.config import load_config
@@ -223,7 +267,9 @@ def serve_learner(overrides: list[str], stop: Any, profile_path: str) -> None:
 
     signal.signal(signal.SIGUSR1, start)
     signal.signal(signal.SIGUSR2, save)
-    LearnerService(cfg, run_spec(cfg)).run(local_stop(stop))
+    svc = LearnerService(cfg, run_spec(cfg))
+    _in_learner_step(svc)
+    svc.run(local_stop(stop))
 
 
 def _learner_stats(session: Any, keys: Any) -> dict[str, Any] | None:
@@ -360,6 +406,8 @@ def service_bench(rounds: int, shards: int, extra: list[str], pin: bool, main_on
     for _ in range(20):
         bare_step()
     ours_r: list[float] = []
+    inlearner_r: list[float] = []  # per round: windows of the learner running the bare loop's step
+    inlearner_cpu: list[float] = []
     bare_r: list[float] = []
     bare_cpu: list[float] = []  # per round: the bare loop's CPU seconds per update (steal not counted)
     ours_free: list[float] = []  # per window / round: updates per second the host left the learner's CPU
@@ -395,7 +443,25 @@ def service_bench(rounds: int, shards: int, extra: list[str], pin: bool, main_on
             whom = "its training (main) thread" if main_only else "all its threads"
             print(f"# pinned: the learner ({whom}) on {where}, everything else on {sorted(rest)};"
                   f" the bare loop on {where} while the learner is paused")  # fmt: skip
-        for _ in range(rounds):
+
+        def inlearner_window() -> None:
+            """The same learner with the bare loop's step in place of DDPG.update, for a window."""
+            os.kill(learner.pid, BARE_IN_LEARNER)
+            time.sleep(0.5)
+            a = _learner_stats(session, keys)
+            t0, c0 = time.monotonic(), proc_cpu_s(learner.pid)
+            time.sleep(WINDOW_S)
+            b = _learner_stats(session, keys)
+            t1, c1 = time.monotonic(), proc_cpu_s(learner.pid)
+            os.kill(learner.pid, OURS_IN_LEARNER)
+            time.sleep(0.5)
+            n = b["updates"] - a["updates"]
+            inlearner_r.append(n / (t1 - t0))
+            inlearner_cpu.append((c1 - c0) / max(n, 1))
+
+        for r in range(rounds):
+            if r % 2 == 1:  # which of the two windows comes first alternates from round to round
+                inlearner_window()
             # the service over a window, everything running
             a = _learner_stats(session, keys)
             t0, c0, th0 = time.monotonic(), [proc_cpu_s(p) for p in pids], thread_cpu_s(learner.pid)
@@ -410,6 +476,8 @@ def service_bench(rounds: int, shards: int, extra: list[str], pin: bool, main_on
             ours_free.append(n / max(t1 - t0 - stolen, 1e-9))
             steal_share["service"].append(stolen / (t1 - t0))
             cpu.append([(y - x) / (t1 - t0) for x, y in zip(c0, c1, strict=True)] + [c1[-1] - c0[-1], n])
+            if r % 2 == 0:
+                inlearner_window()
             # the bare loop, the learner paused (so the shards are idle too)
             os.kill(learner.pid, signal.SIGSTOP)
             os.sched_setaffinity(0, own)  # this thread only: the learner's core, while it is paused
@@ -440,7 +508,12 @@ def service_bench(rounds: int, shards: int, extra: list[str], pin: bool, main_on
                 f"#   steal on CPU {watched}: "
                 + "; ".join(f"{k} {', '.join(f'{100 * x:.0f}%' for x in v)}" for k, v in steal_share.items())
             )
+        # The learner against itself running the bare loop's step (same process, feeder, shards and loop):
+        # what the service costs beyond the step, whatever the host does to the learner's CPU.
+        print(bench_line(f"learner_service{BATCH}_{shards}shard_inlearner", o, statistics.median(inlearner_r),
+                         "updates/s"))  # fmt: skip
         print(f"#   service windows: {', '.join(f'{x:.0f}' for x in ours_r)}")
+        print(f"#   windows, the learner running the bare step: {', '.join(f'{x:.0f}' for x in inlearner_r)}")
         print(f"#   bare rounds: {', '.join(f'{x:.0f}' for x in bare_r)}")
         use = [statistics.median(w[i] for w in cpu) for i in range(len(pids))]
         per_update = statistics.median(1e6 * w[-2] / max(w[-1], 1) for w in cpu)
@@ -455,6 +528,9 @@ def service_bench(rounds: int, shards: int, extra: list[str], pin: bool, main_on
         bare_us = 1e6 * statistics.median(bare_cpu)
         print(f"#   CPU per update: learner {per_update:.0f} us, bare loop {bare_us:.0f} us (CPU time); "
               f"bare / learner = {bare_us / per_update:.3f}")  # fmt: skip
+        inl_us = 1e6 * statistics.median(inlearner_cpu)
+        print(f"#   CPU per update, the learner running the bare step: {inl_us:.0f} us; "
+              f"bare-in-learner / learner = {inl_us / per_update:.3f}")  # fmt: skip
         names = sorted(
             {k for w in threads for k in w}, key=lambda k: -statistics.median(w.get(k, 0) for w in threads)
         )
