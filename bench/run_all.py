@@ -6,6 +6,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+# Scripts whose full set of figures needs flags (the learner's end-to-end service lines).
+ARGS = {"bench_learner.py": ["--service"]}
+
 for script in sorted(Path(__file__).parent.glob("bench_*.py")):
     print(f"# {script.name}", flush=True)
-    subprocess.run([sys.executable, str(script)], check=True)
+    subprocess.run([sys.executable, str(script), *ARGS.get(script.name, [])], check=True)
