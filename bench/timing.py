@@ -150,6 +150,8 @@ def quiet_logs() -> None:
 def join_or_terminate(procs: list[Any], timeout_s: float = 60.0) -> None:
     """Join spawned processes (their stop event is already set); terminate any that overrun."""
     for p in procs:
+        if p.pid is None:  # never started (a bench that failed while starting its processes)
+            continue
         p.join(timeout_s)
         if p.exitcode is None:
             p.terminate()
