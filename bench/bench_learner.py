@@ -105,8 +105,8 @@ class BareDDPG:
         self.aopt = torch.optim.Adam(self.actor.parameters(), lr=1e-3, **adam)
         self.copt = torch.optim.Adam(self.critic.parameters(), lr=1e-3, **adam)
 
-    def step(self, t: dict[str, torch.Tensor]) -> torch.Tensor:
-        """One update; returns q - y (the in-learner arm hands its |TD| back as priorities)."""
+    def step(self, t: dict[str, torch.Tensor], td: bool = False) -> torch.Tensor | None:
+        """One update; with `td`, returns q - y (the in-learner arm hands its |TD| back as priorities)."""
         with torch.no_grad():
             q_next = self.critic_t(t["next_obs"], self.actor_t(t["next_obs"]))
             y = t["reward"] + t["discount"] * (1.0 - t["done"]) * q_next
@@ -119,7 +119,7 @@ class BareDDPG:
         self.aopt.zero_grad()
         actor_loss.backward()
         self.aopt.step()
-        return q - y
+        return (q - y).detach() if td else None
 
 
 def as_tensors(batches: list[tuple[dict[str, np.ndarray], np.ndarray]]) -> list[dict[str, torch.Tensor]]:
@@ -216,7 +216,7 @@ def _in_learner_step(svc: Any) -> None:
     loop's step (BareDDPG, built here) on the batch the feeder handed it, |TD| from that step going back
     as priorities; after OURS_IN_LEARNER, DDPG.update again. Everything else (the process, its feeder,
     the shards, the loop, the slots) stays as it is, so the two arms differ only in the step."""
-    from shared.transitions import COLUMNS
+    from services.learner.ddpg import _as_tensors  # the views DDPG.update makes of a checked batch
 
     ddpg, ours = svc.ddpg, svc.ddpg.update
     bare = BareDDPG(ADAMS["fused"])
@@ -225,9 +225,9 @@ def _in_learner_step(svc: Any) -> None:
     def update(batch: Any, weights: np.ndarray, *, checked: bool = False, metrics: bool = True) -> Any:
         if mode[0] == "ours":
             return ours(batch, weights, checked=checked, metrics=metrics)
-        t = {k: torch.from_numpy(batch[k]) for k in COLUMNS}
-        t["weights"] = torch.from_numpy(weights)
-        td_abs = bare.step(t).detach().abs().numpy()
+        td = bare.step(_as_tensors(batch, weights), td=True)
+        assert td is not None  # noqa: S101 (td=True)
+        td_abs = td.abs().numpy()
         ddpg.updates += 1
         ddpg.samples_trained += int(td_abs.shape[0])
         m = ("critic_loss", "actor_loss", "mean_q", "td_abs_mean", "samples_trained", "target_updates")
