@@ -121,7 +121,11 @@ class ReplayShard:
         self._shapes = column_shapes(self.obs_dim, self.act_dim)
         # One float32 row per slot, the six columns side by side (shared.transitions: packed rows), so a
         # fragment is stored with one copy and a batch gathered with one take; _data holds column views.
-        self._rows = np.zeros((self.capacity, row_width(self.obs_dim, self.act_dim)), dtype=np.float32)
+        # Touched now, not at the first write into each page: with transparent huge pages a first write
+        # zeroes 2 MB, and while the ring filled, a shard's insert path spent 23% of its time in those
+        # page faults (perf, bench/bench_wire.py). The ring's memory is resident from the start.
+        self._rows = np.empty((self.capacity, row_width(self.obs_dim, self.act_dim)), dtype=np.float32)
+        self._rows.fill(0.0)
         self._data = dict(PackedColumns(self._rows, self.obs_dim))
         self.source = np.full(self.capacity, SOURCE_AGENT, dtype=np.uint8)
         self.uid = np.full(self.capacity, EMPTY_UID, dtype=np.int64)
