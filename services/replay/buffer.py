@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from services.replay.sumtree import SumTree, _all_finite
+from services.replay.sumtree import SumTree, _all_finite, _jit
 from shared.transitions import (
     COLUMNS,
     SOURCE_AGENT,
@@ -41,6 +41,33 @@ def _rows_slice(columns: dict[str, np.ndarray], start: int, stop: int) -> dict[s
 
 
 SOURCES = (SOURCE_AGENT, SOURCE_HUMAN, SOURCE_POOL)
+
+
+@_jit
+def _copy_into_ring(
+    rows, uid, source, base, ring, ptr, buf, offsets, counts, first_uid, src
+):  # pragma: no cover - compiled
+    """Block k (counts[k] float32 rows at byte offsets[k] of buf) into slots base + (ptr + i) % ring, the
+    blocks one after another, each slot with uid first_uid + i and `src`; returns how many of the slots
+    were empty before."""
+    width = rows.shape[1]
+    slot, i, empty = ptr, 0, 0
+    for k in range(offsets.size):
+        data = buf[offsets[k] : offsets[k] + 4 * width * counts[k]].view(np.float32)
+        for r in range(counts[k]):
+            at = base + slot
+            dst = rows[at]
+            for j in range(width):
+                dst[j] = data[r * width + j]
+            if uid[at] == EMPTY_UID:
+                empty += 1
+            uid[at] = first_uid + i
+            source[at] = src
+            i += 1
+            slot += 1
+            if slot == ring:
+                slot = 0
+    return empty
 
 
 def human_demo_plan(lengths: list[int], *, capacity: int, zone_capacity: int, der_enabled: bool,
@@ -223,6 +250,33 @@ class ReplayShard:
         block = blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
         self.add(PackedColumns(block, self.obs_dim), checked=True)
 
+    def add_from_buffer(self, buf: np.ndarray, offsets: list[int], counts: list[int]) -> None:
+        """`add_rows` of blocks that lie in one byte buffer (a shard's joined burst, services/replay/
+        ingest.py): block k is counts[k] rows of float32 at byte offsets[k] of the uint8 array `buf`, any
+        alignment, validated and not checked again. One compiled pass copies them into the ring: numpy's
+        copies release the GIL, which the Zenoh callback thread then takes, and the shard waits for it."""
+        n = sum(counts)
+        if n == 0:
+            return
+        ring, ptr, width = self.agent_capacity, self._agent_ptr, self._rows.shape[1]
+        if n > ring:  # later rows overwrite earlier ones within the call: add's rule decides which stay
+            views = zip(offsets, counts, strict=True)
+            self.add_rows([buf[o : o + 4 * c * width].view(np.float32).reshape(c, width) for o, c in views])
+            return
+        self._demos_loaded = True  # the zone size is fixed from now on
+        base = self._zone_capacity
+        self._size += _copy_into_ring(
+            self._rows, self.uid, self.source, base, ring, ptr, buf, np.asarray(offsets, np.int64),
+            np.asarray(counts, np.int64), self._next_uid, SOURCE_AGENT,
+        )  # fmt: skip
+        self._next_uid += n
+        first, value = min(n, ring - ptr), self.max_priority**self.alpha
+        self._tree._fill(base + ptr, base + ptr + first, value)
+        if first < n:
+            self._tree._fill(base, base + n - first, value)
+        self.inserted["agent"] += n
+        self._agent_ptr = (ptr + n) % ring
+
     def add_demo_episode(self, columns: dict[str, np.ndarray], source: int = SOURCE_POOL) -> None:
         """One whole demo episode (DER refresh) into the zone FIFO, evicting its oldest unpinned rows."""
         if not self.der_enabled:
@@ -256,13 +310,17 @@ class ReplayShard:
 
     def _write(self, slots: np.ndarray | slice, columns: dict[str, np.ndarray], source: int) -> None:
         """Store rows at slots (an index array, or a slice for a contiguous run: plain copies)."""
-        run = isinstance(slots, slice)
-        n = slots.stop - slots.start if run else slots.size
         if isinstance(columns, PackedColumns) and columns.obs_dim == self.obs_dim:
             self._rows[slots] = columns.block  # the same row layout: one copy
         else:
             for k in COLUMNS:
                 self._data[k][slots] = columns[k]
+        self._write_meta(slots, source)
+
+    def _write_meta(self, slots: np.ndarray | slice, source: int) -> None:
+        """The rest of a write once the rows are in: size, source, fresh uids, max priority."""
+        run = isinstance(slots, slice)
+        n = slots.stop - slots.start if run else slots.size
         if self._size < self.capacity:  # a full shard stays full: no slot is ever emptied
             self._size += int(np.count_nonzero(self.uid[slots] == EMPTY_UID))
         self.source[slots] = source
@@ -363,6 +421,11 @@ class ReplayShard:
     def size(self) -> int:
         """Occupied slots."""
         return self._size
+
+    @property
+    def row_width(self) -> int:
+        """Floats per stored row (shared.transitions: packed rows)."""
+        return int(self._rows.shape[1])
 
     @property
     def agent_capacity(self) -> int:
@@ -546,13 +609,17 @@ def warm_up() -> float:
     """
     import time
 
-    from shared.transitions import empty_columns
+    from services.replay.ingest import warm_up_parser
+    from shared.transitions import empty_columns, pack_columns
 
     t0 = time.perf_counter()
+    warm_up_parser()
     shard = ReplayShard(capacity=64, obs_dim=2, act_dim=1, demo_capacity=8, der_enabled=True, seed=0)
     cols = empty_columns(2, 1, 4)
     shard.load_human_demos([cols])
     shard.add(cols)
+    block = pack_columns(cols).block
+    shard.add_from_buffer(np.frombuffer(block.tobytes(), np.uint8), [0], [block.shape[0]])
     shard.add_demo_episode(cols)
     batch = shard.sample(4)
     shard.update_priorities(batch["indices"], batch["uids"], np.ones(4, dtype=np.float32))

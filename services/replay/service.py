@@ -10,6 +10,7 @@ import zenoh
 
 from services.actor.rollout import nstep_episode
 from services.replay.buffer import RefreshSchedule, ReplayShard, warm_up
+from services.replay.ingest import DATA, OK, PLAIN, ROWS, SEQ, FragmentParser
 from services.replay.rate import RateLimiter
 from services.replay.structures import demos_for_shard
 from shared.bus import Dedup, payload_bytes, reply_handler
@@ -61,6 +62,7 @@ class ReplayService(DurableService):
         self.log.info("compiled replay paths ready in %.2f s", warm_up())
         self.shard = ReplayShard.for_run(cfg, spec.obs_dim, spec.act_dim, shard_id)
         self.dedup = Dedup()
+        self.parser = FragmentParser(spec, cfg.bus.max_payload_bytes)
         self._priority_sub_key = self.keys.shard_priorities(shard_id)
         self.schedule = (
             RefreshSchedule(cfg.der.refresh_interval, cfg.der.refresh_interval_s, start_s=time.monotonic())
@@ -167,22 +169,31 @@ class ReplayService(DurableService):
         self.on_insert_batch([payload])
 
     def on_insert_batch(self, payloads: list[bytes]) -> None:
-        """A burst of fragments: each decoded and de-duplicated; then those new stored in one write
-        (ReplayShard.add_rows), recorded as seen, logged in one WAL write, and acked, one ack per sender
-        incarnation (never an ack before its fragment is stored and logged)."""
+        """A burst of fragments: each decoded and de-duplicated; then those new stored in one write,
+        recorded as seen, logged in one WAL write, and acked, one ack per sender incarnation (never an
+        ack before its fragment is stored and logged).
+
+        The burst is read by one compiled pass (services/replay/ingest.py); a payload it cannot judge
+        goes through decode_fragment, which accepts it or names what is wrong."""
         acks: dict[tuple[str, str], tuple[list[int], list[int]]] = {}
-        new: list[tuple[tuple[str, str], int, np.ndarray, bytes]] = []
+        new: list[tuple[tuple[str, str], int, int, int, bytes]] = []  # key, seq, data offset, rows, payload
+        slow: dict[int, np.ndarray] = {}  # rows of the new fragments that decode_fragment read, by index
         burst: set[tuple[str, str, int]] = set()  # a fragment resent within this very burst
-        dedup, rate, counters = self.dedup, self.rate, self.counters
-        spec, max_bytes = self.spec, self.cfg.bus.max_payload_bytes
+        dedup, rate, counters, parser = self.dedup, self.rate, self.counters, self.parser
         counters["insert_bursts"] += 1  # fragments_inserted / insert_bursts: how many a pass takes
+        buf, info = parser.parse(payloads)
         try:
-            for payload in payloads:
-                try:
-                    sender, inc, seq, rows = decode_fragment(payload, spec, max_bytes)
-                except WireError as e:
-                    self.reject_acked("insert", payload, e)
-                    continue
+            for payload, row in zip(payloads, info, strict=True):
+                if row[OK] == PLAIN:
+                    sender, inc = parser.ids(buf, row)
+                    seq, nrows, rows = row[SEQ], row[ROWS], None
+                else:
+                    try:
+                        sender, inc, seq, rows = decode_fragment(payload, self.spec, parser.max_bytes)
+                    except WireError as e:
+                        self.reject_acked("insert", payload, e)
+                        continue
+                    nrows = int(rows.shape[0])
                 key = (sender, inc)
                 entry = acks.get(key)
                 if entry is None:
@@ -191,27 +202,37 @@ class ReplayService(DurableService):
                     counters["duplicates"] += 1
                     entry[0].append(seq)
                     continue
-                if rate is not None and not rate.try_insert(int(rows.shape[0])):
+                if rate is not None and not rate.try_insert(nrows):
                     counters["inserts_deferred"] += 1
                     entry[1].append(seq)
                     continue
                 burst.add((sender, inc, seq))
-                new.append((key, seq, rows, payload))
+                if rows is not None:
+                    slow[len(new)] = rows
+                new.append((key, seq, row[DATA], nrows, payload))
                 entry[0].append(seq)  # acked only once it is stored and logged (_store_burst)
         finally:  # what was decoded is stored, logged and acked even if a later message broke the handler
-            self._store_burst(new, acks)
+            self._store_burst(buf, new, slow, acks)
 
-    def _store_burst(self, new: list[tuple[tuple[str, str], int, np.ndarray, bytes]],
+    def _store_burst(self, buf: np.ndarray, new: list[tuple[tuple[str, str], int, int, int, bytes]],
+                     slow: dict[int, np.ndarray],
                      acks: dict[tuple[str, str], tuple[list[int], list[int]]]) -> None:  # fmt: skip
         """Store, record and log a burst's new fragments, then ack every sender of the burst (nothing is
         acked when storing fails: the senders resend)."""
         if new:
-            self.shard.add_rows([rows for _, _, rows, _ in new])
-            for (sender, inc), seq, _, _ in new:  # stored: a resend is a duplicate from now on
+            if not slow:  # every one read by the compiled pass: its rows go from the buffer to the ring
+                self.shard.add_from_buffer(buf, [f[2] for f in new], [f[3] for f in new])
+            else:
+                w = self.shard.row_width
+                self.shard.add_rows([
+                    slow[i] if i in slow else buf[off : off + 4 * w * n].view(np.float32).reshape(n, w)
+                    for i, (_, _, off, n, _) in enumerate(new)
+                ])  # fmt: skip
+            for (sender, inc), seq, *_ in new:  # stored: a resend is a duplicate from now on
                 self.dedup.seen(sender, inc, seq)
             self.counters["fragments_inserted"] += len(new)
             if self.durable is not None:
-                self.durable.log_records(WAL_FRAGMENT, [payload for *_, payload in new])
+                self.durable.log_records(WAL_FRAGMENT, [f[4] for f in new])
         for (sender, inc), (accepted, deferred) in acks.items():
             self.ack(
                 sender, inc, accepted, [], deferred=deferred,
