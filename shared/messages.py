@@ -19,12 +19,16 @@ from shared.transitions import COLUMNS, PackedColumns, column_shapes, pack_colum
 from shared.wire import (
     _ARRAY_KEYS,
     DEFAULT_MAX_PAYLOAD_BYTES,
+    WIRE_VERSION,
     WireError,
     decode_array,
     decode_envelope,
     dtype_name,
     encode,
     encode_array,
+    mp_bin_header,
+    mp_int,
+    mp_str,
     plain_array,
 )
 
@@ -358,12 +362,30 @@ class ExperienceFragment(Message):
         except ValueError as e:
             raise WireError("experience.columns", str(e)) from None
         b = p.block if p.block.flags.c_contiguous else np.ascontiguousarray(p.block)
-        body = {
-            "sender": sender, "incarnation": incarnation, "seq": seq, "worker": worker,
-            "policy_version": policy_version,
-            "columns": {"obs_dim": p.obs_dim, "dtype": "float32", "shape": list(b.shape), "data": b.data},
-        }  # fmt: skip
-        return encode(cls.KIND, body)
+        # msgpack's bytes for {v, k, b: {sender, ..., columns: {obs_dim, dtype, shape, data}}}, written by
+        # hand (tests/unit/test_wire.py checks them against msgpack.packb): a third of packb's time.
+        rows, width = b.shape
+        return b"".join((
+            _fragment_head(sender, incarnation), mp_int(seq), _K_WORKER, mp_int(worker), _K_PV,
+            mp_int(policy_version), _K_COLUMNS, mp_int(p.obs_dim), _K_DTYPE_SHAPE, mp_int(rows),
+            mp_int(width), _K_DATA, mp_bin_header(b.nbytes), b.data,
+        ))  # fmt: skip
+
+
+_K_WORKER, _K_PV = mp_str("worker"), mp_str("policy_version")
+_K_COLUMNS = mp_str("columns") + b"\x84" + mp_str("obs_dim")  # columns: a map of 4, obs_dim first
+_K_DTYPE_SHAPE = mp_str("dtype") + mp_str("float32") + mp_str("shape") + b"\x92"  # shape: an array of 2
+_K_DATA = mp_str("data")
+
+
+@functools.lru_cache(maxsize=4096)
+def _fragment_head(sender: str, incarnation: str) -> bytes:
+    """An ExperienceFragment's bytes up to its seq: the envelope {v, k, b: a map of 6}, the ids."""
+    return (
+        b"\x83" + mp_str("v") + mp_int(WIRE_VERSION) + mp_str("k") + mp_str(ExperienceFragment.KIND)
+        + mp_str("b") + b"\x86" + mp_str("sender") + mp_str(sender) + mp_str("incarnation")
+        + mp_str(incarnation) + mp_str("seq")
+    )  # fmt: skip
 
 
 def _plain_rows(cols: Any, spec: RunSpec, max_rows: int) -> np.ndarray | None:

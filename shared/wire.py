@@ -7,6 +7,7 @@ values) live on the message classes in shared/messages.py.
 
 from __future__ import annotations
 
+import struct
 from typing import Any
 
 import msgpack
@@ -92,6 +93,58 @@ def plain_array(obj: Any, copy: bool = False) -> np.ndarray | None:
         return None
     a = np.frombuffer(data, dtype=dt).reshape(shape)
     return a.copy() if copy else a
+
+
+# ---- msgpack's own bytes for a few values, for encoders that write a known layout by hand --------------
+# msgpack.packb writes each int, str and bin in its shortest form; these give the very same bytes.
+_U8, _U16, _U32, _U64 = struct.Struct(">BB"), struct.Struct(">BH"), struct.Struct(">BI"), struct.Struct(">BQ")
+_I8, _I16, _I32, _I64 = struct.Struct(">Bb"), struct.Struct(">Bh"), struct.Struct(">Bi"), struct.Struct(">Bq")
+_SMALL_INTS = [bytes([i]) for i in range(128)]
+
+
+def mp_int(v: int) -> bytes:
+    """msgpack.packb(v) for an int in [-2**63, 2**64)."""
+    if 0 <= v < 128:
+        return _SMALL_INTS[v]
+    if v >= 0:
+        if v < 1 << 8:
+            return _U8.pack(0xCC, v)
+        if v < 1 << 16:
+            return _U16.pack(0xCD, v)
+        if v < 1 << 32:
+            return _U32.pack(0xCE, v)
+        return _U64.pack(0xCF, v)
+    if v >= -32:
+        return bytes([v & 0xFF])
+    if v >= -(1 << 7):
+        return _I8.pack(0xD0, v)
+    if v >= -(1 << 15):
+        return _I16.pack(0xD1, v)
+    if v >= -(1 << 31):
+        return _I32.pack(0xD2, v)
+    return _I64.pack(0xD3, v)
+
+
+def mp_str(s: str) -> bytes:
+    """msgpack.packb(s) for a str."""
+    b = s.encode()
+    n = len(b)
+    if n < 32:
+        return bytes([0xA0 | n]) + b
+    if n < 1 << 8:
+        return _U8.pack(0xD9, n) + b
+    if n < 1 << 16:
+        return _U16.pack(0xDA, n) + b
+    return _U32.pack(0xDB, n) + b
+
+
+def mp_bin_header(n: int) -> bytes:
+    """The header msgpack.packb(b, use_bin_type=True) writes before n bytes of b."""
+    if n < 1 << 8:
+        return _U8.pack(0xC4, n)
+    if n < 1 << 16:
+        return _U16.pack(0xC5, n)
+    return _U32.pack(0xC6, n)
 
 
 def encode(kind: str, body: dict[str, Any]) -> bytes:

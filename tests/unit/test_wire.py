@@ -5,6 +5,8 @@ from __future__ import annotations
 import msgpack
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from shared.messages import (
     Ack,
@@ -22,7 +24,16 @@ from shared.messages import (
     peek_sender,
 )
 from shared.transitions import COLUMNS, PackedColumns, empty_columns, pack_columns
-from shared.wire import WIRE_VERSION, WireError, decode_array, decode_envelope, encode_array
+from shared.wire import (
+    WIRE_VERSION,
+    WireError,
+    decode_array,
+    decode_envelope,
+    encode_array,
+    mp_bin_header,
+    mp_int,
+    mp_str,
+)
 
 pytestmark = pytest.mark.unit
 SPEC = RunSpec(obs_dim=13, act_dim=6, max_fragment_rows=200, max_sample_batch=1024)
@@ -264,6 +275,30 @@ def test_encode_rows_gives_the_bytes_of_the_encoded_message(packed: bool) -> Non
     cols = pack_columns(msg.columns) if packed else dict(msg.columns)
     fast = ExperienceFragment.encode_rows("a.w0", "0123456789abcdef", 11, 2, -1, cols)
     assert fast == msg.encode()
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(-(2**63), 2**64 - 1), st.text(max_size=70000), st.integers(0, 70000))
+def test_the_hand_written_msgpack_forms_are_msgpacks_own(v: int, text: str, n: int) -> None:
+    assert mp_int(v) == msgpack.packb(v)
+    assert mp_str(text) == msgpack.packb(text)
+    assert mp_bin_header(n) + b"x" * n == msgpack.packb(b"x" * n, use_bin_type=True)
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    st.from_regex(r"[A-Za-z0-9_.\-]{1,200}", fullmatch=True), st.from_regex(r"[0-9a-f]{16}", fullmatch=True),
+    st.integers(0, 2**63 - 1), st.integers(0, 2**63 - 1), st.integers(-1, 2**63 - 1), st.integers(1, 200),
+)  # fmt: skip
+def test_encode_rows_gives_the_models_bytes_for_any_fields(
+    sender: str, inc: str, seq: int, worker: int, pv: int, rows: int
+) -> None:
+    c = empty_columns(13, 6, rows)
+    c["reward"][:] = np.arange(rows)
+    msg = ExperienceFragment(
+        sender=sender, incarnation=inc, seq=seq, worker=worker, policy_version=pv, columns=c
+    )
+    assert ExperienceFragment.encode_rows(sender, inc, seq, worker, pv, c) == msg.encode()
 
 
 @pytest.mark.parametrize(
