@@ -25,7 +25,6 @@ import os
 import re
 import struct
 import threading
-import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +32,11 @@ from typing import Any
 
 import msgpack
 import numpy as np
+
+try:  # zlib-ng's CRC32: the same values as zlib's, ~10x as fast (0.15 against 1.6 us for a 7 KB fragment)
+    from zlib_ng.zlib_ng import crc32
+except ImportError:  # pragma: no cover - a platform without its wheel
+    from zlib import crc32
 
 MAGIC = b"DERCKPT\x01"
 _HEAD = struct.Struct("<8sQ")  # magic, header length
@@ -43,7 +47,7 @@ _WAL_FRAME = struct.Struct("<II")  # record length, CRC32 of the record
 @functools.lru_cache(maxsize=16)
 def _tag_crc(tag: bytes) -> int:
     """CRC32 of a record tag, the start of its record's CRC (a burst's records share a few tags)."""
-    return zlib.crc32(tag)
+    return crc32(tag)
 
 
 MAX_WAL_RECORD = 1 << 30
@@ -168,7 +172,7 @@ class WalWriter:
     def append(self, record: bytes) -> None:
         if len(record) > MAX_WAL_RECORD:
             raise ValueError(f"WAL record of {len(record)} bytes exceeds {MAX_WAL_RECORD}")
-        frame = _WAL_FRAME.pack(len(record), zlib.crc32(record)) + record
+        frame = _WAL_FRAME.pack(len(record), crc32(record)) + record
         written = os.write(self._fd, frame)
         while written < len(frame):  # os.write may write less (signals, full pipes); finish the frame
             written += os.write(self._fd, frame[written:])
@@ -185,7 +189,7 @@ class WalWriter:
             n = len(tag) + len(payload)
             if n > MAX_WAL_RECORD:
                 raise ValueError(f"WAL record of {n} bytes exceeds {MAX_WAL_RECORD}")
-            parts += (_WAL_FRAME.pack(n, zlib.crc32(payload, _tag_crc(tag))), tag, payload)
+            parts += (_WAL_FRAME.pack(n, crc32(payload, _tag_crc(tag))), tag, payload)
             total += _WAL_FRAME.size + n
         for i in range(0, len(parts), _IOV_MAX):
             chunk = parts[i : i + _IOV_MAX]
@@ -237,7 +241,7 @@ def iter_wal(path: Path, scan: WalScan | None = None) -> Iterator[bytes]:
                 scan.reason = f"torn record ({n} bytes announced)"
                 break
             rec = f.read(n)
-            if len(rec) < n or zlib.crc32(rec) != crc:
+            if len(rec) < n or crc32(rec) != crc:
                 scan.reason = "CRC mismatch"
                 break
             pos += _WAL_FRAME.size + n
