@@ -159,7 +159,11 @@ _IOV_MAX = 1020  # below Linux's IOV_MAX (1024): parts per writev
 
 
 class WalWriter:
-    """Appends framed records (length, CRC32, bytes) to one segment with unbuffered writes."""
+    """Appends framed records (length, CRC32, bytes) to one segment with unbuffered writes.
+
+    `sync_in_background` fsyncs in a thread of its own: an fsync of a second's records took 20-30 ms
+    here (more on a slow disk), a stall of the service's loop when it ran there. A failed background
+    fsync is raised by the next call of either sync method."""
 
     def __init__(self, path: Path):
         self.path = Path(path)
@@ -167,6 +171,9 @@ class WalWriter:
         self.bytes = os.fstat(self._fd).st_size
         self.records = 0
         self._dirty = False
+        self._sync_lock = threading.Lock()  # held by an fsync: close() never closes the fd under one
+        self._syncer: threading.Thread | None = None
+        self._sync_error: OSError | None = None
         fsync_dir(self.path.parent)  # the segment's name survives a crash
 
     def append(self, record: bytes) -> None:
@@ -203,16 +210,47 @@ class WalWriter:
         self.records += len(records)
         self._dirty = True
 
+    def _raise_sync_error(self) -> None:
+        err, self._sync_error = self._sync_error, None
+        if err is not None:
+            raise err
+
+    def _fsync(self) -> None:
+        with self._sync_lock:
+            if self._dirty and self._fd >= 0:
+                self._dirty = False  # first: a record appended during the fsync marks it dirty again
+                os.fsync(self._fd)
+
     def sync(self) -> None:
-        if self._dirty:
-            os.fsync(self._fd)
-            self._dirty = False
+        """fsync now, in this thread (after any background fsync under way)."""
+        self._raise_sync_error()
+        self._fsync()
+
+    def sync_in_background(self) -> None:
+        """Start an fsync in a thread of its own unless one is under way."""
+        self._raise_sync_error()
+        if not self._dirty or (self._syncer is not None and self._syncer.is_alive()):
+            return
+        self._syncer = threading.Thread(
+            target=self._background_fsync, daemon=True, name=f"fsync-{self.path.name}"
+        )
+        self._syncer.start()
+
+    def _background_fsync(self) -> None:
+        try:
+            self._fsync()
+        except OSError as e:
+            self._dirty = True  # what it held is not known to be on disk
+            self._sync_error = e
 
     def close(self) -> None:
         if self._fd >= 0:
+            if self._syncer is not None:
+                self._syncer.join()
             self.sync()
-            os.close(self._fd)
-            self._fd = -1
+            with self._sync_lock:
+                os.close(self._fd)
+                self._fd = -1
 
 
 @dataclass
@@ -391,8 +429,9 @@ class StateDir:
         return self._wal.bytes if self._wal is not None else 0
 
     def maybe_sync(self, now: float) -> None:
+        """fsync the WAL (in the background) when fsync_s has passed since the last one."""
         if self._wal is not None and now - self._last_sync >= self.fsync_s:
-            self._wal.sync()
+            self._wal.sync_in_background()
             self._last_sync = now
 
     @property

@@ -193,3 +193,39 @@ def test_a_failed_checkpoint_write_is_counted_and_the_wal_kept(tmp_path: Path) -
     s.close()
     assert s.checkpoint_errors == 1 and s.checkpoints_written == 0
     assert list(StateDir(tmp_path, "replay-0").restore().records()) == recs
+
+
+def test_the_wal_is_fsynced_in_the_background_when_due(tmp_path: Path, monkeypatch) -> None:
+    synced: list[int] = []
+    real = __import__("os").fsync
+    monkeypatch.setattr("shared.persist.os.fsync", lambda fd: (synced.append(fd), real(fd)))
+    d = StateDir(tmp_path, "replay-0", fsync_s=1.0)
+    d.start_fresh()
+    synced.clear()  # the directory's fsync at the segment's creation
+    d.log(b"one")
+    d.maybe_sync(now=0.5)  # not due yet
+    assert d._wal._syncer is None
+    d.maybe_sync(now=2.0)
+    d._wal._syncer.join(5)
+    assert synced == [d._wal._fd] and not d._wal._dirty
+    d.maybe_sync(now=4.0)  # nothing new: no fsync
+    d._wal._syncer.join(5)
+    assert len(synced) == 1
+    d.close()
+    assert read_wal(d.path(0, "wal")).records == [b"one"]
+
+
+def test_a_failed_background_fsync_is_raised_by_the_next_sync(tmp_path: Path, monkeypatch) -> None:
+    def failing(fd: int) -> None:
+        raise OSError(5, "Input/output error")
+
+    w = WalWriter(tmp_path / "a.wal")
+    w.append(b"x")
+    monkeypatch.setattr("shared.persist.os.fsync", failing)
+    w.sync_in_background()
+    w._syncer.join(5)
+    with pytest.raises(OSError, match="Input/output error"):
+        w.sync_in_background()
+    assert w._dirty  # what the failed fsync held is still to be synced
+    monkeypatch.undo()
+    w.close()
