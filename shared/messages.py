@@ -442,6 +442,18 @@ class Ack(Message):
     )
 
     @classmethod
+    def encode_fields(
+        cls, receiver: str, incarnation: str, accepted: list[int], rejected: list[tuple[int, str]],
+        deferred: list[int], retry_after_ms: int,
+    ) -> bytes:  # fmt: skip
+        """`cls(...).encode()` without building the model: a shard's or the pool's own acks, of values it
+        made itself (tests/unit/test_wire.py checks the bytes are the same)."""
+        return encode(cls.KIND, {
+            "receiver": receiver, "incarnation": incarnation, "accepted": accepted,
+            "rejected": rejected, "deferred": deferred, "retry_after_ms": retry_after_ms,
+        })  # fmt: skip
+
+    @classmethod
     def from_plain_body(cls, body: dict[str, Any]) -> Message | None:
         if body.keys() != cls._KEYS:
             return None

@@ -54,6 +54,7 @@ class Service:
         self._declared: list[Any] = []
         self._token: Any = None
         self._ack_pubs: dict[tuple[str, str], Any] = {}
+        self._receiver = f"{self.role}/{instance}"  # what its acks name as their receiver
         self.started_at = time.monotonic()
         self.started = False
 
@@ -238,11 +239,9 @@ class Service:
                 pubs.pop(next(iter(pubs))).undeclare()  # least recently used
             pub = blocking_publisher(self.session, self.keys.ack(sender, incarnation))
         pubs[(sender, incarnation)] = pub  # re-insert: dicts keep insertion order, so this marks it recent
-        msg = Ack(
-            receiver=f"{self.role}/{self.instance}", incarnation=incarnation, accepted=accepted,
-            rejected=rejected, deferred=deferred or [], retry_after_ms=retry_after_ms,
-        )  # fmt: skip
-        pub.put(msg.encode())
+        pub.put(Ack.encode_fields(
+            self._receiver, incarnation, accepted, rejected, deferred or [], retry_after_ms
+        ))  # fmt: skip
 
     def decode_acked(self, payload: bytes, cls: type[Message]) -> Message:
         """Decode an acknowledged message; on failure tell its sender (if readable) so it stops resending."""

@@ -320,6 +320,18 @@ def test_encode_rows_refuses_what_the_model_refuses(args: tuple, field: str) -> 
                            policy_version=args[4], columns=_finite_fragment().columns)  # fmt: skip
 
 
+@pytest.mark.parametrize(
+    ("accepted", "rejected", "deferred", "retry"),
+    [([], [], [], 0), ([1, 2, 2**40], [], [], 0), ([3], [(4, "experience.seq: bad")], [5, 6], 50)],
+)
+def test_ack_encode_fields_gives_the_models_bytes(accepted, rejected, deferred, retry) -> None:
+    msg = Ack(receiver="replay/1", incarnation="0123456789abcdef", accepted=accepted, rejected=rejected,
+              deferred=deferred, retry_after_ms=retry)  # fmt: skip
+    fast = Ack.encode_fields("replay/1", "0123456789abcdef", accepted, rejected, deferred, retry)
+    assert fast == msg.encode()
+    assert decode_message(fast, (Ack,)) == msg
+
+
 def test_decode_fragment_gives_what_decode_message_gives() -> None:
     msg = _finite_fragment()
     sender, inc, seq, rows = decode_fragment(msg.encode(), SPEC)
