@@ -9,10 +9,12 @@ AckedSender, in fragments of 50 rows, as an actor worker does, until each shard'
 
 Resident memory of each shard process (VmRSS of /proc/<pid>/status, PSS of /proc/<pid>/smaps_rollup) is
 read three times: empty (started, nothing stored), warm (one fragment stored: the compiled insert loops
-of services/replay/sumtree.py are loaded or compiled) and full. Per stored transition: (full - warm) /
-(transitions stored after warm), against the raw bytes of one transition (six float32 columns: 13 + 6 +
-1 + 13 + 1 + 1 = 35 floats = 140 B). Total: the sum of the 6 shards' VmRSS (and PSS) when full, against
-the raw bytes of the 2M transitions.
+of services/replay/sumtree.py are loaded or compiled) and full. A shard allocates and touches all of its
+storage when it starts (services/replay/buffer.py), so "empty" already holds it; what a process costs
+without storage is read off a reference shard of 100 slots in a run of its own, warm as the others.
+Per stored transition: (full - reference) / transitions stored, against the raw bytes of one
+transition (six float32 columns: 13 + 6 + 1 + 13 + 1 + 1 = 35 floats = 140 B). Total: the sum of the
+6 shards' VmRSS (and PSS) when full, against the raw bytes of the 2M transitions.
 
     .venv/bin/python bench/bench_memory.py [--capacity-total 2000000] [--shards 6]
 """
@@ -173,19 +175,25 @@ def main() -> int:
     session = open_session(BusConfig(hub=hub))  # first on the host: this process holds the hub
     live = LiveSet(session, keys, "replay")
     sender: AckedSender | None = None
+    ref_sender: AckedSender | None = None
     procs: list[subprocess.Popen] = []
+    ref: subprocess.Popen | None = None
     logs = []
     try:
-        for k in range(n):
-            cmd = [sys.executable, "-m", "services.replay", str(CONFIG), "--run-id", run_id,
+        ref_keys = Keys(f"{run_id}-ref")
+        ref_overrides = [*overrides, "replay.capacity_total=100", "replay.num_shards=1"]
+        for k, rid, ovr in [*((k, run_id, overrides) for k in range(n)), (0, ref_keys.run_id, ref_overrides)]:
+            cmd = [sys.executable, "-m", "services.replay", str(CONFIG), "--run-id", rid,
                    "--shard-id", str(k), "--log-level", "WARNING"]  # fmt: skip
-            for o in overrides:
+            for o in ovr:
                 cmd += ["--set", o]
-            logs.append(open(logdir / f"replay-{k}.log", "wb"))  # noqa: SIM115 - closed in finally
+            logs.append(open(logdir / f"replay-{rid}-{k}.log", "wb"))  # noqa: SIM115 - closed in finally
             procs.append(subprocess.Popen(cmd, cwd=ROOT, stdout=logs[-1], stderr=subprocess.STDOUT,
                                           stdin=subprocess.DEVNULL))  # fmt: skip
+        ref = procs.pop()  # the reference shard: not one of the n
         wait_until(lambda: len(live.members()) == n, 300.0, f"{n} shards' liveliness tokens")
         wait_until(lambda: len(shard_sizes(session, keys, n)) == n, 60.0, "every shard's stats")
+        wait_until(lambda: len(shard_sizes(session, ref_keys, 1)) == 1, 60.0, "the reference shard's stats")
         time.sleep(2.0)
         empty = {k: memory(p.pid) for k, p in enumerate(procs)}
         print(f"all {n} shards up; empty VmRSS {[round(m['VmRSS'] / MIB, 1) for m in empty.values()]} MiB")
@@ -193,9 +201,17 @@ def main() -> int:
         sender = AckedSender(session, "benchmem", keys, timeout_s=10.0, max_unacked=128, max_attempts=20)
         # Warm-up: one fragment per shard, so the compiled insert path is in memory before "warm".
         fill(keys, n, FRAG, sender, {})
+        ref_sender = AckedSender(
+            session, "benchmem", ref_keys, timeout_s=10.0, max_unacked=8, max_attempts=20
+        )
+        fill(ref_keys, 1, FRAG, ref_sender, {})
         wait_until(lambda: all_at(session, keys, n, FRAG), 60.0, "warm-up")
+        wait_until(lambda: all_at(session, ref_keys, 1, FRAG), 60.0, "the reference shard's warm-up")
         time.sleep(1.0)
         warm = {k: memory(p.pid) for k, p in enumerate(procs)}
+        reference = memory(ref.pid)
+        print(f"reference shard (100 slots, one fragment) VmRSS {reference['VmRSS'] / MIB:.1f} MiB, "
+              f"RssAnon {reference['RssAnon'] / MIB:.1f} MiB")  # fmt: skip
         print(f"warm (50 rows each) VmRSS {[round(m['VmRSS'] / MIB, 1) for m in warm.values()]} MiB; "
               f"filling {n} x {capacity - FRAG:,} rows over Zenoh", flush=True)  # fmt: skip
         seconds = fill(keys, n, capacity, sender, {k: FRAG for k in range(n)})
@@ -207,9 +223,12 @@ def main() -> int:
         print(f"filled {stored:,} transitions in {seconds:.0f} s ({stored / seconds:,.0f}/s over Zenoh); "
               f"sender {sender.counts}")  # fmt: skip
     finally:
-        if sender is not None:
-            sender.close()
+        for snd in (sender, ref_sender):
+            if snd is not None:
+                snd.close()
         live.close()
+        if ref is not None:
+            procs.append(ref)
         for p in procs:
             if p.poll() is None:
                 p.terminate()
@@ -224,24 +243,24 @@ def main() -> int:
         session.close()
 
     print(f"\n{'shard':>5} {'size':>9} {'RSS empty':>10} {'RSS warm':>9} {'RSS full':>9} {'PSS full':>9}   "
-          f"full - warm: {'anon':>7} {'file':>7} {'shmem':>7}   {'B/transition':>12} "
+          f"full - reference: {'anon':>7} {'file':>7} {'shmem':>7}   {'B/transition':>12} "
           f"{'anon B/tr':>9}")  # fmt: skip
     per, per_anon = [], []
     for k in range(n):
         e, w, f = empty[k], warm[k], full[k]
-        rows = sizes[k] - FRAG
-        d = {m: (f[m] - w[m]) for m in ("VmRSS", "RssAnon", "RssFile", "RssShmem")}
+        rows = sizes[k]
+        d = {m: (f[m] - reference[m]) for m in ("VmRSS", "RssAnon", "RssFile", "RssShmem")}
         per.append(d["VmRSS"] / rows)
         per_anon.append(d["RssAnon"] / rows)
         print(f"{k:>5} {sizes[k]:>9,} {e['VmRSS'] / MIB:>9.1f}M {w['VmRSS'] / MIB:>8.1f}M "
-              f"{f['VmRSS'] / MIB:>8.1f}M {f['Pss'] / MIB:>8.1f}M   {'':>12} {d['RssAnon'] / MIB:>6.1f}M "
+              f"{f['VmRSS'] / MIB:>8.1f}M {f['Pss'] / MIB:>8.1f}M   {'':>17} {d['RssAnon'] / MIB:>6.1f}M "
               f"{d['RssFile'] / MIB:>6.1f}M {d['RssShmem'] / MIB:>6.1f}M   {per[-1]:>12.1f} "
               f"{per_anon[-1]:>9.1f}")  # fmt: skip
     alloc = allocated_per_slot(capacity)
     print("allocated per slot by a shard (nbytes / capacity): "
           + ", ".join(f"{k} {v:.1f} B" for k, v in alloc.items())
-          + f"; total {sum(alloc.values()):.1f} B (uid, source and the tree are written at construction, so "
-          "they are resident in 'empty' already; the columns are zero pages until rows arrive)")  # fmt: skip
+          + f"; total {sum(alloc.values()):.1f} B (all of it written at construction, so resident in 'empty' "
+          "already)")  # fmt: skip
     ours = float(np.mean(per))
     print(f"anonymous memory (the shard's own heap and arrays, no Zenoh shared-memory mappings) per "
           f"transition: {np.mean(per_anon):.1f} B")  # fmt: skip
