@@ -246,19 +246,17 @@ class FragmentParser:
     def parse(self, payloads: list[bytes]) -> tuple[np.ndarray, list[list[int]]]:
         """The burst joined into one uint8 buffer, and per payload [OK, SEQ, ROWS, DATA, SENDER, ...]
         (offsets into the buffer); OK is PLAIN only for a fragment this path could judge."""
-        lens = [len(p) for p in payloads]
-        joined = b"".join(payloads)
-        buf = np.frombuffer(joined, np.uint8)
-        ends = np.cumsum(np.asarray(lens, dtype=np.int64))
-        starts = ends - np.asarray(lens, dtype=np.int64)
-        out = np.zeros((len(payloads), _FIELDS), dtype=np.int64)
-        _parse(buf, starts, ends, WIRE_VERSION, self.obs_dim, self.width, self.max_rows, _TEMPLATE, out)
-        info = out.tolist()
         max_bytes = self.max_bytes
-        for i, n in enumerate(lens):
-            if n > max_bytes:  # the general path names the limit
-                info[i][OK] = 0
-        return buf, info
+        if any(
+            len(p) > max_bytes for p in payloads
+        ):  # kept out of the buffer: decode_fragment names the limit
+            payloads = [p if len(p) <= max_bytes else b"" for p in payloads]
+        lens = np.fromiter(map(len, payloads), dtype=np.int64, count=len(payloads))
+        buf = np.frombuffer(b"".join(payloads), np.uint8)
+        ends = np.cumsum(lens)
+        out = np.zeros((len(payloads), _FIELDS), dtype=np.int64)
+        _parse(buf, ends - lens, ends, WIRE_VERSION, self.obs_dim, self.width, self.max_rows, _TEMPLATE, out)
+        return buf, out.tolist()
 
     def ids(self, buf: np.ndarray, row: list[int]) -> tuple[str, str]:
         """(sender, incarnation) of a PLAIN row (both already of their patterns)."""

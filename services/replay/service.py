@@ -188,6 +188,7 @@ class ReplayService(DurableService):
                     sender, inc = parser.ids(buf, row)
                     seq, nrows, rows = row[SEQ], row[ROWS], None
                 else:
+                    counters["fragments_decoded_slowly"] += 1  # not the workers' form, or refused
                     try:
                         sender, inc, seq, rows = decode_fragment(payload, self.spec, parser.max_bytes)
                     except WireError as e:

@@ -300,6 +300,8 @@ def test_bad_fragment_is_rejected_then_shard_still_inserts(env: Env, case: str) 
     )
     assert _counter(after, "rejected") == _counter(before, "rejected") + 1
     assert _counter(after, "fragments_inserted") == _counter(before, "fragments_inserted")
+    # the compiled path left it to decode_fragment, which named the field
+    assert _counter(after, "fragments_decoded_slowly") == _counter(before, "fragments_decoded_slowly") + 1
     assert after["shard"]["size"] == before["shard"]["size"]
     assert not any(k.startswith("errors.") for k in after), after
     if readable:

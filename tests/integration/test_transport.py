@@ -92,6 +92,7 @@ def test_acked_sender_delivers_every_fragment(bus: Bus) -> None:
         )
         # A resend (lost ack) shows up as a duplicate, never as a second copy.
         assert data["fragments_inserted"] == n
+        assert data.get("fragments_decoded_slowly", 0) == 0  # the workers' form: the compiled path read all
         assert data["fragments_inserted"] + data.get("duplicates", 0) == n + c["resent"]
 
 

@@ -160,11 +160,14 @@ def test_what_decode_fragment_refuses_is_never_taken(name: str, payload: bytes) 
 
 
 def test_a_payload_over_the_size_limit_is_left_to_decode_fragment() -> None:
-    payload = _payload()
-    _, info = FragmentParser(SPEC, len(payload) - 1).parse([payload])
-    assert info[0][OK] == 0
+    small, big = _payload(rows=2, seq=1), _payload(rows=9, seq=2)
+    parser = FragmentParser(SPEC, len(big) - 1)
+    buf, info = parser.parse([small, big, small])
+    assert [r[OK] for r in info] == [PLAIN, 0, PLAIN]
+    assert buf.size == 2 * len(small)  # the oversized one is not even copied
+    assert _agrees(parser, [small, big, small]) == [True, False, True]
     with pytest.raises(WireError, match="exceeds the limit"):
-        decode_fragment(payload, SPEC, len(payload) - 1)
+        decode_fragment(big, SPEC, len(big) - 1)
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
