@@ -2,8 +2,9 @@
 
 `shared.messages.decode_fragment` costs a shard ~6 us of Python per fragment (msgpack builds the body's
 dicts and a bytes copy of the rows, then ~20 checks and two numpy views), and its numpy calls release
-the GIL, which the Zenoh callback thread then takes: a shard's main thread spent 30-50 us per fragment
-in `bench/bench_wire.py`, most of it that. Here a burst's payloads are joined into one buffer and a
+the GIL, which the Zenoh callback thread then takes while the shard waits. In `bench/bench_wire.py` a
+shard's main thread spent 28-40 us per fragment with it, and 15-25 us with this path
+(docs/benchmarks.md, eighth pass). Here a burst's payloads are joined into one buffer and a
 compiled parser reads each against the exact bytes `ExperienceFragment.encode_rows` writes (msgpack
 with the keys in field order; any int width msgpack allows), checks every field as the model does
 (ids of their patterns, ints in range, the run's row layout, 1..max_fragment_rows rows, all finite) and
