@@ -531,6 +531,12 @@ def test_a_burst_of_inserts_is_logged_once_and_acked_once_per_sender(
             burst = [make_fragment("A", q).encode() for q in (1, 2, 3)] + [bad]
             burst += [make_fragment("B", q, incarnation=inc_b).encode() for q in (1, 2)]
             burst += [make_fragment("A", 2).encode()]  # a resend within the same burst
+            # Valid, but not in the workers' form (the body's keys in reverse): decode_fragment reads it,
+            # and its rows are stored after the others, in arrival order.
+            b3 = make_fragment("B", 3, incarnation=inc_b, tag=7.0)
+            env = msgpack.unpackb(b3.encode())
+            env["b"] = dict(reversed(list(env["b"].items())))
+            burst += [msgpack.packb(env, use_bin_type=True)]
             wal0 = svc.durable.dir.wal_bytes
             svc.on_insert_batch(burst)
             logged = svc.durable.dir.wal_bytes - wal0
@@ -544,11 +550,15 @@ def test_a_burst_of_inserts_is_logged_once_and_acked_once_per_sender(
     accepted = [a for a in got["A"] if a.accepted]
     assert len(rejections) == 1 and rejections[0].rejected[0][0] == 9 and not rejections[0].accepted
     assert len(accepted) == 1 and accepted[0].accepted == [1, 2, 3, 2]
-    assert len(got["B"]) == 1 and got["B"][0].accepted == [1, 2]
-    assert svc.counters["fragments_inserted"] == 5 and svc.counters["duplicates"] == 1
-    assert svc.counters["rejected.insert"] == 1 and svc.shard.size == 50
+    assert len(got["B"]) == 1 and got["B"][0].accepted == [1, 2, 3]
+    assert svc.counters["fragments_inserted"] == 6 and svc.counters["duplicates"] == 1
+    assert svc.counters["rejected.insert"] == 1 and svc.shard.size == 60
+    assert svc.counters["fragments_decoded_slowly"] == 2  # the poisoned one and the reordered one
+    rows = svc.shard.state_dict()[1]
+    last = np.argsort(rows["slots"])[-10:]  # the ring's last 10 rows: B's third fragment
+    assert np.array_equal(rows["col.reward"][last], b3.columns["reward"])
     # One frame (8-byte header, 1-byte tag) per stored fragment: not the bad one, not the resend.
-    assert logged == sum(len(p) + 9 for p in burst[:3] + burst[4:6])
+    assert logged == sum(len(p) + 9 for p in burst[:3] + burst[4:6] + burst[7:])
 
 
 def test_a_worker_process_stops_on_sigterm_while_it_waits_on_its_stop_event(
