@@ -258,10 +258,9 @@ class ReplayShard:
         n = sum(counts)
         if n == 0:
             return
-        ring, ptr, width = self.agent_capacity, self._agent_ptr, self._rows.shape[1]
+        ring, ptr = self.agent_capacity, self._agent_ptr
         if n > ring:  # later rows overwrite earlier ones within the call: add's rule decides which stay
-            views = zip(offsets, counts, strict=True)
-            self.add_rows([buf[o : o + 4 * c * width].view(np.float32).reshape(c, width) for o, c in views])
+            self.add_rows([self.rows_in(buf, o, c) for o, c in zip(offsets, counts, strict=True)])
             return
         self._demos_loaded = True  # the zone size is fixed from now on
         base = self._zone_capacity
@@ -276,6 +275,11 @@ class ReplayShard:
             self._tree._fill(base, base + n - first, value)
         self.inserted["agent"] += n
         self._agent_ptr = (ptr + n) % ring
+
+    def rows_in(self, buf: np.ndarray, offset: int, count: int) -> np.ndarray:
+        """A (count, row width) float32 view of the rows at byte `offset` of the uint8 array `buf`."""
+        width = self._rows.shape[1]
+        return buf[offset : offset + 4 * width * count].view(np.float32).reshape(count, width)
 
     def add_demo_episode(self, columns: dict[str, np.ndarray], source: int = SOURCE_POOL) -> None:
         """One whole demo episode (DER refresh) into the zone FIFO, evicting its oldest unpinned rows."""
@@ -421,11 +425,6 @@ class ReplayShard:
     def size(self) -> int:
         """Occupied slots."""
         return self._size
-
-    @property
-    def row_width(self) -> int:
-        """Floats per stored row (shared.transitions: packed rows)."""
-        return int(self._rows.shape[1])
 
     @property
     def agent_capacity(self) -> int:

@@ -31,8 +31,6 @@ OK, SEQ, ROWS, DATA, SENDER, SENDER_LEN, INC, INC_LEN = range(8)
 _FIELDS = 8
 PLAIN = 1  # OK: the payload is a plain, valid fragment; 0: not judged here (use decode_fragment)
 
-_I64_MAX = np.iinfo(np.int64).max
-
 
 def _key(s: str) -> np.ndarray:
     """A map key's msgpack bytes (a fixstr: every key here is shorter than 32 bytes)."""

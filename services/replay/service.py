@@ -224,9 +224,8 @@ class ReplayService(DurableService):
             if not slow:  # every one read by the compiled pass: its rows go from the buffer to the ring
                 self.shard.add_from_buffer(buf, [f[2] for f in new], [f[3] for f in new])
             else:
-                w = self.shard.row_width
                 self.shard.add_rows([
-                    slow[i] if i in slow else buf[off : off + 4 * w * n].view(np.float32).reshape(n, w)
+                    slow[i] if i in slow else self.shard.rows_in(buf, off, n)
                     for i, (_, _, off, n, _) in enumerate(new)
                 ])  # fmt: skip
             for (sender, inc), seq, *_ in new:  # stored: a resend is a duplicate from now on
