@@ -41,7 +41,7 @@ from shared.bus import AckedSender, LiveSet, open_session, payload_bytes  # noqa
 from shared.config import BusConfig  # noqa: E402
 from shared.keys import Keys  # noqa: E402
 from shared.messages import ExperienceFragment, Stats, StatsRequest, decode_message  # noqa: E402
-from shared.transitions import empty_columns  # noqa: E402
+from shared.transitions import random_columns  # noqa: E402
 
 OBS, ACT, FRAG = 13, 6, 50
 RAW_BYTES = 4 * (OBS + ACT + 1 + OBS + 1 + 1)  # 140
@@ -87,12 +87,7 @@ def fragments(rng: np.random.Generator, count: int, rows: int) -> list[dict[str,
     """`count` distinct fragments of random rows (reused: the shard de-duplicates by seq, not content)."""
     out = []
     for _ in range(count):
-        cols = empty_columns(OBS, ACT, rows)
-        for k in cols:
-            cols[k][:] = rng.standard_normal(cols[k].shape)
-        cols["done"][:] = rng.random(rows) < 0.01
-        cols["discount"][:] = 0.97
-        out.append(cols)
+        out.append(random_columns(rng, OBS, ACT, rows))
     return out
 
 

@@ -52,7 +52,7 @@ from shared.durable import state_dir  # noqa: E402
 from shared.messages import ExperienceFragment, decode_message  # noqa: E402
 from shared.persist import StateDir, read_checkpoint, tagged, write_checkpoint  # noqa: E402
 from shared.spec import run_spec  # noqa: E402
-from shared.transitions import COLUMNS, empty_columns  # noqa: E402
+from shared.transitions import COLUMNS, random_columns  # noqa: E402
 
 OBS, ACT, FRAG = 13, 6, 50
 ROUNDS, ADD_REPS = 25, 400
@@ -62,12 +62,7 @@ MB = 1e6
 
 
 def columns(rng: np.random.Generator, n: int) -> dict[str, np.ndarray]:
-    cols = empty_columns(OBS, ACT, n)
-    for k in cols:
-        cols[k][:] = rng.standard_normal(cols[k].shape)
-    cols["done"][:] = rng.random(n) < 0.01
-    cols["discount"][:] = 0.97
-    return cols
+    return random_columns(rng, OBS, ACT, n)
 
 
 def full_shard(cfg, rng: np.random.Generator) -> ReplayShard:

@@ -33,7 +33,7 @@ import numpy as np
 from timing import interleaved_median_rates
 
 from services.replay.buffer import ReplayShard
-from shared.transitions import COLUMNS, empty_columns
+from shared.transitions import COLUMNS, random_columns
 
 CAPACITY, ZONE, OBS, ACT = 333_333, 3333, 13, 6
 BATCH, FRAG, CHUNK = 512, 50, 10_000
@@ -52,11 +52,7 @@ CPPRB_NAMES = dict(zip(COLUMNS, CPPRB_ENV, strict=True))  # obs->obs, action->ac
 
 
 def _columns(rng: np.random.Generator, n: int) -> dict[str, np.ndarray]:
-    cols = empty_columns(OBS, ACT, n)
-    for k in cols:
-        cols[k][:] = rng.standard_normal(cols[k].shape)
-    cols["done"][:] = rng.random(n) < 0.01
-    return cols
+    return random_columns(rng, OBS, ACT, n)
 
 
 def _as_cpprb(cols: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

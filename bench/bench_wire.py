@@ -63,7 +63,7 @@ from shared.messages import (
     decode_message,
     decode_sample_reply,
 )
-from shared.transitions import empty_columns, pack_columns
+from shared.transitions import pack_columns, random_columns
 
 ROWS = 512
 OBS, ACT = 13, 6
@@ -77,9 +77,7 @@ CAPACITY = 400_000
 
 def codec_bench() -> None:
     rng = np.random.default_rng(0)
-    cols = empty_columns(OBS, ACT, ROWS)
-    for k in cols:
-        cols[k][:] = rng.standard_normal(cols[k].shape)
+    cols = random_columns(rng, OBS, ACT, ROWS)
     spec = RunSpec(OBS, ACT, max_fragment_rows=ROWS)
     msg = ExperienceFragment(
         sender="bench", incarnation="0" * 16, seq=1, worker=0, policy_version=0, columns=cols
@@ -218,12 +216,7 @@ def wait_alive(
 
 
 def _columns(rng: np.random.Generator, n: int) -> dict[str, np.ndarray]:
-    cols = empty_columns(OBS, ACT, n)
-    for k in cols:
-        cols[k][:] = rng.standard_normal(cols[k].shape)
-    cols["done"][:] = rng.random(n) < 0.01
-    cols["discount"][:] = 0.99**3
-    return cols
+    return random_columns(rng, OBS, ACT, n)
 
 
 def _sample_batch_like(rng: np.random.Generator) -> SampleBatch:

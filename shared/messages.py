@@ -8,6 +8,7 @@ docs/protocol.md lists which key carries which message.
 from __future__ import annotations
 
 import functools
+import math
 import re
 from dataclasses import dataclass
 from typing import Annotated, Any, ClassVar
@@ -194,6 +195,7 @@ def check_columns(columns: dict[str, np.ndarray], spec: RunSpec, field: str = "c
             and b.shape[1] == row_width(spec.obs_dim, spec.act_dim)
             and 1 <= b.shape[0] <= spec.max_fragment_rows and np.isfinite(b).all()
         ):  # fmt: skip
+            _raise_out_of_range(b[:, spec.obs_dim : spec.obs_dim + spec.act_dim], b[:, -2], b[:, -1], field)
             return int(b.shape[0])
         # else: column by column below, to name the first column that is wrong
     if columns.keys() != _COLUMN_KEYS:
@@ -212,7 +214,29 @@ def check_columns(columns: dict[str, np.ndarray], spec: RunSpec, field: str = "c
         checked.append((name, a))
     if not np.isfinite(np.concatenate([a.reshape(-1) for _, a in checked])).all():
         _raise_first_non_finite(checked, field)
+    _raise_out_of_range(
+        columns["action"], columns["done"].reshape(-1), columns["discount"].reshape(-1), field
+    )
     return rows
+
+
+def out_of_range(action: np.ndarray, done: np.ndarray, discount: np.ndarray) -> tuple[str, str] | None:
+    """(column, reason) of the first transition column outside what der writes, else None: actions in
+    the policy's units [-1, 1] (shared/actions.py), done 0 or 1, the n-step discount gamma^k in [0, 1].
+    For finite values (NaN passes every comparison here)."""
+    if (np.abs(action) > 1.0).any():
+        return "action", "values outside [-1, 1] (actions are in the policy's units)"
+    if ((done != 0.0) & (done != 1.0)).any():
+        return "done", "values other than 0 and 1"
+    if ((discount < 0.0) | (discount > 1.0)).any():
+        return "discount", "values outside [0, 1]"
+    return None
+
+
+def _raise_out_of_range(action: np.ndarray, done: np.ndarray, discount: np.ndarray, field: str) -> None:
+    bad = out_of_range(action, done, discount)
+    if bad is not None:
+        raise WireError(f"{field}.{bad[0]}", bad[1])
 
 
 class Message(BaseModel):
@@ -405,6 +429,14 @@ def _plain_rows(cols: Any, spec: RunSpec, max_rows: int) -> np.ndarray | None:
     return None
 
 
+def _rows_ok(block: np.ndarray, spec: RunSpec) -> bool:
+    """Packed rows (the run's layout) all finite, their actions, done and discount in range."""
+    o, a = spec.obs_dim, spec.act_dim
+    if not np.isfinite(block).all():
+        return False
+    return out_of_range(block[:, o : o + a], block[:, -2], block[:, -1]) is None
+
+
 def decode_fragment(
     payload: bytes, spec: RunSpec, max_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES
 ) -> tuple[str, str, int, np.ndarray]:
@@ -412,12 +444,13 @@ def decode_fragment(
 
     It accepts what `decode_message(payload, (ExperienceFragment,), spec, max_bytes)` accepts, with the
     same values, without building the message; the rows are a read-only view of the payload, of the
-    run's row layout, finite. Anything not plainly well-formed goes through decode_message, which
-    raises the WireError naming the field (tests/unit/test_wire.py checks that both agree)."""
+    run's row layout, finite and in range (out_of_range). Anything not plainly well-formed goes through
+    decode_message, which raises the WireError naming the field (tests/unit/test_wire.py checks that both
+    agree)."""
     kind, body = decode_envelope(payload, max_bytes)
     if kind == "experience" and ExperienceFragment._plain_header(body):
         block = _plain_rows(body["columns"], spec, spec.max_fragment_rows)
-        if block is not None and np.isfinite(block).all():
+        if block is not None and _rows_ok(block, spec):
             return body["sender"], body["incarnation"], body["seq"], block
     msg = decode_message(payload, (ExperienceFragment,), spec, max_bytes)
     assert isinstance(msg, ExperienceFragment)  # noqa: S101 (decode_message checked the kind)
@@ -474,7 +507,7 @@ class Ack(Message):
 
 # ---- episodes: actor -> pool, and pool -> shard -----------------------------------------------------
 class EpisodeRecord(Message):
-    """One whole episode with provenance; raw observations, actions in env units."""
+    """One whole episode with provenance; raw observations, actions in the policy's units [-1, 1]."""
 
     KIND: ClassVar[str] = "episode"
     sender: str = Field(pattern=SENDER_PATTERN)
@@ -502,6 +535,8 @@ class EpisodeRecord(Message):
         _check_shape(self.reward, "episode.reward", (steps,), "float32")
         for name in ("obs", "action", "reward"):
             _check_finite(getattr(self, name), f"episode.{name}")
+        if (np.abs(self.action) > 1.0).any():
+            raise WireError("episode.action", "values outside [-1, 1] (actions are in the policy's units)")
 
 
 class EpisodeRequest(Message):
@@ -535,12 +570,25 @@ class EpisodeMetrics(Message):
     obs_m2: Array
 
     def check(self, spec: RunSpec) -> None:
+        if self.length > spec.max_episode_steps:
+            raise WireError(
+                "episode_metrics.length", f"{self.length} steps > the {spec.max_episode_steps} allowed"
+            )
+        if self.obs_count > self.length + 1:  # a worker counts the episode's observations: length + 1
+            raise WireError(
+                "episode_metrics.obs_count", f"{self.obs_count} observations in {self.length} steps"
+            )
+        if self.worker < 0 or self.policy_version < -1:
+            bad = "worker" if self.worker < 0 else "policy_version"
+            raise WireError(f"episode_metrics.{bad}", "must be >= 0 (policy_version >= -1)")
         _check_shape(self.obs_mean, "episode_metrics.obs_mean", (spec.obs_dim,), "float64")
         _check_shape(self.obs_m2, "episode_metrics.obs_m2", (spec.obs_dim,), "float64")
         _check_finite(self.obs_mean, "episode_metrics.obs_mean")
         _check_finite(self.obs_m2, "episode_metrics.obs_m2")
         if not np.isfinite(self.episode_return):
             raise WireError("episode_metrics.episode_return", "not finite")
+        if (self.obs_m2 < 0).any():
+            raise WireError("episode_metrics.obs_m2", "sums of squared deviations must be >= 0")
 
 
 # ---- sampling: learner <-> shard ---------------------------------------------------------------------
@@ -651,7 +699,7 @@ def decode_sample_reply(payload: bytes, spec: RunSpec, max_bytes: int = DEFAULT_
                     break
                 values[name] = a
             else:
-                if np.isfinite(block).all() and np.isfinite(values["weights"]).all():
+                if _rows_ok(block, spec) and np.isfinite(values["weights"]).all():
                     values["columns"] = PackedColumns(block, spec.obs_dim)
                     return _construct(SampleBatch, {k: values[k] for k in SampleBatch.model_fields})
     return decode_message(payload, (SampleBatch, Empty, ErrorReply), spec, max_bytes)
@@ -710,6 +758,23 @@ class Weights(Message):
     obs_mean: Array
     obs_m2: Array
     obs_clip: float = Field(gt=0)
+
+    MAX_VERSION: ClassVar[int] = 2**62
+
+    def check(self, spec: RunSpec) -> None:
+        if not 0 <= self.version < self.MAX_VERSION:
+            raise WireError("weights.version", f"{self.version} not in 0..2**62-1")
+        if not math.isfinite(self.obs_clip):
+            raise WireError("weights.obs_clip", "not finite")
+        for name in ("obs_mean", "obs_m2"):
+            _check_shape(getattr(self, name), f"weights.{name}", (spec.obs_dim,), "float64")
+            _check_finite(getattr(self, name), f"weights.{name}")
+        if (self.obs_m2 < 0).any():
+            raise WireError("weights.obs_m2", "sums of squared deviations must be >= 0")
+        for name, a in self.arrays.items():
+            if a.dtype.kind != "f":
+                raise WireError(f"weights.arrays.{name}", f"dtype {dtype_name(a.dtype)} is not a float type")
+            _check_finite(a, f"weights.arrays.{name}")
 
 
 class NotModified(Message):

@@ -34,6 +34,19 @@ def empty_columns(obs_dim: int, act_dim: int, n: int = 0) -> dict[str, np.ndarra
     return {k: np.zeros((n, *s), dtype=np.float32) for k, s in column_shapes(obs_dim, act_dim).items()}
 
 
+def random_columns(rng: np.random.Generator, obs_dim: int, act_dim: int, n: int, gamma: float = 0.99) -> dict:
+    """n random transitions of the ranges der's receivers accept (shared.messages.out_of_range):
+    observations and rewards standard normal, actions uniform in [-1, 1], done 1 in 20 times, the
+    discount gamma**k for k in 1..3. For tests and benchmarks."""
+    c = empty_columns(obs_dim, act_dim, n)
+    for k in ("obs", "reward", "next_obs"):
+        c[k][:] = rng.standard_normal(c[k].shape)
+    c["action"][:] = rng.uniform(-1.0, 1.0, c["action"].shape)
+    c["done"][:] = rng.random(n) < 0.05
+    c["discount"][:] = gamma ** rng.integers(1, 4, n)
+    return c
+
+
 def concat_columns(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     """Concatenate column dicts row-wise."""
     return {k: np.concatenate([p[k] for p in parts], axis=0) for k in COLUMNS}

@@ -7,7 +7,8 @@ shard's main thread spent 28-40 us per fragment with it, and 15-25 us with this 
 (docs/benchmarks.md, eighth pass). Here a burst's payloads are joined into one buffer and a
 compiled parser reads each against the exact bytes `ExperienceFragment.encode_rows` writes (msgpack
 with the keys in field order; any int width msgpack allows), checks every field as the model does
-(ids of their patterns, ints in range, the run's row layout, 1..max_fragment_rows rows, all finite) and
+(ids of their patterns, ints in range, the run's row layout, 1..max_fragment_rows rows, all finite,
+actions, done and discount in range) and
 gives the offsets of its rows in the buffer, which the shard then copies into its ring in one more
 compiled pass (ReplayShard.add_from_buffer).
 
@@ -165,6 +166,23 @@ def _rows_finite(buf, start, count):  # pragma: no cover - compiled
 
 
 @_jit
+def _rows_in_range(buf, start, rows, width, obs_dim):  # pragma: no cover - compiled
+    """shared.messages.out_of_range finds nothing in the rows at buf[start:]: actions in [-1, 1], done 0
+    or 1, discount in [0, 1] (a row is [obs, action, reward, next_obs, done, discount])."""
+    v = buf[start : start + 4 * width * rows].view(np.float32)
+    a1 = width - obs_dim - 3  # the action's end: obs_dim + act_dim
+    for r in range(rows):
+        row = r * width
+        for c in range(obs_dim, a1):
+            if v[row + c] < -1.0 or v[row + c] > 1.0:
+                return False
+        done, discount = v[row + width - 2], v[row + width - 1]
+        if (done != 0.0 and done != 1.0) or discount < 0.0 or discount > 1.0:
+            return False
+    return True
+
+
+@_jit
 def _parse_one(buf, pos, end, version, obs_dim, width, max_rows, t, out):  # pragma: no cover - compiled
     """Fill out (one row) for the payload buf[pos:end]; out[OK] stays 0 unless all of it is plain."""
     k_v, k_k, k_b, kind, k_sender, k_inc, k_seq, k_worker, k_pv, k_columns = t[:10]
@@ -218,7 +236,7 @@ def _parse_one(buf, pos, end, version, obs_dim, width, max_rows, t, out):  # pra
         return
     if dn != 4 * width * rows or d0 + dn != end:  # the rows' bytes, and nothing after them
         return
-    if not _rows_finite(buf, d0, width * rows):
+    if not _rows_finite(buf, d0, width * rows) or not _rows_in_range(buf, d0, rows, width, obs_dim):
         return
     out[OK], out[SEQ], out[ROWS], out[DATA] = PLAIN, seq, rows, d0
     out[SENDER], out[SENDER_LEN], out[INC], out[INC_LEN] = s0, sn, i0, i_n

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from services.replay.buffer import ReplayShard
 from services.replay.ingest import DATA, OK, PLAIN, ROWS, SEQ, FragmentParser
 from shared.messages import ExperienceFragment, RunSpec, decode_fragment
-from shared.transitions import empty_columns, pack_columns
+from shared.transitions import pack_columns, random_columns
 from shared.wire import WIRE_VERSION, WireError
 
 pytestmark = pytest.mark.unit
@@ -21,11 +21,7 @@ WIDTH = 13 + 6 + 1 + 13 + 1 + 1
 
 
 def _cols(rows: int, seed: int = 0) -> dict[str, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    c = empty_columns(13, 6, rows)
-    for k in c:
-        c[k][:] = rng.standard_normal(c[k].shape)
-    return c
+    return random_columns(np.random.default_rng(seed), 13, 6, rows)
 
 
 def _payload(sender="a.w0", inc="0123456789abcdef", seq=11, worker=2, pv=-1, rows=6, seed=0) -> bytes:
@@ -120,7 +116,19 @@ def _bad_variants() -> list[tuple[str, bytes]]:
     nan[40] = np.nan
     inf = nan.copy()
     inf[40] = -np.inf
+
+    def with_value(row: int, col: int, value: float) -> bytes:  # one row's one value changed
+        rows = np.frombuffer(cols["data"], np.float32).reshape(-1, WIDTH).copy()
+        rows[row, col] = value
+        return _raw({**body, "columns": {**cols, "data": rows.tobytes()}})
+
     out = [
+        ("an action of 1.01", with_value(3, 13 + 5, 1.01)),
+        ("an action of -1.5", with_value(0, 13, -1.5)),
+        ("done of 0.5", with_value(5, WIDTH - 2, 0.5)),
+        ("done of 2", with_value(2, WIDTH - 2, 2.0)),
+        ("discount of 1.2", with_value(4, WIDTH - 1, 1.2)),
+        ("discount of -0.1", with_value(1, WIDTH - 1, -0.1)),
         ("a NaN", _raw({**body, "columns": {**cols, "data": nan.tobytes()}})),
         ("an inf", _raw({**body, "columns": {**cols, "data": inf.tobytes()}})),
         ("newline in sender", _raw({**body, "sender": "a.w0\n"})),

@@ -23,7 +23,7 @@ from shared.messages import (
     decode_sample_reply,
     peek_sender,
 )
-from shared.transitions import COLUMNS, PackedColumns, empty_columns, pack_columns
+from shared.transitions import COLUMNS, PackedColumns, empty_columns, pack_columns, random_columns
 from shared.wire import (
     WIRE_VERSION,
     WireError,
@@ -163,9 +163,7 @@ def test_peek_sender_reads_only_safe_senders():
 # ---- the fast paths of the hot messages ---------------------------------------------------------------
 def _hot_messages() -> list:
     rng = np.random.default_rng(3)
-    c = empty_columns(13, 6, 7)
-    for k in c:
-        c[k][:] = rng.standard_normal(c[k].shape)
+    c = random_columns(rng, 13, 6, 7)
     idx = np.arange(7, dtype=np.int64)
     return [
         ExperienceFragment(sender="a.w0", incarnation="0123456789abcdef", seq=9, worker=1, policy_version=-1,
@@ -246,8 +244,9 @@ def test_a_body_that_is_not_plainly_well_formed_leaves_the_fast_path_to_pydantic
 
 def test_packed_rows_round_trip_as_views_of_one_block() -> None:
     c = empty_columns(13, 6, 4)
-    for i, k in enumerate(COLUMNS):
-        c[k][:] = i + 1
+    values = {"obs": 3.0, "action": 0.5, "reward": 7.0, "next_obs": 4.0, "done": 1.0, "discount": 0.25}
+    for k in COLUMNS:  # a value of its own per column, each in the range receivers accept
+        c[k][:] = values[k]
     p = pack_columns(c)
     assert p.block.shape == (4, 35) and p.obs_dim == 13
     for k in COLUMNS:
@@ -261,9 +260,7 @@ def test_packed_rows_round_trip_as_views_of_one_block() -> None:
 # ---- a fragment's send and insert paths (ExperienceFragment.encode_rows, decode_fragment) -------------
 def _finite_fragment(rows: int = 6) -> ExperienceFragment:
     rng = np.random.default_rng(5)
-    c = empty_columns(13, 6, rows)
-    for k in c:
-        c[k][:] = rng.standard_normal(c[k].shape)
+    c = random_columns(rng, 13, 6, rows)
     return ExperienceFragment(
         sender="a.w0", incarnation="0123456789abcdef", seq=11, worker=2, policy_version=-1, columns=c
     )
@@ -389,9 +386,7 @@ def test_decode_fragment_agrees_with_decode_message_off_its_fast_path(name: str,
 # ---- the learner's feeder's path for sample replies (decode_sample_reply) ---------------------------
 def _finite_batch(rows: int = 7) -> SampleBatch:
     rng = np.random.default_rng(9)
-    c = empty_columns(13, 6, rows)
-    for k in c:
-        c[k][:] = rng.standard_normal(c[k].shape)
+    c = random_columns(rng, 13, 6, rows)
     return SampleBatch(
         shard_id=1, indices=np.arange(rows, dtype=np.int64) + 40, uids=np.arange(rows, dtype=np.int64) + 900,
         weights=rng.uniform(0.1, 1.0, rows).astype(np.float32), source=np.ones(rows, np.uint8),
