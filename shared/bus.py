@@ -21,6 +21,7 @@ from typing import Any
 import zenoh
 
 from shared.config import BusConfig
+from shared.keys import shard_index
 from shared.messages import Ack, decode_message
 
 log = logging.getLogger("der.bus")
@@ -531,19 +532,43 @@ class Dedup:
 
 
 class LiveSet:
-    """Instances of one role that hold a liveliness token now (PUT on join, DELETE on loss)."""
+    """Instances of one role that hold a liveliness token now (PUT on join, DELETE on loss).
 
-    def __init__(self, session: zenoh.Session, keys: Any, role: str):
+    Liveliness keys are untrusted input: a key that is not one der declares (Keys.parse_alive), or whose
+    instance `accept` refuses (for shards: an index outside the run's configured ones), is counted in
+    `rejected` and never becomes a member, so callers can use members as they are.
+    """
+
+    def __init__(
+        self, session: zenoh.Session, keys: Any, role: str, accept: Callable[[str], bool] | None = None
+    ):
         self._keys = keys
+        self._role = role
+        self._accept = accept
         self._members: set[str] = set()
         self._lock = threading.Lock()
+        self.rejected = 0
+        self.last_rejected = ""  # the newest refused key (shortened), for the logs and stats
         self._sub = session.liveliness().declare_subscriber(
             keys.alive_role(role), self._on_change, history=True
         )
 
+    @classmethod
+    def shards(cls, session: zenoh.Session, keys: Any, num_shards: int) -> LiveSet:
+        """The run's live replay shards: members are "0".."num_shards-1" only."""
+        return cls(session, keys, "replay", accept=lambda inst: shard_index(inst, num_shards) is not None)
+
     def _on_change(self, sample: Any) -> None:
-        parsed = self._keys.parse_alive(str(sample.key_expr))
-        if parsed is None:
+        key = str(sample.key_expr)
+        parsed = self._keys.parse_alive(key)
+        if (
+            parsed is None
+            or parsed[0] != self._role
+            or (self._accept is not None and not self._accept(parsed[1]))
+        ):
+            with self._lock:
+                self.rejected += 1
+                self.last_rejected = key[:200]
             return
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:

@@ -8,6 +8,7 @@ der config show CONFIG [--set key=value ...]        the resolved config with eve
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -295,7 +296,8 @@ def _train(cfg: RunConfig, args: argparse.Namespace, findings: list[str]) -> int
         session.declare_subscriber(keys.progress, on_progress),
         session.declare_subscriber(keys.done, on_done),
     ]
-    roles = {role: LiveSet(session, keys, role) for role in ("pool", "replay", "learner", "actor")}
+    roles = {role: LiveSet(session, keys, role) for role in ("pool", "learner", "actor")}
+    roles["replay"] = LiveSet.shards(session, keys, cfg.replay.num_shards)
     subs += roles.values()
     launcher = Launcher(cfg, args.log_level, start_timeout_s=args.start_timeout)
     interrupted = failed = False
@@ -378,8 +380,9 @@ def _print_summary(cfg: RunConfig, interrupted: bool) -> int:
 def cmd_status(args: argparse.Namespace) -> int:
     from shared.bus import open_session, payload_bytes
     from shared.config import BusConfig
-    from shared.keys import alive_any_run
+    from shared.keys import Keys, alive_any_run
     from shared.messages import Stats, StatsRequest, decode_message
+    from shared.wire import WireError
 
     bus = BusConfig(hub=args.hub, connect=args.connect)
     session = open_session(bus)
@@ -387,11 +390,21 @@ def cmd_status(args: argparse.Namespace) -> int:
         time.sleep(args.wait)
         key = f"der/{args.run_id}/alive/**" if args.run_id else alive_any_run()
         members: list[tuple[str, str, str]] = []
+        refused = 0
         for reply in session.liveliness().get(key, timeout=2.0):
-            if reply.ok is not None:
-                parts = str(reply.ok.key_expr).split("/")
-                if len(parts) == 5:
-                    members.append((parts[1], parts[3], parts[4]))
+            if reply.ok is None:
+                continue
+            # Anyone on the network may declare a token: only keys der declares are listed.
+            parts = str(reply.ok.key_expr).split("/")
+            parsed = None
+            with contextlib.suppress(ValueError):  # a run id with key syntax
+                parsed = Keys(parts[1]).parse_alive(str(reply.ok.key_expr)) if len(parts) > 1 else None
+            if parsed is None:
+                refused += 1
+            else:
+                members.append((parts[1], *parsed))
+        if refused:
+            print(f"note: ignored {refused} liveliness key(s) der does not declare", file=sys.stderr)
         if not members:
             print("no live der services found" + (f" for run {args.run_id}" if args.run_id else ""))
             return 1
@@ -399,12 +412,15 @@ def cmd_status(args: argparse.Namespace) -> int:
             print(f"run {run_id}")
             for _, role, inst in sorted(m for m in members if m[0] == run_id):
                 line = f"  {role:<8} {inst:<12}"
-                if role != "worker":
-                    for reply in session.get(f"der/{run_id}/{role}/{inst}/stats",
-                                             payload=StatsRequest().encode(), timeout=1.0):  # fmt: skip
-                        if reply.ok is not None:
-                            st = decode_message(payload_bytes(reply.ok), (Stats,))
-                            line += "  " + _stats_brief(role, st.data)
+                expected = Keys(run_id).stats(role, inst)
+                for reply in session.get(expected, payload=StatsRequest().encode(), timeout=1.0):
+                    if reply.ok is None or str(reply.ok.key_expr) != expected:
+                        continue
+                    try:
+                        st = decode_message(payload_bytes(reply.ok), (Stats,))
+                        line += "  " + _stats_brief(role, st.data)
+                    except (WireError, TypeError, AttributeError) as e:
+                        line += f"  (a bad stats reply: {str(e)[:80]})"
                 print(line)
         return 0
     finally:
@@ -412,18 +428,30 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 
 def _stats_brief(role: str, d: dict[str, Any]) -> str:
+    """One line of a service's stats (values are shown as they came: this only reads, never computes)."""
+
+    def get(*path: str) -> Any:
+        v: Any = d
+        for p in path:
+            v = v.get(p) if isinstance(v, dict) else None
+        return v
+
     if role == "replay":
-        sh = d.get("shard", {})
-        return f"size {sh.get('size')}  zone {sh.get('zone_by_source')}  rejected {d.get('rejected', 0)}"
+        zone = get("shard", "zone_by_source")
+        return f"size {get('shard', 'size')}  zone {zone}  rejected {get('rejected') or 0}"
     if role == "pool":
         return (
-            f"episodes {d.get('episodes')}  transitions {d.get('transitions')}"
-            f"  rejected {d.get('rejected', 0)}"
+            f"episodes {get('episodes')}  transitions {get('transitions')}  rejected {get('rejected') or 0}"
         )
     if role == "learner":
-        return f"iteration {d.get('iteration')}  updates {d.get('updates')}  env_steps {d.get('env_steps')}"
+        return f"iteration {get('iteration')}  updates {get('updates')}  env_steps {get('env_steps')}"
     if role == "actor":
-        return f"workers alive {d.get('workers_alive')}/{d.get('workers')}  restarts {d.get('restarts')}"
+        return f"workers alive {get('workers_alive')}/{get('workers')}  restarts {get('restarts')}"
+    if role == "worker":
+        return (
+            f"steps {get('steps')}  episodes {get('episodes')}  sent {get('sent')}  acked {get('acked')}"
+            f"  weights v{get('weights_version')}"
+        )
     return ""
 
 

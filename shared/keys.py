@@ -10,6 +10,9 @@ import re
 ROOT = "der"
 _SAFE = re.compile(r"^[A-Za-z0-9_.\-]+$")
 ROLES = ("actor", "replay", "pool", "learner", "launcher")
+ALIVE_ROLES = ("actor", "worker", "replay", "pool", "learner")  # roles that hold liveliness tokens
+MAX_INSTANCE_LEN = 64  # longer instance names in a liveliness key are refused
+_INDEX = re.compile(r"^(0|[1-9][0-9]{0,5})$")  # a shard index as der writes it: no sign, no leading zeros
 
 
 def check_token(value: str, what: str) -> str:
@@ -87,12 +90,28 @@ class Keys:
         return f"{self.base}/alive/**"
 
     def parse_alive(self, key: str) -> tuple[str, str] | None:
-        """(role, instance) of a liveliness key of this run, or None."""
+        """(role, instance) of a liveliness key of this run, or None when it is not one der declares: another
+        prefix, other than two chunks after it, an unknown role, an instance with key syntax or over
+        MAX_INSTANCE_LEN characters. Liveliness keys come from the network: anyone may declare one."""
         prefix = f"{self.base}/alive/"
         if not key.startswith(prefix):
             return None
         parts = key[len(prefix) :].split("/")
-        return (parts[0], parts[1]) if len(parts) == 2 else None
+        if len(parts) != 2:
+            return None
+        role, instance = parts
+        if role not in ALIVE_ROLES or len(instance) > MAX_INSTANCE_LEN or not _SAFE.match(instance):
+            return None
+        return role, instance
+
+
+def shard_index(instance: str, num_shards: int) -> int | None:
+    """The shard index an instance name stands for when it is one of the run's (0..num_shards-1, written
+    as der writes it), else None: "01", "+1", "1.0", "evil" and indices past the configured shards are not."""
+    if not _INDEX.match(instance):
+        return None
+    i = int(instance)
+    return i if i < num_shards else None
 
 
 def alive_any_run() -> str:

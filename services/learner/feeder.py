@@ -134,7 +134,7 @@ class Feeder:
     def run(self) -> None:
         self.session = open_session(self.cfg.bus)
         try:
-            self.shards = LiveSet(self.session, self.keys, "replay")
+            self.shards = LiveSet.shards(self.session, self.keys, self.cfg.replay.num_shards)
             threading.Thread(
                 target=forward_pipe,
                 args=(self.ctl, self.inbox, "control", ("stop",), ("stop",)),
@@ -249,6 +249,8 @@ class Feeder:
     def _fill(self, shard: str, slot: int, msg: SampleBatch) -> None:
         if slot in self.filled:
             raise WireError("sample_batch", "a second batch in reply to one sample query")
+        if msg.shard_id != int(shard):
+            raise WireError("sample_batch.shard_id", f"{msg.shard_id} in a reply from shard {shard}")
         block = pack_columns(msg.columns).block  # packed already when decoded from the wire: no copy
         n, cap = block.shape[0], self.slots.batch
         if n > cap:

@@ -1,6 +1,6 @@
 """Learner service: trains DDPG on the batches its feeder process (feeder.py) samples from the shards,
 hands |TD| back to it as priorities, and serves versioned weights. Iterations and stop rules are in
-progress.py, its files in checkpoint.py."""
+progress.py, its files in checkpoint.py, what it knows of the shards and the pool in cluster_stats.py."""
 
 from __future__ import annotations
 
@@ -15,10 +15,11 @@ import torch
 import zenoh
 
 from services.learner.checkpoint import VersionLease, load_resume_state, save_checkpoint, write_summary
+from services.learner.cluster_stats import ClusterStats
 from services.learner.ddpg import DDPG, DDPGConfig
 from services.learner.feeder_link import EXITED, FeederDied, FeederLink
 from services.learner.progress import IterationLog
-from shared.bus import LiveSet, blocking_publisher, payload_bytes, reply_handler
+from shared.bus import LiveSet, blocking_publisher
 from shared.config import RunConfig, config_to_yaml
 from shared.messages import (
     Done,
@@ -27,11 +28,8 @@ from shared.messages import (
     NotModified,
     Progress,
     RunSpec,
-    Stats,
-    StatsRequest,
     Weights,
     WeightsRequest,
-    decode_message,
 )
 from shared.normalize import RunningMeanStd
 from shared.service import Service
@@ -77,8 +75,8 @@ class LearnerService(Service):
         self.env_steps = 0
         self.episodes = 0
         self.last_metrics: dict[str, float] = {}
-        self.shard_stats: dict[int, dict[str, Any]] = {}
-        self.pool_stats: dict[str, Any] = {}
+        self.shards: LiveSet | None = None  # the live shards, from setup() on
+        self.cluster = ClusterStats(cfg, self.keys)  # the shards' and the pool's stats, parsed strictly
         self.finished: str | None = None
         self.run_dir = cfg.run_dir
         self.iterations = IterationLog(cfg, self.run_dir / "progress.csv")
@@ -108,7 +106,7 @@ class LearnerService(Service):
             (self.run_dir / "config.yaml").write_text(config_to_yaml(self.cfg))
             self.iterations.open()
         self._start_feeder()
-        self.shards = LiveSet(self.session, self.keys, "replay")
+        self.shards = LiveSet.shards(self.session, self.keys, self.cfg.replay.num_shards)
         self.declare(self.shards)
         self.subscribe(self.keys.episode_metrics, "metrics")
         self.queryable(self.keys.weights, "weights")
@@ -291,33 +289,12 @@ class LearnerService(Service):
         if self.ddpg.updates % self.cfg.learner.publish_every_updates == 0:
             self._publish_weights()
 
-    # ---- stats polling -----------------------------------------------------------------------------
-    def _poll_stats(self) -> None:
-        inbox = self.inbox
-        req = StatsRequest().encode()
-        for shard in self.shards.members():
-            self.session.get(
-                self.keys.stats("replay", shard), handler=reply_handler(inbox, "stats_reply"), payload=req,
-                timeout=2.0,
-            )  # fmt: skip
-        self.session.get(
-            self.keys.stats("pool", "0"),
-            handler=reply_handler(inbox, "stats_reply"),
-            payload=req,
-            timeout=2.0,
-        )
-
+    # ---- stats of the shards and the pool (cluster_stats.py) ----------------------------------------
     def on_stats_reply(self, reply: Any) -> None:
-        if reply.ok is None:
-            return
-        msg = decode_message(payload_bytes(reply.ok), (Stats,), None, self.cfg.bus.max_payload_bytes)
-        if msg.role == "replay":
-            self.shard_stats[int(msg.instance)] = msg.data
-        elif msg.role == "pool":
-            self.pool_stats = msg.data
+        self.cluster.take(reply)  # a WireError is counted by the dispatch as rejected.stats_reply
 
     def replay_size(self) -> int:
-        return sum(int(s.get("shard", {}).get("size", 0)) for s in self.shard_stats.values())
+        return self.cluster.replay_size()
 
     # ---- the loop ----------------------------------------------------------------------------------
     def tick(self) -> bool:
@@ -325,7 +302,7 @@ class LearnerService(Service):
         worked = False
         if now - self._last_poll >= STATS_POLL_S:
             self._last_poll = now
-            self._poll_stats()
+            self.cluster.poll(self.session, self.inbox, self.shards.members())
         if not self.training and self.replay_size() >= self.cfg.learner.learning_starts:
             self.training = True
             self.log.info("learning starts: %d transitions in replay", self.replay_size())
@@ -349,7 +326,7 @@ class LearnerService(Service):
             "updates0": self._iter_updates0, "samples0": self._iter_samples0, "metrics": self.last_metrics,
             "weights_version": self.version,
         }  # fmt: skip
-        row = self.iterations.close(state, self.shard_stats, self.pool_stats)
+        row = self.iterations.close(state, self.cluster.shards, self.cluster.pool)
         self.progress_pub.put(Progress(row=row).encode())
         self.iter_start = now
         self._iter_updates0, self._iter_samples0 = self.ddpg.updates, self.ddpg.samples_trained
@@ -386,8 +363,8 @@ class LearnerService(Service):
             "time_s": round(time.monotonic() - self.t0, 2),
             "der_enabled": self.cfg.der.enabled,
             "structure": self.cfg.replay.structure,
-            "pool": self.pool_stats,
-            "shards": {k: v.get("shard", {}) for k, v in sorted(self.shard_stats.items())},
+            "pool": self.cluster.pool,
+            "shards": {k: v["shard"] for k, v in sorted(self.cluster.shards.items())},
             "checkpoint": str(self.run_dir / "checkpoints" / "final.pt"),
             "counters": {**self.feed_counts, **self.counters},
         }
@@ -404,4 +381,5 @@ class LearnerService(Service):
             "training": self.training,
             "in_flight": self.in_flight,
             "resumed": self.resumed,
+            "rejected_liveliness": self.shards.rejected if self.shards is not None else 0,
         }

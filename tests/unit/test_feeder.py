@@ -31,7 +31,7 @@ def slots() -> Iterator[FeedSlots]:
         s.close()
 
 
-def _batch(rows: int, seed: int = 0) -> SampleBatch:
+def _batch(rows: int, seed: int = 0, shard: int = 1) -> SampleBatch:
     rng = np.random.default_rng(seed)
     cols = {
         "obs": rng.normal(3.0, 2.0, (rows, OBS)), "action": rng.uniform(-1, 1, (rows, ACT)),
@@ -39,7 +39,7 @@ def _batch(rows: int, seed: int = 0) -> SampleBatch:
         "done": (rng.random(rows) < 0.3).astype(float), "discount": np.full(rows, 0.97),
     }  # fmt: skip
     return SampleBatch(
-        shard_id=1, indices=np.arange(rows, dtype=np.int64), uids=np.arange(rows, dtype=np.int64) + 100,
+        shard_id=shard, indices=np.arange(rows, dtype=np.int64), uids=np.arange(rows, dtype=np.int64) + 100,
         weights=rng.uniform(0.1, 1, rows).astype(np.float32), source=np.zeros(rows, np.uint8),
         columns=pack_columns({k: v.astype(np.float32) for k, v in cols.items()}),
     )  # fmt: skip
@@ -116,14 +116,18 @@ def test_a_batch_lands_in_its_slot_normalised_like_the_learners_normaliser(slots
     assert 2 not in feeder.filled and 2 in feeder.free
 
 
-def test_a_batch_larger_than_requested_or_a_second_one_per_query_is_refused(slots: FeedSlots) -> None:
+def test_a_batch_larger_than_requested_of_another_shard_or_a_second_one_per_query_is_refused(
+    slots: FeedSlots,
+) -> None:
     feeder, _, ready = _feeder(slots)
     with pytest.raises(WireError, match=f"9 rows > the {B} requested"):
-        feeder._fill("0", 0, _batch(B + 1))
-    feeder._fill("0", 0, _batch(4))
+        feeder._fill("0", 0, _batch(B + 1, shard=0))
+    with pytest.raises(WireError, match="sample_batch.shard_id: 1 in a reply from shard 0"):
+        feeder._fill("0", 0, _batch(4, shard=1))
+    feeder._fill("0", 0, _batch(4, shard=0))
     with pytest.raises(WireError, match="a second batch"):
-        feeder._fill("0", 0, _batch(4, seed=2))
-    negative = _batch(4)
+        feeder._fill("0", 0, _batch(4, seed=2, shard=0))
+    negative = _batch(4, shard=0)
     negative.weights[1] = -0.5
     with pytest.raises(WireError, match="weights must be >= 0"):
         feeder._fill("0", 1, negative)
