@@ -14,6 +14,7 @@ import random
 import threading
 import time
 import zlib
+from collections import Counter
 from typing import Any
 
 import numpy as np
@@ -37,6 +38,7 @@ from shared.messages import (
     ErrorReply,
     ExperienceFragment,
     NotModified,
+    Stats,
     Weights,
     WeightsRequest,
     decode_message,
@@ -103,6 +105,8 @@ class ActorWorker:
         self.episodes = 0
         self.successes = 0
         self._last_sync_step = -(10**9)
+        self.counters: Counter[str] = Counter()  # replies refused, weights taken (its stats query)
+        self._started = time.monotonic()
 
     def _orphaned(self) -> bool:
         """True when the actor service died without stopping us (kill -9): never live on as an orphan."""
@@ -110,6 +114,22 @@ class ActorWorker:
             return False
         self.log.warning("actor service %d is gone; worker %d stops", self._parent_pid, self.worker_index)
         return True
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            **self.counters, **self.sender.counts, "steps": self.steps, "episodes": self.episodes,
+            "weights_version": self.version, "rejected_liveliness": self.shards.rejected,
+            "uptime_s": round(time.monotonic() - self._started, 3),
+        }  # fmt: skip
+
+    def _on_stats(self, query: Any) -> None:
+        """A stats query, answered on Zenoh's thread: it only copies a few counters (never blocks)."""
+        try:
+            query.reply(
+                query.key_expr, Stats(role="worker", instance=self.sender_id, data=self.stats()).encode()
+            )
+        except Exception as e:  # a failed reply must not take Zenoh's thread down
+            self.log.debug("stats reply failed: %s", e)
 
     # ---- transport helpers -------------------------------------------------------------------------
     def _pick_shard(self) -> str | None:
@@ -121,7 +141,7 @@ class ActorWorker:
         it once), another live one only when it has gone (a fragment moved to a second shard while the
         first still holds it would be stored twice)."""
         live = self.shards.members()
-        if any(self.keys.shard_insert(int(m)) == key for m in live if m.isdigit()):
+        if any(self.keys.shard_insert(int(m)) == key for m in live):  # members are valid shard indices
             return key
         return self._pick_shard()
 
@@ -137,18 +157,23 @@ class ActorWorker:
                 msg = decode_message(
                     payload_bytes(reply.ok),
                     (Weights, NotModified, ErrorReply),
-                    None,
+                    self.spec,
                     self.cfg.bus.max_payload_bytes,
                 )
                 if isinstance(msg, Weights) and msg.version > self.version:
-                    load_actor_arrays(self.policy, dict(msg.arrays))
-                    self.norm = RunningMeanStd.from_dict(
+                    # Everything is checked before anything is changed: a bad reply leaves the policy,
+                    # the normaliser and the version as they were.
+                    norm = RunningMeanStd.from_dict(
                         {"dim": self.spec.obs_dim, "clip": msg.obs_clip, "count": msg.obs_count,
                          "mean": msg.obs_mean, "m2": msg.obs_m2}
                     )  # fmt: skip
-                    self.version = msg.version
-            except ValueError as e:
-                self.log.warning("ignored a bad weights reply: %s", e)
+                    load_actor_arrays(self.policy, dict(msg.arrays))
+                    self.norm, self.version = norm, msg.version
+                    self.counters["weights_taken"] += 1
+            except ValueError as e:  # WireError is a ValueError
+                self.counters["rejected.weights"] += 1
+                if self.counters["rejected.weights"] <= 20:
+                    self.log.warning("ignored a bad weights reply: %s", e)
 
     def _act(self, obs: np.ndarray) -> np.ndarray:
         if self.steps < self.cfg.actor.exploration_steps or self.version < 0:
@@ -206,8 +231,9 @@ class ActorWorker:
         self.sender = AckedSender(
             self.session, self.sender_id, self.keys, a.ack_timeout_s, a.max_unacked, a.max_attempts
         )
-        self.shards = LiveSet(self.session, self.keys, "replay")
+        self.shards = LiveSet.shards(self.session, self.keys, self.cfg.replay.num_shards)
         self.metrics_pub = blocking_publisher(self.session, self.keys.episode_metrics)
+        stats_q = self.session.declare_queryable(self.keys.stats("worker", self.sender_id), self._on_stats)
         token = self.session.liveliness().declare_token(self.keys.alive("worker", self.sender_id))
         nstep = NStepAccumulator(a.n_step, a.gamma, self.spec.obs_dim, self.spec.act_dim)
         frags = FragmentBuffer(a.sample_batch_size)
@@ -269,6 +295,7 @@ class ActorWorker:
                           json.dumps(self.sender.counts))  # fmt: skip
         finally:
             token.undeclare()
+            stats_q.undeclare()
             self.metrics_pub.undeclare()
             self.shards.close()
             self.sender.close()
