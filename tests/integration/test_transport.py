@@ -402,17 +402,18 @@ def test_the_learner_gives_up_queries_to_a_shard_that_left_and_trains_on(
 
 
 def test_bad_sample_replies_are_counted_and_the_learner_trains_on(make_cfg: Callable[..., RunConfig]) -> None:
-    """A shard answering garbage, a NaN batch, rows of another layout or more rows than asked for: each
-    reply is refused by the learner's feeder and counted as `rejected.batch`; training goes on with the
-    good shard."""
+    """A shard answering garbage, a NaN batch, rows of another layout, more rows than asked for, a done of
+    0.5 or an action of -2: each reply is refused by the learner's feeder and counted as
+    `rejected.batch`; training goes on with the good shard."""
     cfg = make_cfg("learner.learning_starts=200", "learner.train_batch_size=32")
     spec, keys = run_spec(cfg), Keys(cfg.run_id)
     width = 2 * spec.obs_dim + spec.act_dim + 3
 
-    def batch(rows: int = 32, nan_at: int | None = None, obs_dim: int = spec.obs_dim) -> bytes:
+    def batch(rows: int = 32, at: tuple[int, int] | None = None, value: float = np.nan,
+              obs_dim: int = spec.obs_dim) -> bytes:  # fmt: skip
         block = np.zeros((rows, width), np.float32)
-        if nan_at is not None:
-            block[nan_at, 0] = np.nan
+        if at is not None:  # one value changed: (row, column)
+            block[at] = value
         good = SampleBatch(
             shard_id=1, indices=np.arange(rows), uids=np.arange(rows), weights=np.ones(rows, np.float32),
             source=np.zeros(rows, np.uint8), columns=PackedColumns(block, spec.obs_dim),
@@ -421,7 +422,15 @@ def test_bad_sample_replies_are_counted_and_the_learner_trains_on(make_cfg: Call
         body["b"]["columns"]["obs_dim"] = obs_dim  # a sender with another layout
         return msgpack.packb(body, use_bin_type=True)
 
-    bad = [b"\x00not msgpack", batch(nan_at=3), batch(obs_dim=spec.obs_dim + 1), batch(rows=40)]
+    half_done, action_out = batch(at=(5, width - 2), value=0.5), batch(at=(1, spec.obs_dim), value=-2.0)
+    bad = [
+        b"\x00not msgpack",
+        batch(at=(3, 0)),
+        batch(obs_dim=spec.obs_dim + 1),
+        batch(rows=40),
+        half_done,
+        action_out,
+    ]
     served: list[int] = []
 
     def answer(q: zenoh.Query) -> None:
@@ -435,8 +444,15 @@ def test_bad_sample_replies_are_counted_and_the_learner_trains_on(make_cfg: Call
         token = session.liveliness().declare_token(keys.alive("replay", "1"))
         learner = cluster.start(LearnerService(cfg, spec))
         try:
-            s = wait_stat(session, keys, "learner", "0",
-                          lambda d: d.get("rejected.batch", 0) >= 4 and d["updates"] >= 50, 30.0)  # fmt: skip
+            n_bad = len(bad)
+            s = wait_stat(
+                session,
+                keys,
+                "learner",
+                "0",
+                lambda d: d.get("rejected.batch", 0) >= n_bad and d["updates"] >= 50,
+                30.0,
+            )
             assert s["rejected"] == s["rejected.batch"] and s.get("errors.feed", 0) == 0, s
             assert s["rejected.batch"] <= len(served)
         finally:

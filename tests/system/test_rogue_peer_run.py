@@ -1,0 +1,132 @@
+"""`der run` reaches its success target while a rogue peer on its Zenoh network (security off, the loopback
+default) declares bogus shard tokens and answers the services' stats, weights, sample and pool queries
+with malformed replies; each attack is refused and counted by the service it aimed at (issue 8, part 1).
+The attacks one by one are in tests/integration/test_rogue_peer.py."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections import Counter
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+
+from shared.bus import open_session, payload_bytes
+from shared.config import load_config
+from shared.keys import Keys
+from shared.messages import EpisodeRecord, SampleBatch, Stats, StatsRequest, Weights, decode_message
+from shared.transitions import PackedColumns
+from tests.system.conftest import REPO, free_port, script, start, terminate
+
+pytestmark = pytest.mark.system
+
+OBS, ACT, WIDTH = 13, 6, 2 * 13 + 6 + 3
+TARGET = 0.8
+
+
+def _bad_replies() -> dict[str, list[bytes]]:
+    rng = np.random.default_rng(0)
+    rows = np.zeros((256, WIDTH), np.float32)
+    rows[:, WIDTH - 2] = 0.5  # done must be 0 or 1
+    batch = SampleBatch(
+        shard_id=1, indices=np.arange(256), uids=np.arange(256), weights=np.ones(256, np.float32),
+        source=np.zeros(256, np.uint8), columns=PackedColumns(rows, OBS),
+    ).encode()  # fmt: skip
+    episode = EpisodeRecord(
+        sender="rogue", incarnation="0123456789abcdef", seq=1, actor_id="x", worker=0, episode_id=1,
+        policy_version=1, seed=0, obs=rng.standard_normal((11, OBS)).astype(np.float32),
+        action=np.full((10, ACT), 4.0, np.float32), reward=np.zeros(10, np.float32), terminated=True,
+        truncated=False, success=True,
+    ).encode()  # fmt: skip
+    weights = Weights(
+        version=2**62, arrays={"x": np.zeros(3, np.float32)}, obs_count=1, obs_mean=np.zeros(OBS),
+        obs_m2=np.zeros(OBS), obs_clip=5.0,
+    ).encode()  # fmt: skip
+    return {
+        "stats": [b"\xc1", Stats(role="replay", instance="0", data={"shard": {"size": -7}}).encode()],
+        "weights": [b"\xc1", weights],
+        "sample": [b"\xc1", batch],
+        "episodes": [b"\xc1", episode],
+    }
+
+
+def _answer(payloads: list[bytes], served: Counter, name: str) -> Any:
+    def answer(q: zenoh.Query) -> None:
+        q.reply(q.key_expr, payloads[served[name] % len(payloads)])
+        served[name] += 1
+        q.drop()
+
+    return answer
+
+
+def _stats(session: zenoh.Session, keys: Keys, role: str, instance: str) -> dict[str, Any]:
+    """A service's own stats reply (the rogue's are on other keys), or {}."""
+    for r in session.get(keys.stats(role, instance), payload=StatsRequest().encode(), timeout=2.0):
+        if r.ok is not None:
+            try:
+                msg = decode_message(payload_bytes(r.ok), (Stats,))
+            except ValueError:
+                continue
+            if msg.role == role and msg.instance == instance and "uptime_s" in msg.data:  # not the rogue's
+                return msg.data
+    return {}
+
+
+def test_der_run_reaches_its_target_while_a_rogue_peer_attacks(tmp_path) -> None:
+    port, run_id = free_port(), f"rogue{os.getpid()}"
+    hub = f"tcp/127.0.0.1:{port}"
+    run = start([
+        script("der"), "run", str(REPO / "configs" / "point-insertion.yaml"), "--out", str(tmp_path),
+        "--set", f"bus.hub={hub}", "--set", f"run_id={run_id}", "--set", f"stop.success_rate={TARGET}",
+        "--set", "stop.time_s=420",
+    ], tmp_path / "run.log")  # fmt: skip
+    time.sleep(3.0)  # `der run` takes the hub; the rogue connects to it
+    cfg = load_config(None, [f"run_id={run_id}", f"bus.hub={hub}"])
+    keys = Keys(run_id)
+    session = open_session(cfg.bus)
+    served: Counter[str] = Counter()
+    bad = _bad_replies()
+    entities: list[Any] = [
+        session.liveliness().declare_token(f"{keys.base}/alive/replay/{b}") for b in ("evil", "9", "01")
+    ]
+    entities += [
+        session.declare_queryable(keys.stats("replay", "0"), _answer(bad["stats"], served, "stats")),
+        session.declare_queryable(keys.weights, _answer(bad["weights"], served, "weights")),
+        session.declare_queryable(keys.shard_sample(1), _answer(bad["sample"], served, "sample")),
+        session.declare_queryable(keys.pool_sample, _answer(bad["episodes"], served, "episodes")),
+    ]
+    seen: dict[str, Counter[str]] = {who: Counter() for who in ("replay/0", "replay/1", "0.w0", "0.w1")}
+    try:
+        deadline = time.monotonic() + 480
+        while run.poll() is None and time.monotonic() < deadline:
+            for who in seen:  # the services' counters, the highest seen (they end with the run)
+                role, inst = ("worker", who) if ".w" in who else who.split("/")
+                for k, v in _stats(session, keys, role, inst).items():
+                    if isinstance(v, int) and (k.startswith("rejected") or k in ("acked", "sent")):
+                        seen[who][k] = max(seen[who][k], v)
+            time.sleep(2.0)
+        code = run.poll()
+        if code is None:
+            code, _ = terminate(run)
+    finally:
+        for e in entities:
+            e.undeclare()
+        session.close()
+        terminate(run)
+    log = (tmp_path / "run.log").read_text(errors="replace")
+    assert code == 0, log[-4000:]
+    run_dir = next(d for d in tmp_path.iterdir() if d.is_dir())
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["best_success_rate"] >= TARGET and summary["reason"].startswith("success_rate"), summary
+    counters = summary["counters"]
+    assert counters.get("rejected.stats_reply", 0) > 0 and counters.get("rejected.batch", 0) > 0, counters
+    assert not any(k.startswith("errors.") for k in counters), counters
+    assert all(served[name] > 0 for name in bad), served  # every attack was tried
+    assert max(seen[s]["rejected.pool_reply"] for s in ("replay/0", "replay/1")) > 0, seen
+    assert max(seen[w]["rejected.weights"] for w in ("0.w0", "0.w1")) > 0, seen
+    assert min(seen[w]["rejected_liveliness"] for w in ("0.w0", "0.w1")) >= 3, seen
+    assert "Traceback" not in log, log[-4000:]
