@@ -232,6 +232,9 @@ class AckedSender:
     one. A resend goes to the same destination while `rekey(old_key)` says it is still there; only a
     destination that has gone gets the message moved elsewhere. Should a moved message still be acked
     by both (the first receiver was slow, not gone), the second ack is counted as `duplicate_stores`.
+    Acks come from the network: an ack, deferral or rejection of a pending message counts only when it
+    names a service the message was sent to (`Keys.receiver_of` of its key, or of a key it was sent to
+    before a move); any other is counted in `bad_acks` and changes nothing.
 
     Not thread-safe except for the ack callback, which only enqueues.
     """
@@ -250,6 +253,7 @@ class AckedSender:
         incarnation: str | None = None,
     ):
         self._session = session
+        self._keys = keys
         self.sender_id = sender_id
         self.incarnation = incarnation or new_incarnation()
         self._timeout_s = timeout_s
@@ -258,7 +262,7 @@ class AckedSender:
         self._pubs: dict[str, zenoh.Publisher] = {}
         # Acks as they arrive (the callback only enqueues into a C queue; poll drains it).
         self._acks: queue.SimpleQueue[bytes] = queue.SimpleQueue()
-        # seq -> [payload, key, sent_at, attempts, rekey, moved]
+        # seq -> [payload, key, sent_at, attempts, rekey, moved, receivers it was sent to before a move]
         self._pending: OrderedDict[int, list[Any]] = OrderedDict()
         self._moved_acked: OrderedDict[int, str] = OrderedDict()
         self._seq = 0
@@ -298,7 +302,7 @@ class AckedSender:
     ) -> None:
         """Send now; for a resend, `rekey(key)` returns where it goes (the same key while that receiver
         is alive, another live one when it is gone, None: keep the key)."""
-        self._pending[seq] = [payload, key, time.monotonic(), 1, rekey, False]
+        self._pending[seq] = [payload, key, time.monotonic(), 1, rekey, False, ()]
         self._put(key, payload)
         self.counts["sent"] += 1
 
@@ -306,10 +310,21 @@ class AckedSender:
     def in_flight(self) -> int:
         return len(self._pending)
 
+    def _from_its_receiver(self, entry: list[Any], receiver: str) -> bool:
+        """An ack about a pending message counts only from a service it was sent to: acks come from the
+        network, and an ack (or a rejection) from anyone else would end its resends unstored."""
+        expected = self._keys.receiver_of(entry[1])
+        return expected is None or receiver == expected or receiver in entry[6]
+
     def _on_ack(self, ack: Ack) -> None:
+        pending = self._pending
         for seq in ack.accepted:
-            entry = self._pending.pop(seq, None)
+            entry = pending.get(seq)
+            if entry is not None and not self._from_its_receiver(entry, ack.receiver):
+                self.counts["bad_acks"] += 1
+                continue
             if entry is not None:
+                del pending[seq]
                 self.counts["acked"] += 1
                 if entry[5]:
                     self._moved_acked[seq] = ack.receiver
@@ -323,13 +338,16 @@ class AckedSender:
             # The receiver is rate-limited: resend these after retry_after_ms, without spending an attempt.
             resend_at = time.monotonic() + ack.retry_after_ms / 1000.0 - self._timeout_s
             for seq in ack.deferred:
-                entry = self._pending.get(seq)
-                if entry is not None:
+                entry = pending.get(seq)
+                if entry is not None and self._from_its_receiver(entry, ack.receiver):
                     entry[2] = resend_at
                     self._pending.move_to_end(seq)
                     self.counts["deferred"] += 1
         for seq, reason in ack.rejected:
-            if self._pending.pop(seq, None) is not None:
+            entry = pending.get(seq)
+            if entry is not None and not self._from_its_receiver(entry, ack.receiver):
+                self.counts["bad_acks"] += 1
+            elif pending.pop(seq, None) is not None:
                 self.counts["rejected"] += 1
                 log.warning("%s: message %d rejected by %s: %s", self.sender_id, seq, ack.receiver, reason)
 
@@ -355,7 +373,7 @@ class AckedSender:
         now = time.monotonic()
         while pending:
             seq, entry = next(iter(pending.items()))  # the oldest: ordered by send time (deferred at the end)
-            payload, key, sent_at, attempts, rekey, moved = entry
+            payload, key, sent_at, attempts, rekey, moved, before = entry
             if now - sent_at < self._timeout_s:
                 break
             del pending[seq]
@@ -364,10 +382,11 @@ class AckedSender:
                 log.warning("%s: message %d dropped after %d attempts", self.sender_id, seq, attempts)
                 continue
             new_key = (rekey(key) if rekey else None) or key
-            if new_key != key:
+            if new_key != key:  # the old receiver may still ack it late: it was sent there
                 moved = True
                 self.counts["moved"] += 1
-            pending[seq] = [payload, new_key, now, attempts + 1, rekey, moved]
+                before = (*before, self._keys.receiver_of(key) or "")
+            pending[seq] = [payload, new_key, now, attempts + 1, rekey, moved, before]
             self._put(new_key, payload)
             self.counts["resent"] += 1
 

@@ -39,6 +39,17 @@ class Keys:
     def shard_sample(self, shard_id: int) -> str:
         return f"{self.base}/replay/{shard_id}/sample"
 
+    def receiver_of(self, key: str) -> str | None:
+        """The service an acknowledged message sent on `key` is acked by ("replay/<k>", "pool/0"), as its
+        acks name it; None for a key that is no insert key of this run."""
+        if key == self.pool_episodes:
+            return "pool/0"
+        prefix = f"{self.base}/replay/"
+        if key.startswith(prefix) and key.endswith("/insert"):
+            shard = key[len(prefix) : -len("/insert")]
+            return f"replay/{shard}" if _INDEX.match(shard) else None
+        return None
+
     # success pool
     @property
     def pool_episodes(self) -> str:
