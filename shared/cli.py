@@ -275,8 +275,10 @@ def _train(cfg: RunConfig, args: argparse.Namespace, findings: list[str]) -> int
         print(f"error: bus: cannot open the Zenoh session: {e}", file=sys.stderr)
         return 1
     rows: list[dict[str, Any]] = []
-    done: list[Done] = []
+    done: list[Done] = []  # a Done the learner sent (genuine_done), the first one
+    heard: list[Done] = []  # every Done heard, checked on the main thread
     changed = threading.Event()
+    started_wall = time.time()
 
     def on_progress(sample: Any) -> None:
         try:
@@ -287,10 +289,26 @@ def _train(cfg: RunConfig, args: argparse.Namespace, findings: list[str]) -> int
 
     def on_done(sample: Any) -> None:
         try:
-            done.append(decode_message(payload_bytes(sample), (Done,)))
+            heard.append(decode_message(payload_bytes(sample), (Done,)))
             changed.set()
         except ValueError:
             pass
+
+    rejected_done = 0
+
+    def check_done() -> None:
+        nonlocal rejected_done
+        while heard:
+            msg = heard.pop(0)
+            if genuine_done(cfg, msg, started_wall):
+                done.append(msg)
+            else:
+                rejected_done += 1
+                why = "no summary.json of this run with that reason"
+                print(
+                    f"warning: ignored a Done ({msg.reason[:80]!r}) the learner did not send: {why}",
+                    file=sys.stderr,
+                )
 
     subs: list[Any] = [
         session.declare_subscriber(keys.progress, on_progress),
@@ -321,6 +339,9 @@ def _train(cfg: RunConfig, args: argparse.Namespace, findings: list[str]) -> int
         while not done and not stop_requested.is_set():
             changed.wait(0.25)
             changed.clear()
+            check_done()
+            if done:
+                break
             while shown < len(rows):
                 print(_progress_line(rows[shown]), flush=True)
                 shown += 1
@@ -356,10 +377,30 @@ def _train(cfg: RunConfig, args: argparse.Namespace, findings: list[str]) -> int
     while shown < len(rows):
         print(_progress_line(rows[shown]))
         shown += 1
+    if rejected_done:
+        print(
+            f"note: ignored {rejected_done} Done message(s) this run's learner did not send", file=sys.stderr
+        )
     if failed and not (cfg.run_dir / "summary.json").is_file():
         return 1
     code = _print_summary(cfg, interrupted)
     return 1 if failed else code
+
+
+def genuine_done(cfg: RunConfig, msg: Any, started_wall: float) -> bool:
+    """True when a Done message is the learner's: it names this run's directory, and the learner wrote
+    that directory's summary.json, with the same reason, since `der run` started (it writes the summary
+    before it publishes Done). Anyone on the network can publish a Done; only the learner writes here."""
+    if msg.run_dir != str(cfg.run_dir):
+        return False
+    path = cfg.run_dir / "summary.json"
+    try:
+        if path.stat().st_mtime < started_wall - 1.0:  # a summary of an earlier life (a resumed run)
+            return False
+        summary = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(summary, dict) and summary.get("reason") == msg.reason
 
 
 def _print_summary(cfg: RunConfig, interrupted: bool) -> int:
