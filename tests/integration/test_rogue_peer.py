@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import threading
+import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -23,7 +24,7 @@ from services.replay.service import ReplayService
 from shared.bus import AckedSender, LiveSet
 from shared.config import RunConfig
 from shared.keys import Keys
-from shared.messages import EpisodeRecord, ExperienceFragment, Stats, Weights
+from shared.messages import Ack, EpisodeRecord, ExperienceFragment, Stats, Weights
 from shared.nets import Actor, actor_state_to_bytes_dict
 from shared.spec import run_spec
 from tests.integration.conftest import (
@@ -302,3 +303,45 @@ def test_der_status_lists_only_what_der_declares_and_survives_bad_stats(
             liar.undeclare()
             for t in tokens:
                 t.undeclare()
+
+
+def test_acks_from_a_service_a_message_was_not_sent_to_are_refused(
+    make_cfg: Callable[..., RunConfig],
+) -> None:
+    """A peer acknowledging (or rejecting, or deferring) a worker's pending fragments in the name of a
+    service they were not sent to: nothing changes (counted in `bad_acks`), the fragments are resent
+    until their shard starts, and then every one is stored and acked. (An ack in the right service's
+    name still passes with security off: that takes authenticated peers, issue 8 part 3.)"""
+    cfg = make_cfg()
+    spec, keys = run_spec(cfg), Keys(cfg.run_id)
+    with client_session(cfg) as session:
+        sender = AckedSender(session, "a.w0", keys, timeout_s=0.3, max_unacked=64, max_attempts=100)
+        rogue = session.declare_publisher(keys.ack("a.w0", sender.incarnation))
+        try:
+            seqs = [sender.next_seq() for _ in range(5)]
+            for seq in seqs:
+                frag = ExperienceFragment(sender="a.w0", incarnation=sender.incarnation, seq=seq, worker=0,
+                                          policy_version=0, columns=fragment_columns(10))  # fmt: skip
+                sender.send(seq, frag.encode(), keys.shard_insert(0))  # no shard 0 yet
+            fakes = []
+            for receiver in ("replay/1", "pool/0", "learner/0"):
+                fakes.append(Ack(receiver=receiver, incarnation=sender.incarnation, accepted=seqs).encode())
+                fakes.append(Ack(receiver=receiver, incarnation=sender.incarnation, accepted=[],
+                                 rejected=[(s, "no") for s in seqs]).encode())  # fmt: skip
+
+            def fake_and_count() -> bool:  # again until they arrive: a first put can be lost (zenoh#495)
+                for f in fakes:
+                    rogue.put(f)
+                time.sleep(0.05)
+                sender.poll()
+                return sender.counts["bad_acks"] >= 30
+
+            wait_for(fake_and_count, 10.0, what="the fake acks")
+            assert sender.in_flight == 5 and sender.counts["acked"] == sender.counts["rejected"] == 0
+            with running(session, cfg, [ReplayService(cfg, spec, 0)]):
+                assert sender.flush(15.0), sender.counts
+                assert stats(session, keys, "replay", "0")["senders"][f"a.w0/{sender.incarnation}"] == 5
+            assert sender.counts["acked"] == 5 and sender.counts["dropped"] == 0, sender.counts
+        finally:
+            rogue.undeclare()
+            sender.close()

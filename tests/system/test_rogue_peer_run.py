@@ -1,6 +1,7 @@
 """`der run` reaches its success target while a rogue peer on its Zenoh network (security off, the loopback
-default) declares bogus shard tokens and answers the services' stats, weights, sample and pool queries
-with malformed replies; each attack is refused and counted by the service it aimed at (issue 8, part 1).
+default) declares bogus shard tokens, answers the services' stats, weights, sample and pool queries
+with malformed replies and publishes fake Done messages; each attack is refused and counted by the
+service it aimed at (issue 8, part 1).
 The attacks one by one are in tests/integration/test_rogue_peer.py."""
 
 from __future__ import annotations
@@ -15,10 +16,10 @@ import numpy as np
 import pytest
 import zenoh
 
-from shared.bus import open_session, payload_bytes
+from shared.bus import blocking_publisher, open_session, payload_bytes
 from shared.config import load_config
 from shared.keys import Keys
-from shared.messages import EpisodeRecord, SampleBatch, Stats, StatsRequest, Weights, decode_message
+from shared.messages import Done, EpisodeRecord, SampleBatch, Stats, StatsRequest, Weights, decode_message
 from shared.transitions import PackedColumns
 from tests.system.conftest import REPO, free_port, script, start, terminate
 
@@ -85,7 +86,7 @@ def test_der_run_reaches_its_target_while_a_rogue_peer_attacks(tmp_path) -> None
         "--set", "stop.time_s=420",
     ], tmp_path / "run.log")  # fmt: skip
     time.sleep(3.0)  # `der run` takes the hub; the rogue connects to it
-    cfg = load_config(None, [f"run_id={run_id}", f"bus.hub={hub}"])
+    cfg = load_config(None, [f"run_id={run_id}", f"bus.hub={hub}", f"out_dir={tmp_path}"])
     keys = Keys(run_id)
     session = open_session(cfg.bus)
     served: Counter[str] = Counter()
@@ -99,6 +100,10 @@ def test_der_run_reaches_its_target_while_a_rogue_peer_attacks(tmp_path) -> None
         session.declare_queryable(keys.shard_sample(1), _answer(bad["sample"], served, "sample")),
         session.declare_queryable(keys.pool_sample, _answer(bad["episodes"], served, "episodes")),
     ]
+    done_pub = blocking_publisher(session, keys.done)  # fake Done: `der run` must not stop on one
+    fake_done = [Done(reason=f"success_rate 1.0 >= {TARGET}", run_dir=str(cfg.run_dir)).encode(),
+                 Done(reason="stopped", run_dir="/elsewhere").encode()]  # fmt: skip
+    entities.append(done_pub)
     seen: dict[str, Counter[str]] = {who: Counter() for who in ("replay/0", "replay/1", "0.w0", "0.w1")}
     try:
         deadline = time.monotonic() + 480
@@ -108,6 +113,9 @@ def test_der_run_reaches_its_target_while_a_rogue_peer_attacks(tmp_path) -> None
                 for k, v in _stats(session, keys, role, inst).items():
                     if isinstance(v, int) and (k.startswith("rejected") or k in ("acked", "sent")):
                         seen[who][k] = max(seen[who][k], v)
+            for d in fake_done:
+                done_pub.put(d)
+            served["done"] += 1
             time.sleep(2.0)
         code = run.poll()
         if code is None:
@@ -130,3 +138,4 @@ def test_der_run_reaches_its_target_while_a_rogue_peer_attacks(tmp_path) -> None
     assert max(seen[w]["rejected.weights"] for w in ("0.w0", "0.w1")) > 0, seen
     assert min(seen[w]["rejected_liveliness"] for w in ("0.w0", "0.w1")) >= 3, seen
     assert "Traceback" not in log, log[-4000:]
+    assert served["done"] >= 3 and "the learner did not send" in log, log[-4000:]

@@ -261,3 +261,38 @@ def test_bad_weights_are_refused_naming_the_field(over: dict, field: str) -> Non
     decode_message(_weights(), (Weights,), SPEC)
     with pytest.raises(WireError, match=field):
         decode_message(_weights(**over), (Weights,), SPEC)
+
+
+# ---- Done: der run stops only on its learner's -----------------------------------------------------
+def test_der_run_takes_only_the_done_its_learner_wrote_a_summary_for(tmp_path) -> None:
+    import json
+    import os
+    import time
+
+    from shared.cli import genuine_done
+    from shared.messages import Done
+
+    cfg = load_config(None, ["run_id=r1", f"out_dir={tmp_path}"])
+    started = time.time()
+    real = Done(reason="success_rate 0.95 >= 0.9", run_dir=str(cfg.run_dir))
+    assert not genuine_done(cfg, real, started)  # no summary yet: nobody finished
+    cfg.run_dir.mkdir(parents=True)
+    summary = cfg.run_dir / "summary.json"
+    summary.write_text(json.dumps({"reason": real.reason}))
+    assert genuine_done(cfg, real, started)
+    assert not genuine_done(cfg, Done(reason="time budget", run_dir=str(cfg.run_dir)), started)
+    assert not genuine_done(cfg, Done(reason=real.reason, run_dir=str(tmp_path / "elsewhere")), started)
+    os.utime(summary, (started - 3600, started - 3600))  # the summary of an earlier life (a resumed run)
+    assert not genuine_done(cfg, real, started)
+    summary.write_text("{not json")
+    assert not genuine_done(cfg, real, started)
+
+
+@pytest.mark.parametrize(
+    ("key", "receiver"),
+    [("der/r1/replay/0/insert", "replay/0"), ("der/r1/replay/12/insert", "replay/12"),
+     ("der/r1/pool/episodes", "pool/0"), ("der/r1/replay/01/insert", None), ("der/r2/replay/0/insert", None),
+     ("der/r1/replay/0/sample", None), ("elsewhere", None)],
+)  # fmt: skip
+def test_the_receiver_an_insert_key_is_acked_by(key: str, receiver) -> None:
+    assert KEYS.receiver_of(key) == receiver
