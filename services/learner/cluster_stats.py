@@ -30,13 +30,9 @@ class _View(BaseModel):
     model_config = ConfigDict(extra="ignore", frozen=True, strict=True)
 
 
-class ZoneView(_View):
-    human_demo: Count = 0
-    pool_demo: Count = 0
-    agent: Count = 0
+class PerSourceView(_View):
+    """A count per transition source (shared.transitions.SOURCE_NAMES)."""
 
-
-class InsertedView(_View):
     agent: Count = 0
     human_demo: Count = 0
     pool_demo: Count = 0
@@ -50,8 +46,8 @@ class ShardView(_View):
     zone_size: Count = 0
     zone_capacity: Count = 0
     zone_pinned: Count = 0
-    zone_by_source: ZoneView = ZoneView()
-    inserted: InsertedView = InsertedView()
+    zone_by_source: PerSourceView = PerSourceView()
+    inserted: PerSourceView = PerSourceView()
     inserted_total: Count = 0
     human_episodes_dropped: Count = 0
     refreshes: Count = 0

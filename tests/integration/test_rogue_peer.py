@@ -24,9 +24,10 @@ from services.replay.service import ReplayService
 from shared.bus import AckedSender, LiveSet
 from shared.config import RunConfig
 from shared.keys import Keys
-from shared.messages import Ack, EpisodeRecord, ExperienceFragment, Stats, Weights
+from shared.messages import Ack, ExperienceFragment, Stats, Weights
 from shared.nets import Actor, actor_state_to_bytes_dict
 from shared.spec import run_spec
+from tests.factories import episode_record
 from tests.integration.conftest import (
     alive,
     client_session,
@@ -226,18 +227,6 @@ def test_bad_weights_replies_are_refused_and_the_worker_keeps_the_learners(
             liar.undeclare()
 
 
-def _episode(**over: Any) -> bytes:
-    rng = np.random.default_rng(0)
-    fields: dict[str, Any] = dict(
-        sender="rogue", incarnation="0123456789abcdef", seq=1, actor_id="x", worker=0, episode_id=1,
-        policy_version=1, seed=0, obs=rng.standard_normal((11, 13)).astype(np.float32),
-        action=rng.uniform(-1, 1, (10, 6)).astype(np.float32), reward=np.zeros(10, np.float32),
-        terminated=True, truncated=False, success=True,
-    )  # fmt: skip
-    fields.update(over)
-    return EpisodeRecord(**fields).encode()
-
-
 def test_bad_episode_replies_are_refused_and_the_shard_keeps_serving(
     make_cfg: Callable[..., RunConfig],
 ) -> None:
@@ -250,9 +239,9 @@ def test_bad_episode_replies_are_refused_and_the_shard_keeps_serving(
     nan_reward[3] = np.nan
     bad = [
         b"\xc1",
-        _episode(action=np.full((10, 6), 3.0, np.float32)),
-        _episode(obs=np.zeros((11, 12), np.float32)),
-        _episode(reward=nan_reward),
+        episode_record(action=np.full((10, 6), 3.0, np.float32)),
+        episode_record(obs=np.zeros((11, 12), np.float32)),
+        episode_record(reward=nan_reward),
         msgpack.packb({"v": 3, "k": "episode", "b": {"obs": 1}}, use_bin_type=True),
     ]
     with client_session(cfg) as session, running(session, cfg, [ReplayService(cfg, spec, 0)]):

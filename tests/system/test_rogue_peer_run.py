@@ -19,8 +19,9 @@ import zenoh
 from shared.bus import blocking_publisher, open_session, payload_bytes
 from shared.config import load_config
 from shared.keys import Keys
-from shared.messages import Done, EpisodeRecord, SampleBatch, Stats, StatsRequest, Weights, decode_message
+from shared.messages import Done, SampleBatch, Stats, StatsRequest, Weights, decode_message
 from shared.transitions import PackedColumns
+from tests.factories import episode_record
 from tests.system.conftest import REPO, free_port, script, start, terminate
 
 pytestmark = pytest.mark.system
@@ -30,19 +31,13 @@ TARGET = 0.8
 
 
 def _bad_replies() -> dict[str, list[bytes]]:
-    rng = np.random.default_rng(0)
     rows = np.zeros((256, WIDTH), np.float32)
     rows[:, WIDTH - 2] = 0.5  # done must be 0 or 1
     batch = SampleBatch(
         shard_id=1, indices=np.arange(256), uids=np.arange(256), weights=np.ones(256, np.float32),
         source=np.zeros(256, np.uint8), columns=PackedColumns(rows, OBS),
     ).encode()  # fmt: skip
-    episode = EpisodeRecord(
-        sender="rogue", incarnation="0123456789abcdef", seq=1, actor_id="x", worker=0, episode_id=1,
-        policy_version=1, seed=0, obs=rng.standard_normal((11, OBS)).astype(np.float32),
-        action=np.full((10, ACT), 4.0, np.float32), reward=np.zeros(10, np.float32), terminated=True,
-        truncated=False, success=True,
-    ).encode()  # fmt: skip
+    episode = episode_record(sender="rogue", action=np.full((10, ACT), 4.0, np.float32))
     weights = Weights(
         version=2**62, arrays={"x": np.zeros(3, np.float32)}, obs_count=1, obs_mean=np.zeros(OBS),
         obs_m2=np.zeros(OBS), obs_clip=5.0,

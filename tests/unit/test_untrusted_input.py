@@ -23,6 +23,7 @@ from shared.messages import (
 )
 from shared.transitions import pack_columns, random_columns
 from shared.wire import WireError
+from tests.factories import episode_record
 
 pytestmark = pytest.mark.unit
 SPEC = RunSpec(obs_dim=13, act_dim=6, max_fragment_rows=200, max_sample_batch=1024, max_episode_steps=500)
@@ -198,24 +199,12 @@ def test_a_sample_batch_with_a_value_out_of_range_is_refused(change: dict, colum
         decode_sample_reply(batch, SPEC)
 
 
-def _episode(**over) -> bytes:
-    rng = np.random.default_rng(4)
-    fields = dict(
-        sender="a.w0", incarnation="0123456789abcdef", seq=0, actor_id="a", worker=0, episode_id=1,
-        policy_version=3, seed=1, obs=rng.standard_normal((6, 13)).astype(np.float32),
-        action=rng.uniform(-1, 1, (5, 6)).astype(np.float32), reward=np.zeros(5, np.float32),
-        terminated=True, truncated=False, success=True,
-    )  # fmt: skip
-    fields.update(over)
-    return EpisodeRecord(**fields).encode()
-
-
 def test_an_episode_with_an_action_out_of_range_is_refused() -> None:
-    decode_message(_episode(), (EpisodeRecord,), SPEC)
+    decode_message(episode_record(steps=5), (EpisodeRecord,), SPEC)
     action = np.zeros((5, 6), np.float32)
     action[4, 2] = 3.0
     with pytest.raises(WireError, match="episode.action"):
-        decode_message(_episode(action=action), (EpisodeRecord,), SPEC)
+        decode_message(episode_record(steps=5, action=action), (EpisodeRecord,), SPEC)
 
 
 def _metrics(**over) -> bytes:
