@@ -566,8 +566,7 @@ class LiveSet:
         self._accept = accept
         self._members: set[str] = set()
         self._lock = threading.Lock()
-        self.rejected = 0
-        self.last_rejected = ""  # the newest refused key (shortened), for the logs and stats
+        self.rejected = 0  # liveliness events (PUT or DELETE) of refused keys
         self._sub = session.liveliness().declare_subscriber(
             keys.alive_role(role), self._on_change, history=True
         )
@@ -578,8 +577,7 @@ class LiveSet:
         return cls(session, keys, "replay", accept=lambda inst: shard_index(inst, num_shards) is not None)
 
     def _on_change(self, sample: Any) -> None:
-        key = str(sample.key_expr)
-        parsed = self._keys.parse_alive(key)
+        parsed = self._keys.parse_alive(str(sample.key_expr))
         if (
             parsed is None
             or parsed[0] != self._role
@@ -587,7 +585,6 @@ class LiveSet:
         ):
             with self._lock:
                 self.rejected += 1
-                self.last_rejected = key[:200]
             return
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
