@@ -262,9 +262,10 @@ class AckedSender:
         self._pubs: dict[str, zenoh.Publisher] = {}
         # Acks as they arrive (the callback only enqueues into a C queue; poll drains it).
         self._acks: queue.SimpleQueue[bytes] = queue.SimpleQueue()
-        # seq -> [payload, key, sent_at, attempts, rekey, moved, receivers it was sent to before a move]
+        # seq -> [payload, key, sent_at, attempts, rekey, moved, receivers it was sent to (None: any)]
         self._pending: OrderedDict[int, list[Any]] = OrderedDict()
         self._moved_acked: OrderedDict[int, str] = OrderedDict()
+        self._receivers: dict[str, str | None] = {}  # key -> the service that acks what is sent on it
         self._seq = 0
         self.counts = {
             "sent": 0, "acked": 0, "rejected": 0, "resent": 0, "moved": 0, "deferred": 0, "dropped": 0,
@@ -302,7 +303,7 @@ class AckedSender:
     ) -> None:
         """Send now; for a resend, `rekey(key)` returns where it goes (the same key while that receiver
         is alive, another live one when it is gone, None: keep the key)."""
-        self._pending[seq] = [payload, key, time.monotonic(), 1, rekey, False, ()]
+        self._pending[seq] = [payload, key, time.monotonic(), 1, rekey, False, (self._receiver(key),)]
         self._put(key, payload)
         self.counts["sent"] += 1
 
@@ -310,11 +311,19 @@ class AckedSender:
     def in_flight(self) -> int:
         return len(self._pending)
 
-    def _from_its_receiver(self, entry: list[Any], receiver: str) -> bool:
+    def _receiver(self, key: str) -> str | None:
+        """The service that acks messages sent on `key` (Keys.receiver_of, once per key); None: any."""
+        try:
+            return self._receivers[key]
+        except KeyError:
+            r = self._receivers[key] = self._keys.receiver_of(key)
+            return r
+
+    @staticmethod
+    def _from_its_receiver(entry: list[Any], receiver: str) -> bool:
         """An ack about a pending message counts only from a service it was sent to: acks come from the
         network, and an ack (or a rejection) from anyone else would end its resends unstored."""
-        expected = self._keys.receiver_of(entry[1])
-        return expected is None or receiver == expected or receiver in entry[6]
+        return receiver in entry[6] or None in entry[6]
 
     def _on_ack(self, ack: Ack) -> None:
         pending = self._pending
@@ -373,7 +382,7 @@ class AckedSender:
         now = time.monotonic()
         while pending:
             seq, entry = next(iter(pending.items()))  # the oldest: ordered by send time (deferred at the end)
-            payload, key, sent_at, attempts, rekey, moved, before = entry
+            payload, key, sent_at, attempts, rekey, moved, receivers = entry
             if now - sent_at < self._timeout_s:
                 break
             del pending[seq]
@@ -385,8 +394,8 @@ class AckedSender:
             if new_key != key:  # the old receiver may still ack it late: it was sent there
                 moved = True
                 self.counts["moved"] += 1
-                before = (*before, self._keys.receiver_of(key) or "")
-            pending[seq] = [payload, new_key, now, attempts + 1, rekey, moved, before]
+                receivers = (*receivers, self._receiver(new_key))
+            pending[seq] = [payload, new_key, now, attempts + 1, rekey, moved, receivers]
             self._put(new_key, payload)
             self.counts["resent"] += 1
 
