@@ -350,6 +350,7 @@ class AckedSender:
                 entry = pending.get(seq)
                 if entry is not None and self._from_its_receiver(entry, ack.receiver):
                     entry[2] = resend_at
+                    entry[3] = max(entry[3] - 1, 0)  # the resend it brings spends no attempt
                     self._pending.move_to_end(seq)
                     self.counts["deferred"] += 1
         for seq, reason in ack.rejected:

@@ -488,7 +488,8 @@ def test_rate_control_defers_inserts_until_the_learner_samples(make_cfg: Callabl
     spec = run_spec(cfg)
     keys = Keys(cfg.run_id)
     with client_session(cfg) as session, running(session, cfg, [ReplayService(cfg, spec, 0)]):
-        sender = AckedSender(session, "fast", keys, timeout_s=1.0, max_unacked=64, max_attempts=5)
+        # Two attempts only: a deferral must not spend one (each insert here is deferred several times).
+        sender = AckedSender(session, "fast", keys, timeout_s=1.0, max_unacked=64, max_attempts=2)
         try:
             for _ in range(20):  # 1,000 rows: far beyond min_size 100 + tolerance 300
                 seq = sender.next_seq()
