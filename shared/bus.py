@@ -23,12 +23,20 @@ import zenoh
 from shared.config import BusConfig
 from shared.keys import shard_index
 from shared.messages import Ack, decode_message
+from shared.security import SecurityError, diagnose, secure_endpoint, session_inserts
 
 log = logging.getLogger("der.bus")
 _session_pid: int | None = None
 
 
-def zenoh_config(bus: BusConfig, listen: list[str], connect: list[str]) -> zenoh.Config:
+def zenoh_config(
+    bus: BusConfig, listen: list[str], connect: list[str], role: str = "observer", run_id: str = ""
+) -> zenoh.Config:
+    """The session config of a service of `role` in run `run_id` (the role picks its certificate and its
+    access-control identity when bus.security is on; shared.security)."""
+    tls = bus.security.tls
+    listen = [secure_endpoint(e, tls) for e in listen]
+    connect = [secure_endpoint(e, tls) for e in connect]
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(bus.mode))
     if bus.mode == "peer":
@@ -46,6 +54,8 @@ def zenoh_config(bus: BusConfig, listen: list[str], connect: list[str]) -> zenoh
     size_filter = {"id": "der-max-payload", "flows": ["ingress"], "messages": ["put", "query", "reply"],
                    "key_exprs": ["**"], "size_limit": limit}  # fmt: skip
     c.insert_json5("low_pass_filter", json.dumps([size_filter]))
+    for path, value in session_inserts(bus, role, run_id):
+        c.insert_json5(path, value)
     return c
 
 
@@ -64,8 +74,12 @@ def _fallback_listen(hub: str) -> str:
     return f"{proto}/{host}:0"
 
 
-def open_session(bus: BusConfig) -> zenoh.Session:
-    """Open a session; the first process on a host takes the hub endpoint, the others connect to it."""
+def open_session(bus: BusConfig, role: str = "observer", run_id: str = "") -> zenoh.Session:
+    """Open a session; the first process on a host takes the hub endpoint, the others connect to it.
+
+    With bus.security on, a session that cannot connect with its credentials raises SecurityError with
+    the reason (refused certificate, wrong password, nobody listening), never runs unconnected.
+    """
     global _session_pid
     if _session_pid is not None and _session_pid != os.getpid():
         # Module state survived into a forked child whose parent had a session (ZENOH.md: fork is broken).
@@ -75,7 +89,7 @@ def open_session(bus: BusConfig) -> zenoh.Session:
     if bus.hub and bus.mode == "peer":
         try:
             # The hub holder only listens: connecting to its own endpoint is refused (CONNECTION_TO_SELF).
-            session = zenoh.open(zenoh_config(bus, [bus.hub, *listen], connect))
+            session = _open(bus, [bus.hub, *listen], connect, role, run_id)
             _session_pid = os.getpid()
             return session
         except zenoh.ZError as e:
@@ -86,9 +100,22 @@ def open_session(bus: BusConfig) -> zenoh.Session:
         connect = [bus.hub, *connect]
     elif bus.mode == "peer" and not listen:
         listen = ["tcp/127.0.0.1:0"]
-    session = zenoh.open(zenoh_config(bus, listen, connect))
+    session = _open(bus, listen, connect, role, run_id)
     _session_pid = os.getpid()
     return session
+
+
+def _open(bus: BusConfig, listen: list[str], connect: list[str], role: str, run_id: str) -> zenoh.Session:
+    secured = bus.security.tls or bool(bus.security.usrpwd_file)
+    try:
+        return zenoh.open(zenoh_config(bus, listen, connect, role, run_id))
+    except zenoh.ZError as e:
+        if not secured or "in use" in str(e) or not connect:
+            raise
+        endpoint = secure_endpoint(connect[0], bus.security.tls)
+        raise SecurityError(
+            f"the {role} session could not connect with its credentials: {diagnose(endpoint, bus, role)}"
+        ) from None
 
 
 def payload_bytes(obj: Any) -> bytes:

@@ -3,6 +3,7 @@
 der run CONFIG [--set key=value ...] [--out DIR]   start every service here and train (--check: only check)
 der status [--run-id ID]                            live services (liveliness) and their stats
 der config show CONFIG [--set key=value ...]        the resolved config with every default
+der certs init DIR                                  a CA and per-role certificates (--certs DIR turns TLS on)
 """
 
 from __future__ import annotations
@@ -25,7 +26,9 @@ SERVICE_STOP_S = 6.0
 
 
 def _load(args: argparse.Namespace) -> RunConfig:
-    overrides = list(args.set)
+    from shared.certs_cli import security_overrides
+
+    overrides = [*security_overrides(args), *args.set]
     if getattr(args, "out", None):
         overrides.append(f"out_dir={args.out}")
     try:
@@ -241,10 +244,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         return 2
     else:
         cfg = _load(args)
-    from shared.preflight import PreflightError, check_run
+    from shared.preflight import ROLES, PreflightError, check_run
 
     try:
-        findings = check_run(cfg)
+        findings = check_run(cfg, roles=(*ROLES, "observer"))  # observer: der run's own session
     except PreflightError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -270,8 +273,8 @@ def _train(cfg: RunConfig, args: argparse.Namespace, findings: list[str]) -> int
     print(f"run directory: {cfg.run_dir}")
     # The launcher's session opens first so it holds the hub endpoint for the whole run.
     try:
-        session = open_session(cfg.bus)
-    except Exception as e:  # zenoh.ZError: an endpoint in use, a bad locator
+        session = open_session(cfg.bus, "observer", cfg.run_id)
+    except Exception as e:  # zenoh.ZError: an endpoint in use, a bad locator; SecurityError
         print(f"error: bus: cannot open the Zenoh session: {e}", file=sys.stderr)
         return 1
     rows: list[dict[str, Any]] = []
@@ -420,13 +423,24 @@ def _print_summary(cfg: RunConfig, interrupted: bool) -> int:
 # ---- der status ------------------------------------------------------------------------------------
 def cmd_status(args: argparse.Namespace) -> int:
     from shared.bus import open_session, payload_bytes
-    from shared.config import BusConfig
+    from shared.certs_cli import security_overrides
+    from shared.config import BusConfig, ConfigError, SecurityConfig
     from shared.keys import Keys, alive_any_run
     from shared.messages import Stats, StatsRequest, decode_message
+    from shared.security import SecurityError
     from shared.wire import WireError
 
-    bus = BusConfig(hub=args.hub, connect=args.connect)
-    session = open_session(bus)
+    sec: dict[str, Any] = {}
+    for item in security_overrides(args):
+        key, _, value = item.removeprefix("bus.security.").partition("=")
+        sec[key] = value == "true" if value in ("true", "false") else value
+    try:
+        bus = BusConfig(hub=args.hub, connect=args.connect, security=SecurityConfig(**sec))
+        # With access control on, the status session's own rules cover every run (der/*/...) or the one asked.
+        session = open_session(bus, "observer", args.run_id or "*")
+    except (ConfigError, SecurityError, ValueError) as e:
+        print(f"error: der status: {e}", file=sys.stderr)
+        return 2
     try:
         time.sleep(args.wait)
         key = f"der/{args.run_id}/alive/**" if args.run_id else alive_any_run()
@@ -447,7 +461,8 @@ def cmd_status(args: argparse.Namespace) -> int:
         if refused:
             print(f"note: ignored {refused} liveliness key(s) der does not declare", file=sys.stderr)
         if not members:
-            print("no live der services found" + (f" for run {args.run_id}" if args.run_id else ""))
+            hint = "" if bus.security.tls else " (services of a run with TLS on answer only with --certs DIR)"
+            print("no live der services found" + (f" for run {args.run_id}" if args.run_id else "") + hint)
             return 1
         for run_id in sorted({m[0] for m in members}):
             print(f"run {run_id}")
@@ -504,6 +519,8 @@ def cmd_config_show(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from shared.certs_cli import add_security_flags
+
     p = argparse.ArgumentParser(
         prog="der", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -529,6 +546,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--start-timeout", type=float, default=300.0, metavar="S",
         help="a service that has not started (declared its liveliness token) after S seconds fails the run",
     )  # fmt: skip
+    add_security_flags(run)
     run.set_defaults(func=cmd_run)
 
     st = sub.add_parser("status", help="list the live services of a run (or of every run) and their stats")
@@ -536,6 +554,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--hub", default="tcp/127.0.0.1:7447", help="Zenoh hub endpoint of the runs")
     st.add_argument("--connect", action="append", default=[], help="extra Zenoh endpoint to connect")
     st.add_argument("--wait", type=float, default=1.0, help="seconds to wait for discovery")
+    add_security_flags(st)
     st.set_defaults(func=cmd_status)
 
     cfgp = sub.add_parser("config", help="configuration tools")
@@ -545,9 +564,11 @@ def build_parser() -> argparse.ArgumentParser:
     show.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
     show.set_defaults(func=cmd_config_show)
 
+    from shared.certs_cli import add_certs_commands
     from shared.demo_cli import add_demo_commands
     from shared.render_cli import add_render_command
 
+    add_certs_commands(sub)
     add_demo_commands(sub)
     add_render_command(sub)
     return p

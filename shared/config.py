@@ -199,6 +199,46 @@ class StopConfig(Section):
     time_s: float | None = Field(None, gt=0.0, description="stop after this many seconds of training")
 
 
+class SecurityConfig(Section):
+    tls: bool = Field(
+        False,
+        description="mutual TLS on every Zenoh link, certificates from `der certs init` (tcp/ endpoints are "
+        "then used as tls/; plain TCP is refused)",
+    )
+    certs_dir: str = Field(
+        "certs", description="folder of ca.pem and <role>.pem / <role>.key (der certs init)"
+    )
+    ca: str | None = Field(None, description="CA certificate (default: <certs_dir>/ca.pem)")
+    cert: str | None = Field(None, description="this service's certificate (default: <certs_dir>/<role>.pem)")
+    key: str | None = Field(None, description="its private key (default: <certs_dir>/<role>.key)")
+    verify_names: bool = Field(
+        False,
+        description="check that a peer's certificate names the host it is reached at (der certs --host)",
+    )
+    usrpwd_file: str | None = Field(
+        None,
+        description="Zenoh user/password file ('user:password' lines, der certs init writes one): each "
+        "service logs in as its role; a lighter option than TLS, with no encryption",
+    )
+    acl: bool | None = Field(
+        None, description="access-control rules per role, matched on certificates (unset: on with tls)"
+    )
+    acl_file: str | None = Field(
+        None, description="a JSON access_control section to use instead of the generated one (der certs acl)"
+    )
+    connect_timeout_s: float = Field(
+        10.0, gt=0, description="with security on, a service that reaches no peer within this fails"
+    )
+
+    @model_validator(mode="after")
+    def _acl_needs_identity(self) -> SecurityConfig:
+        if self.acl and not self.tls:
+            raise ValueError(
+                "bus.security.acl=true needs bus.security.tls=true: its rules match certificate names"
+            )
+        return self
+
+
 class BusConfig(Section):
     mode: Literal["peer", "client"] = Field("peer", description="Zenoh session mode")
     hub: str | None = Field(
@@ -215,6 +255,7 @@ class BusConfig(Section):
         description="bytes a service queues between its Zenoh callbacks and its thread; beyond it data "
         "messages are dropped and counted (acked senders resend), control markers never",
     )  # fmt: skip
+    security: SecurityConfig = Field(default_factory=SecurityConfig)
 
 
 class RunConfig(Section):

@@ -218,4 +218,32 @@ def check_run(
             f"{cfg.learner.learning_starts:,} transitions can never be in replay "
             f"(replay.capacity_total is {r.capacity_total:,}): training would never start",
         )
+    lines += check_security(cfg, roles)
     return lines
+
+
+def check_security(cfg: RunConfig, roles: tuple[str, ...]) -> list[str]:
+    """With bus.security on: each role's certificate (readable, signed for that role, not expired) and its
+    usrpwd line; one line saying what is on. `der run` also checks the observer's (its own session)."""
+    from shared.certs import CertError, check_role_cert
+    from shared.security import SecurityError, acl_enabled, cert_paths, read_password
+
+    sec = cfg.bus.security
+    if not (sec.tls or sec.usrpwd_file):
+        return []
+    for role in roles:
+        try:
+            if sec.tls:
+                check_role_cert(cert_paths(cfg.bus, role), role)
+            if sec.usrpwd_file:
+                read_password(sec.usrpwd_file, role)
+        except CertError as e:
+            raise PreflightError("bus.security.tls", str(e)) from None
+        except SecurityError as e:
+            raise PreflightError(
+                "bus.security.usrpwd_file", str(e).removeprefix("bus.security.usrpwd_file ")
+            ) from None
+    on = [name for name, flag in (("mutual TLS", sec.tls), ("usrpwd", bool(sec.usrpwd_file)),
+                                   ("access control", acl_enabled(cfg.bus))) if flag]  # fmt: skip
+    where = f" (certificates in {sec.certs_dir})" if sec.tls else ""
+    return [f"security: {', '.join(on)}{where}"]

@@ -21,6 +21,7 @@ from typing import Any
 import zenoh
 
 from shared.bus import Inbox, blocking_publisher, open_session, payload_bytes
+from shared.certs_cli import add_security_flags, security_overrides
 from shared.config import ConfigError, RunConfig, load_config
 from shared.keys import Keys
 from shared.messages import (
@@ -60,7 +61,7 @@ class Service:
 
     # ---- lifecycle ---------------------------------------------------------------------------------
     def open(self) -> None:
-        self.session = open_session(self.cfg.bus)
+        self.session = open_session(self.cfg.bus, self.role, self.cfg.run_id)
         self.setup()
         self.queryable(self.keys.stats(self.role, self.instance), "stats")
         self._token = self.session.liveliness().declare_token(self.keys.alive(self.role, self.instance))
@@ -287,6 +288,7 @@ def base_parser(prog: str, description: str) -> argparse.ArgumentParser:
         "--listen", action="append", default=[], metavar="ENDPOINT", help="Zenoh endpoint to listen"
     )
     p.add_argument("--log-level", default="INFO", help="logging level (DEBUG, INFO, WARNING)")
+    add_security_flags(p)
     p.add_argument(
         "--check", action="store_true",
         help="validate the command line and config and run the checks of this role (env, demos, sizes), "
@@ -305,7 +307,7 @@ def add_restore_flag(p: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> RunConfig:
-    overrides = list(args.set)
+    overrides = [*security_overrides(args), *args.set]
     if args.run_id:
         overrides.append(f"run_id={args.run_id}")
     cfg = load_config(args.config, overrides, generate_run_id=False)

@@ -132,7 +132,7 @@ class Feeder:
 
     # ---- the loop --------------------------------------------------------------------------------
     def run(self) -> None:
-        self.session = open_session(self.cfg.bus)
+        self.session = open_session(self.cfg.bus, "learner", self.cfg.run_id)
         try:
             self.shards = LiveSet.shards(self.session, self.keys, self.cfg.replay.num_shards)
             threading.Thread(

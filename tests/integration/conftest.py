@@ -94,8 +94,10 @@ def client() -> Callable[[RunConfig], contextlib.AbstractContextManager[zenoh.Se
 
 
 @contextlib.contextmanager
-def client_session(cfg: RunConfig) -> Iterator[zenoh.Session]:
-    session = open_session(cfg.bus)
+def client_session(cfg: RunConfig, role: str = "observer") -> Iterator[zenoh.Session]:
+    """A test-side session; with bus.security on it shows the certificate of `role` (default: observer,
+    which may watch liveliness and query stats)."""
+    session = open_session(cfg.bus, role, cfg.run_id)
     try:
         yield session
     finally:
