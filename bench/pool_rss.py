@@ -93,6 +93,7 @@ def wire(args: argparse.Namespace) -> None:
     proc = ctx.Process(target=serve_pool, args=(args.config, ov, stop), name="pool")
     proc.start()
     senders: list[AckedSender] = []
+    tokens: list[Any] = []
     try:
         deadline = time.monotonic() + 120
         while not any(
@@ -103,6 +104,8 @@ def wire(args: argparse.Namespace) -> None:
             time.sleep(0.2)
         senders = [AckedSender(session, name, keys, timeout_s=5.0, max_unacked=64, max_attempts=5)
                    for name, _ in SENDERS]  # fmt: skip
+        # The pool takes episodes only from workers of the run: the senders hold worker tokens.
+        tokens = [session.liveliness().declare_token(keys.alive("worker", name)) for name, _ in SENDERS]
         never, rng, full = threading.Event(), np.random.default_rng(0), None
         stats_req, sample_req = StatsRequest().encode(), EpisodeRequest().encode()
         for i in range(1, args.episodes + 1):
@@ -129,6 +132,8 @@ def wire(args: argparse.Namespace) -> None:
                 raise RuntimeError(f"{s.sender_id}: {s.counts}")
         end = anon_mib(proc.pid)
     finally:
+        for t in tokens:
+            t.undeclare()
         for s in senders:
             s.close()
         stop.set()
@@ -158,6 +163,8 @@ def main() -> None:
     spec = run_spec(cfg)
     svc = PoolService(cfg, spec)
     svc.ack = lambda *a, **k: None  # type: ignore[method-assign]  # no transport here
+    for name, _ in SENDERS:  # as though their worker tokens had been seen
+        svc.workers.add(name)
     assert svc.durable is not None, "persist.enabled must be on (it is by default)"
     rng = np.random.default_rng(0)
     if args.trace:

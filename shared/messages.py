@@ -525,6 +525,9 @@ class EpisodeRecord(Message):
     terminated: bool
     truncated: bool
     success: bool
+    # How the pool authenticated the sender when it admitted the episode (shared.security.provenance):
+    # written by the pool, which replaces whatever a sender put here.
+    provenance: str = Field("", max_length=32, pattern=r"^[a-z:+\-]*$")
 
     def check(self, spec: RunSpec) -> None:
         steps = self.reward.shape[0] if self.reward.ndim == 1 else -1
@@ -742,16 +745,20 @@ class PriorityUpdate(Message):
 
 # ---- weights: learner -> actors ----------------------------------------------------------------------
 class WeightsRequest(Message):
-    """Query to the learner: weights newer than `have_version` (-1 = none yet)."""
+    """Query to the learner: weights newer than `have_version` of the learner incarnation
+    `have_incarnation` ("" and -1: none yet). The learner answers NotModified only when both are its own."""
 
     KIND: ClassVar[str] = "weights_request"
     have_version: StrictInt = -1
+    have_incarnation: str = Field("", pattern=r"^([0-9a-f]{16})?$")
 
 
 class Weights(Message):
-    """Actor weights and the observation normaliser, with a version number."""
+    """Actor weights and the observation normaliser, with a version number that only grows within the
+    learner's `incarnation` (drawn at each start of the learner process; a resumed learner is a new one)."""
 
     KIND: ClassVar[str] = "weights"
+    incarnation: str = Field(pattern=INCARNATION_PATTERN)
     version: int
     arrays: Columns
     obs_count: int = Field(ge=0)
@@ -778,9 +785,10 @@ class Weights(Message):
 
 
 class NotModified(Message):
-    """Reply to a WeightsRequest when the caller already has the latest version."""
+    """Reply to a WeightsRequest when the caller already has the latest version of this incarnation."""
 
     KIND: ClassVar[str] = "not_modified"
+    incarnation: str = Field(pattern=INCARNATION_PATTERN)
     version: int
 
 

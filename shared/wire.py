@@ -15,7 +15,8 @@ import numpy as np
 
 # 2: acknowledged messages and acks carry the sender's incarnation (issue 7).
 # 3: transition columns travel as packed rows, one float32 block (shared.transitions.PackedColumns).
-WIRE_VERSION = 3
+# 4: weights and not_modified carry the learner's incarnation, weights_request the one held (issue 8).
+WIRE_VERSION = 4
 DEFAULT_MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
 ALLOWED_DTYPES = ("float32", "float64", "int64", "int32", "uint8", "bool")
 # Native dtype objects by name and back: `np.dtype(name)` and `dtype.name` are Python-level in numpy and

@@ -2,7 +2,8 @@
 
 Runs in a spawned process (or a thread for in-process tests). Fragments of `sample_batch_size`
 n-step transitions go to a random live shard; whole successful episodes go to the pool; weights
-and normaliser are pulled by version at most every `weight_sync_steps` steps.
+and normaliser are pulled at most every `weight_sync_steps` steps, by version within the learner
+incarnation the worker follows (weights_follower.py).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from typing import Any
 
 import numpy as np
 import torch
+import zenoh
 
 from services.actor.rollout import (
     FragmentBuffer,
@@ -27,6 +29,7 @@ from services.actor.rollout import (
     OUNoise,
     per_worker_noise_scale,
 )
+from services.actor.weights_follower import Offer, WeightsFollower
 from shared.bus import AckedSender, LiveSet, blocking_publisher, open_session, payload_bytes
 from shared.config import RunConfig
 from shared.envs import make_env
@@ -43,7 +46,7 @@ from shared.messages import (
     WeightsRequest,
     decode_message,
 )
-from shared.nets import Actor, load_actor_arrays
+from shared.nets import Actor, actor_tensors
 from shared.normalize import ObsStatsAccumulator, RunningMeanStd
 from shared.spec import env_info, run_spec
 
@@ -101,6 +104,7 @@ class ActorWorker:
         self.policy = Actor(self.spec.obs_dim, self.spec.act_dim, tuple(cfg.learner.hidden))
         self.norm = RunningMeanStd(self.spec.obs_dim, clip=cfg.learner.obs_clip)
         self.version = -1
+        self.follower = WeightsFollower()  # which learner incarnation's weights it takes
         self.steps = 0
         self.episodes = 0
         self.successes = 0
@@ -117,8 +121,9 @@ class ActorWorker:
 
     def stats(self) -> dict[str, Any]:
         return {
-            **self.counters, **self.sender.counts, "steps": self.steps, "episodes": self.episodes,
-            "weights_version": self.version, "rejected_liveliness": self.shards.rejected,
+            **self.counters, **self.follower.counters, **self.sender.counts, "steps": self.steps,
+            "episodes": self.episodes, "weights_version": self.version,
+            "weights_incarnation": self.follower.incarnation, "rejected_liveliness": self.shards.rejected,
             "uptime_s": round(time.monotonic() - self._started, 3),
         }  # fmt: skip
 
@@ -146,10 +151,20 @@ class ActorWorker:
         return self._pick_shard()
 
     def _sync_weights(self) -> None:
+        """Ask for weights; every reply is checked whole before anything changes (a bad one leaves the
+        policy, the normaliser and the version as they were), then WeightsFollower picks which to take."""
         self._last_sync_step = self.steps
+        have_incarnation, have_version = self.follower.request()
+        request = WeightsRequest(have_version=have_version, have_incarnation=have_incarnation)
+        # Every reply, not one per key: a peer answering on the learner's key must not hide the learner's.
         replies = self.session.get(
-            self.keys.weights, payload=WeightsRequest(have_version=self.version).encode(), timeout=2.0
-        )
+            self.keys.weights, payload=request.encode(), timeout=2.0, target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.QueryConsolidation(zenoh.ConsolidationMode.NONE),
+        )  # fmt: skip
+        offers: list[Offer] = []
+        # What each reply the follower might take loads (at most two are kept, however many came).
+        loads: dict[str, tuple[Offer, RunningMeanStd, dict[str, torch.Tensor]]] = {}
+        kept: dict[str, Offer] = {}
         for reply in replies:
             if reply.ok is None:
                 continue
@@ -160,20 +175,36 @@ class ActorWorker:
                     self.spec,
                     self.cfg.bus.max_payload_bytes,
                 )
-                if isinstance(msg, Weights) and msg.version > self.version:
-                    # Everything is checked before anything is changed: a bad reply leaves the policy,
-                    # the normaliser and the version as they were.
+                if isinstance(msg, NotModified):
+                    offers.append(Offer(msg.incarnation, msg.version, full=False))
+                elif isinstance(msg, Weights):
                     norm = RunningMeanStd.from_dict(
                         {"dim": self.spec.obs_dim, "clip": msg.obs_clip, "count": msg.obs_count,
                          "mean": msg.obs_mean, "m2": msg.obs_m2}
                     )  # fmt: skip
-                    load_actor_arrays(self.policy, dict(msg.arrays))
-                    self.norm, self.version = norm, msg.version
-                    self.counters["weights_taken"] += 1
+                    tensors = actor_tensors(self.policy, dict(msg.arrays))
+                    offer = Offer(msg.incarnation, msg.version)
+                    offers.append(offer)
+                    slot = self.follower.keep(offer, kept)
+                    if slot is not None:
+                        loads[slot] = (offer, norm, tensors)
             except ValueError as e:  # WireError is a ValueError
                 self.counters["rejected.weights"] += 1
                 if self.counters["rejected.weights"] <= 20:
                     self.log.warning("ignored a bad weights reply: %s", e)
+        switches = self.follower.counters["weights_incarnation_switches"]
+        chosen = self.follower.sync(offers)
+        if chosen is None:
+            return
+        _, norm, tensors = next(v for v in loads.values() if v[0] is chosen)
+        self.policy.load_state_dict(tensors)
+        self.norm, self.version = norm, chosen.version
+        self.counters["weights_taken"] += 1
+        if chosen.incarnation != have_incarnation:
+            switched = self.follower.counters["weights_incarnation_switches"] != switches
+            self.log.log(logging.WARNING if switched else logging.INFO,
+                         "following learner incarnation %s from version %d", chosen.incarnation,
+                         chosen.version)  # fmt: skip
 
     def _act(self, obs: np.ndarray) -> np.ndarray:
         if self.steps < self.cfg.actor.exploration_steps or self.version < 0:
@@ -226,7 +257,7 @@ class ActorWorker:
     def run(self, stop: threading.Event) -> None:
         torch.set_num_threads(1)
         env = make_env(self.cfg.env.id, **self.cfg.env.kwargs)
-        self.session = open_session(self.cfg.bus)
+        self.session = open_session(self.cfg.bus, "actor", self.cfg.run_id)
         a = self.cfg.actor
         self.sender = AckedSender(
             self.session, self.sender_id, self.keys, a.ack_timeout_s, a.max_unacked, a.max_attempts

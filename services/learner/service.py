@@ -18,9 +18,11 @@ from services.learner.checkpoint import VersionLease, load_resume_state, save_ch
 from services.learner.cluster_stats import ClusterStats
 from services.learner.ddpg import DDPG, DDPGConfig
 from services.learner.feeder_link import EXITED, FeederDied, FeederLink
+from services.learner.metrics_gate import MetricsGate, worker_id
 from services.learner.progress import IterationLog
-from shared.bus import LiveSet, blocking_publisher
+from shared.bus import LiveSet, blocking_publisher, new_incarnation
 from shared.config import RunConfig, config_to_yaml
+from shared.members import KnownMembers, watch_members
 from shared.messages import (
     Done,
     EpisodeMetrics,
@@ -70,12 +72,17 @@ class LearnerService(Service):
         self.norm = RunningMeanStd(spec.obs_dim, clip=lc.obs_clip)
         self.rng = random.Random(cfg.seed + 99)
         self.version = 0
+        # This process life's: weights versions only grow within it (a resumed learner is a new one).
+        self.incarnation = new_incarnation()
         self.weights_bytes = b""
         self.training = False
         self.env_steps = 0
         self.episodes = 0
         self.last_metrics: dict[str, float] = {}
         self.shards: LiveSet | None = None  # the live shards, from setup() on
+        # Workers ever seen holding a token in this run: only their EpisodeMetrics count (issue 8).
+        self.workers = KnownMembers(self.keys, "worker")
+        self.metrics_gate = MetricsGate(self.workers)
         self.cluster = ClusterStats(cfg, self.keys)  # the shards' and the pool's stats, parsed strictly
         self.finished: str | None = None
         self.run_dir = cfg.run_dir
@@ -108,6 +115,7 @@ class LearnerService(Service):
         self._start_feeder()
         self.shards = LiveSet.shards(self.session, self.keys, self.cfg.replay.num_shards)
         self.declare(self.shards)
+        self.declare(watch_members(self.session, self.keys, self.workers))  # before the metrics arrive
         self.subscribe(self.keys.episode_metrics, "metrics")
         self.queryable(self.keys.weights, "weights")
         self.progress_pub = self.declare(blocking_publisher(self.session, self.keys.progress))
@@ -228,6 +236,7 @@ class LearnerService(Service):
         self.version += 1
         self.versions.reserve(self.version)
         self.weights_bytes = Weights(
+            incarnation=self.incarnation,
             version=self.version,
             arrays=self.ddpg.actor_weights(),
             obs_count=int(self.norm.count),
@@ -239,13 +248,41 @@ class LearnerService(Service):
     def on_weights(self, payload: bytes, query: zenoh.Query) -> Message | bytes:
         req = self.decode(payload, WeightsRequest)
         self.counters["weights_requests"] += 1
-        if req.have_version >= self.version:
-            return NotModified(version=self.version)
+        if req.have_incarnation == self.incarnation and req.have_version >= self.version:
+            return NotModified(incarnation=self.incarnation, version=self.version)
         return self.weights_bytes
 
     # ---- metrics from actors -----------------------------------------------------------------------
     def on_metrics(self, payload: bytes) -> None:
         m = self.decode(payload, EpisodeMetrics)
+        verdict = self.metrics_gate.offer(m, time.monotonic())
+        if verdict == "count":
+            self._count_metrics(m)
+        elif verdict == "held":  # its token may not have arrived yet: tick() looks again
+            self.counters["metrics_held"] += 1
+        else:
+            self._refuse_metrics(worker_id(m))
+
+    def _refuse_metrics(self, worker: str) -> None:
+        self.reject(
+            "metrics_unknown_worker",
+            WireError(
+                "episode_metrics.actor_id", f"worker {worker[:80]!r} never held a worker token in this run"
+            ),
+        )
+
+    def _check_held(self, now: float) -> None:
+        """Metrics held for their worker's token: counted once it is known, refused once its grace is over."""
+        ready, refused = self.metrics_gate.due(now)
+        for m in ready:
+            try:
+                self._count_metrics(m)
+            except WireError as e:  # as on_metrics would have: counted, and the learner goes on
+                self.reject("metrics", e)
+        for worker in refused:
+            self._refuse_metrics(worker)
+
+    def _count_metrics(self, m: EpisodeMetrics) -> None:
         if m.obs_count > 0:
             try:
                 self.norm.merge(m.obs_count, m.obs_mean, m.obs_m2)
@@ -308,6 +345,8 @@ class LearnerService(Service):
             self.log.info("learning starts: %d transitions in replay", self.replay_size())
         if self._feeder_failure:
             raise FeederDied(self._feeder_failure)
+        if len(self.metrics_gate):
+            self._check_held(now)
         if self._norm_dirty:
             self._send_norm()
         want = self.training and self._ratio_ok()
@@ -381,5 +420,9 @@ class LearnerService(Service):
             "training": self.training,
             "in_flight": self.in_flight,
             "resumed": self.resumed,
-            "rejected_liveliness": self.shards.rejected if self.shards is not None else 0,
+            "rejected_liveliness": (self.shards.rejected if self.shards is not None else 0)
+            + self.workers.rejected,
+            "weights_incarnation": self.incarnation,
+            "workers": self.workers.stats(),
+            "metrics_held_now": len(self.metrics_gate),
         }

@@ -1,17 +1,30 @@
-"""Success pool service: receives whole successful episodes (acknowledged), serves random ones."""
+"""Success pool service: receives whole successful episodes (acknowledged), serves random ones.
+
+Only actor workers send episodes here (human demos reach the shards from files, never the pool), so an
+episode counts only from a sender ever seen holding a worker liveliness token in this run; another's is
+deferred for MEMBER_GRACE_S (its token may still be on its way) and then rejected (issue 8, part 4).
+"""
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 from services.pool.store import EpisodeStore
 from shared.bus import Dedup
 from shared.durable import Durability, DurableService
+from shared.members import KnownMembers, Probation, watch_members
 from shared.messages import Empty, EpisodeRecord, EpisodeRequest, Message
 from shared.persist import iter_records
+from shared.security import provenance
 from shared.wire import WireError
 
 WAL_EPISODE = b"E"
+# An episode of a sender not (yet) seen holding a worker token is deferred until this long after its first
+# such episode (and a little more: its resend comes once the grace is over), then rejected. A deferred
+# episode is resent once; a deferred resend spends none of its sender's actor.max_attempts.
+MEMBER_GRACE_S = 2.0
+MEMBER_MARGIN_MS = 100
 
 
 class PoolService(DurableService):
@@ -24,6 +37,9 @@ class PoolService(DurableService):
             capacity_bytes=cfg.pool.capacity_bytes,
         )  # fmt: skip
         self.dedup = Dedup()
+        self.provenance = provenance(cfg.bus)  # stamped on every episode it admits
+        self.workers = KnownMembers(self.keys, "worker")  # fed from setup() on
+        self._probation = Probation(MEMBER_GRACE_S)
         self.durable = (
             Durability(cfg, f"pool-{instance}", self._snapshot, self.log) if cfg.persist.enabled else None
         )
@@ -35,6 +51,7 @@ class PoolService(DurableService):
         return self.durable_tick()
 
     def setup(self) -> None:
+        self.declare(watch_members(self.session, self.keys, self.workers))  # before the episodes arrive
         self.subscribe(self.keys.pool_episodes, "episode")
         self.queryable(self.keys.pool_sample, "sample")
         self.queryable(self.keys.checkpoint(self.role, self.instance), "checkpoint")
@@ -77,6 +94,8 @@ class PoolService(DurableService):
     # ---- episodes ----------------------------------------------------------------------------------
     def on_episode(self, payload: bytes) -> None:
         ep = self.decode_acked(payload, EpisodeRecord)
+        if not self._from_a_worker(ep):
+            return
         if not ep.success:
             # Checked before de-duplication: a resent unsuccessful episode is refused again, never acked.
             reason = "episode.success: only successful episodes enter the pool"
@@ -99,6 +118,8 @@ class PoolService(DurableService):
                 self.ack(ep.sender, ep.incarnation, [], [(ep.seq, str(err))])
                 raise err
         if not self.dedup.seen(ep.sender, ep.incarnation, ep.seq):
+            if ep.provenance != self.provenance:  # the pool's word, never the sender's
+                payload = ep.model_copy(update={"provenance": self.provenance}).encode()
             self.store.add(payload, steps)
             if self.durable is not None:
                 self.durable.log_record(WAL_EPISODE, payload)  # before the ack below
@@ -106,6 +127,24 @@ class PoolService(DurableService):
         else:
             self.counters["duplicates"] += 1
         self.ack(ep.sender, ep.incarnation, [ep.seq], [])
+
+    def _from_a_worker(self, ep: EpisodeRecord) -> bool:
+        """True when the episode's sender has been seen holding a worker token in this run; otherwise it is
+        deferred until the sender's grace is over and rejected after it (counted either way)."""
+        if ep.sender in self.workers:
+            self._probation.forget(ep.sender)
+            return True
+        left = self._probation.left(ep.sender, time.monotonic())
+        if left > 0.0:
+            retry_ms = int(left * 1000) + MEMBER_MARGIN_MS
+            self.ack(ep.sender, ep.incarnation, [], [], deferred=[ep.seq], retry_after_ms=retry_ms)
+            self.counters["deferred.not_an_actor"] += 1
+            return False
+        # Before de-duplication: a resend is refused again, never acked as a stored duplicate.
+        err = WireError("episode.sender", f"{ep.sender!r} never held a worker liveliness token in this run")
+        self.ack(ep.sender, ep.incarnation, [], [(ep.seq, str(err))])
+        self.reject("not_an_actor", err)
+        return False
 
     def on_sample(self, payload: bytes, query: Any) -> Message | bytes:
         self.decode(payload, EpisodeRequest)
@@ -117,6 +156,8 @@ class PoolService(DurableService):
     def stats(self) -> dict[str, Any]:
         data = {**super().stats(), **self.store.stats()}
         data["senders"] = {f"{k[0]}/{k[1]}": n for k, n in self.dedup.stored.items()}
+        data["workers"] = self.workers.stats()
+        data["provenance"] = self.provenance
         if self.durable is not None:
             data["persist"] = self.durable.stats()
         return data

@@ -29,6 +29,7 @@ from shared.messages import (
     decode_fragment,
 )
 from shared.persist import iter_records
+from shared.security import required_provenance
 from shared.spec import human_demos
 from shared.transitions import SOURCE_POOL
 from shared.wire import WireError
@@ -62,6 +63,7 @@ class ReplayService(DurableService):
         self.log.info("compiled replay paths ready in %.2f s", warm_up())
         self.shard = ReplayShard.for_run(cfg, spec.obs_dim, spec.act_dim, shard_id)
         self.dedup = Dedup()
+        self._required_provenance = required_provenance(cfg.bus)  # of pool episodes (issue 8)
         self.parser = FragmentParser(spec, cfg.bus.max_payload_bytes)
         self._priority_sub_key = self.keys.shard_priorities(shard_id)
         self.schedule = (
@@ -363,6 +365,12 @@ class ReplayService(DurableService):
     def on_pool_reply(self, reply: Any) -> None:
         msg = self.reply_message(reply, EpisodeRecord, "refresh")
         if msg is None:
+            return
+        need = self._required_provenance
+        if need is not None and msg.provenance != need:
+            self.reject("pool_provenance", WireError(
+                "episode.provenance", f"{msg.provenance or 'unset'!r}: this run admits only pool episodes "
+                f"an authenticated actor sent ({need!r})"))  # fmt: skip
             return
         self._store_episode(msg)
         if self.durable is not None:  # after: an episode the zone refused is never logged

@@ -117,9 +117,14 @@ def env(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Env]:
 
         # Declared before any service starts, so the ack route exists before the first ack is sent.
         ack_sub = session.declare_subscriber(f"{keys.base}/ack/**", on_ack)
+        # The pool and the learner count only workers of the run: this session holds the tokens of the
+        # senders these tests use (the tests of non-members are in test_signal_integrity.py).
+        tokens = [session.liveliness().declare_token(keys.alive("worker", name)) for name in WORKERS]
         services = [ReplayService(cfg, spec, 0), PoolService(cfg, spec), LearnerService(cfg, spec)]
         try:
             with running(session, cfg, services):
+                for role in ("pool", "learner"):  # the tokens seen (this module's publishers never resend)
+                    wait_stat(session, keys, role, "0", lambda d: d["workers"]["known"] == len(WORKERS))
                 # Warm-up: the shard holds rows and the pool an episode before any bad input arrives.
                 frag = make_fragment("warmup", next(_seq), rows=20)
                 pubs["insert"].put(frag.encode())
@@ -132,6 +137,8 @@ def env(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Env]:
                 )["shard"]["size"]
                 yield env
         finally:
+            for t in tokens:
+                t.undeclare()
             ack_sub.undeclare()
             for p in pubs.values():
                 p.undeclare()
@@ -381,6 +388,13 @@ def test_resent_unsuccessful_episode_is_refused_again(env: Env) -> None:
         wait_for(lambda n=attempt: rejections() >= n, 10.0, what=f"rejection {attempt}")
     assert env.find_ack(lambda a: a.receiver == "pool/0" and seq in a.accepted) is None
     _valid_episode_is_served(env, sender)
+
+
+# Worker ids this module's episodes and metrics come from (make_metrics: actor "test", worker 0).
+WORKERS = [
+    "warmup", "test.w0", "bad-ep-unsuccessful", "bad-ep-unsuccessful-resent",
+    *(f"bad-ep-{case}" for case in EPISODE_CASES),
+]  # fmt: skip
 
 
 # ---- learner metrics -------------------------------------------------------------------------------

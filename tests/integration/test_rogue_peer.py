@@ -27,6 +27,7 @@ from shared.keys import Keys
 from shared.messages import Ack, ExperienceFragment, Stats, Weights
 from shared.nets import Actor, actor_state_to_bytes_dict
 from shared.spec import run_spec
+from shared.wire import WIRE_VERSION
 from tests.factories import episode_record
 from tests.integration.conftest import (
     alive,
@@ -39,6 +40,7 @@ from tests.integration.conftest import (
 )
 
 pytestmark = pytest.mark.integration
+FAKE_INCARNATION = "0000000000000bad"  # a made-up learner incarnation
 
 
 @contextlib.contextmanager
@@ -138,7 +140,13 @@ def test_bad_stats_replies_are_refused_and_the_learner_trains_on(make_cfg: Calla
     bad = [
         b"\x00garbage",
         Weights(
-            version=1, arrays={}, obs_count=0, obs_mean=np.zeros(13), obs_m2=np.zeros(13), obs_clip=5.0
+            incarnation=FAKE_INCARNATION,
+            version=1,
+            arrays={},
+            obs_count=0,
+            obs_mean=np.zeros(13),
+            obs_m2=np.zeros(13),
+            obs_clip=5.0,
         ).encode(),  # fmt: skip
         Stats(role="replay", instance="1", data={"shard": {"size": "lots"}}).encode(),
         Stats(role="replay", instance="1", data={"shard": {"size": 2**60}}).encode(),
@@ -180,7 +188,8 @@ def test_bad_stats_replies_are_refused_and_the_learner_trains_on(make_cfg: Calla
 
 def _weights(**over: Any) -> bytes:
     fields: dict[str, Any] = dict(
-        version=10**6, arrays={"net.0.weight": np.zeros((3, 3), np.float32)}, obs_count=5,
+        incarnation=FAKE_INCARNATION, version=10**6, arrays={"net.0.weight": np.zeros((3, 3), np.float32)},
+        obs_count=5,
         obs_mean=np.zeros(13), obs_m2=np.ones(13), obs_clip=5.0,
     )  # fmt: skip
     fields.update(over)
@@ -242,7 +251,7 @@ def test_bad_episode_replies_are_refused_and_the_shard_keeps_serving(
         episode_record(action=np.full((10, 6), 3.0, np.float32)),
         episode_record(obs=np.zeros((11, 12), np.float32)),
         episode_record(reward=nan_reward),
-        msgpack.packb({"v": 3, "k": "episode", "b": {"obs": 1}}, use_bin_type=True),
+        msgpack.packb({"v": WIRE_VERSION, "k": "episode", "b": {"obs": 1}}, use_bin_type=True),
     ]
     with client_session(cfg) as session, running(session, cfg, [ReplayService(cfg, spec, 0)]):
         liar, served = _rogue_queryable(session, keys.pool_sample, bad)

@@ -317,6 +317,7 @@ def test_episode_beyond_pool_capacity_is_refused_on_every_resend(make_cfg: Calla
     spec, keys = run_spec(cfg), Keys(cfg.run_id)
     with client_session(cfg) as session:
         sender = AckedSender(session, "big-ep", keys, timeout_s=0.3, max_unacked=4, max_attempts=3)
+        token = session.liveliness().declare_token(keys.alive("worker", "big-ep"))  # a worker of the run
         try:
             with running(session, cfg, [PoolService(cfg, spec)]):
                 for steps in (20, 20, 5):  # the second is the same episode under a new seq
@@ -329,6 +330,7 @@ def test_episode_beyond_pool_capacity_is_refused_on_every_resend(make_cfg: Calla
                 assert sender.flush(10.0), sender.counts
                 data = stats(session, keys, "pool", "0")
         finally:
+            token.undeclare()
             sender.close()
     assert sender.counts["rejected"] == 2 and sender.counts["acked"] == 1, sender.counts
     assert sender.counts["dropped"] == 0

@@ -1,8 +1,10 @@
 """`der run` reaches its success target while a rogue peer on its Zenoh network (security off, the loopback
 default) declares bogus shard tokens, answers the services' stats, weights, sample and pool queries
 with malformed replies and publishes fake Done messages; each attack is refused and counted by the
-service it aimed at (issue 8, part 1).
-The attacks one by one are in tests/integration/test_rogue_peer.py."""
+service it aimed at (issue 8, part 1). It also answers the weights queries with well-formed weights of
+version 2^62-1 under a made-up learner incarnation, and publishes successful episode metrics and
+well-formed pool episodes in the name of a worker that never held a token (issue 8, part 4).
+The attacks one by one are in tests/integration/test_rogue_peer.py and test_signal_integrity.py."""
 
 from __future__ import annotations
 
@@ -19,7 +21,8 @@ import zenoh
 from shared.bus import blocking_publisher, open_session, payload_bytes
 from shared.config import load_config
 from shared.keys import Keys
-from shared.messages import Done, SampleBatch, Stats, StatsRequest, Weights, decode_message
+from shared.messages import Done, EpisodeMetrics, SampleBatch, Stats, StatsRequest, Weights, decode_message
+from shared.nets import Actor, actor_state_to_bytes_dict
 from shared.transitions import PackedColumns
 from tests.factories import episode_record
 from tests.system.conftest import REPO, free_port, script, start, terminate
@@ -30,7 +33,7 @@ OBS, ACT, WIDTH = 13, 6, 2 * 13 + 6 + 3
 TARGET = 0.8
 
 
-def _bad_replies() -> dict[str, list[bytes]]:
+def _bad_replies(hidden: tuple[int, ...]) -> dict[str, list[bytes]]:
     rows = np.zeros((256, WIDTH), np.float32)
     rows[:, WIDTH - 2] = 0.5  # done must be 0 or 1
     batch = SampleBatch(
@@ -39,12 +42,18 @@ def _bad_replies() -> dict[str, list[bytes]]:
     ).encode()  # fmt: skip
     episode = episode_record(sender="rogue", action=np.full((10, ACT), 4.0, np.float32))
     weights = Weights(
-        version=2**62, arrays={"x": np.zeros(3, np.float32)}, obs_count=1, obs_mean=np.zeros(OBS),
+        incarnation="0000000000000bad", version=2**62, arrays={"x": np.zeros(3, np.float32)}, obs_count=1,
+        obs_mean=np.zeros(OBS), obs_m2=np.zeros(OBS), obs_clip=5.0,
+    ).encode()  # fmt: skip
+    # Weights that pass every check, of a version no learner reaches, under a made-up incarnation.
+    huge = Weights(
+        incarnation="00000000000000ff", version=2**62 - 1,
+        arrays=actor_state_to_bytes_dict(Actor(OBS, ACT, hidden)), obs_count=1, obs_mean=np.zeros(OBS),
         obs_m2=np.zeros(OBS), obs_clip=5.0,
     ).encode()  # fmt: skip
     return {
         "stats": [b"\xc1", Stats(role="replay", instance="0", data={"shard": {"size": -7}}).encode()],
-        "weights": [b"\xc1", weights],
+        "weights": [b"\xc1", weights, huge],
         "sample": [b"\xc1", batch],
         "episodes": [b"\xc1", episode],
     }
@@ -85,7 +94,7 @@ def test_der_run_reaches_its_target_while_a_rogue_peer_attacks(tmp_path) -> None
     keys = Keys(run_id)
     session = open_session(cfg.bus)
     served: Counter[str] = Counter()
-    bad = _bad_replies()
+    bad = _bad_replies(tuple(load_config(REPO / "configs" / "point-insertion.yaml").learner.hidden))
     entities: list[Any] = [
         session.liveliness().declare_token(f"{keys.base}/alive/replay/{b}") for b in ("evil", "9", "01")
     ]
@@ -99,7 +108,19 @@ def test_der_run_reaches_its_target_while_a_rogue_peer_attacks(tmp_path) -> None
     fake_done = [Done(reason=f"success_rate 1.0 >= {TARGET}", run_dir=str(cfg.run_dir)).encode(),
                  Done(reason="stopped", run_dir="/elsewhere").encode()]  # fmt: skip
     entities.append(done_pub)
-    seen: dict[str, Counter[str]] = {who: Counter() for who in ("replay/0", "replay/1", "0.w0", "0.w1")}
+    # Successful metrics and well-formed pool episodes in the name of a worker that never held a token.
+    metrics_pub, episodes_pub = (
+        blocking_publisher(session, keys.episode_metrics),
+        blocking_publisher(session, keys.pool_episodes),
+    )
+    entities += [metrics_pub, episodes_pub]
+    fake_metrics = EpisodeMetrics(
+        actor_id="rogue", worker=0, episode_id=1, episode_return=10.0, length=20, success=True,
+        policy_version=1, obs_count=0, obs_mean=np.zeros(OBS), obs_m2=np.zeros(OBS),
+    ).encode()  # fmt: skip
+    seen: dict[str, Counter[str]] = {
+        who: Counter() for who in ("replay/0", "replay/1", "pool/0", "0.w0", "0.w1")
+    }
     try:
         deadline = time.monotonic() + 480
         while run.poll() is None and time.monotonic() < deadline:
@@ -111,6 +132,11 @@ def test_der_run_reaches_its_target_while_a_rogue_peer_attacks(tmp_path) -> None
             for d in fake_done:
                 done_pub.put(d)
             served["done"] += 1
+            for _ in range(20):
+                metrics_pub.put(fake_metrics)
+            served["metrics"] += 20
+            served["pool"] += 1
+            episodes_pub.put(episode_record(sender="rogue.w0", seq=served["pool"]))
             time.sleep(2.0)
         code = run.poll()
         if code is None:
@@ -127,6 +153,9 @@ def test_der_run_reaches_its_target_while_a_rogue_peer_attacks(tmp_path) -> None
     assert summary["best_success_rate"] >= TARGET and summary["reason"].startswith("success_rate"), summary
     counters = summary["counters"]
     assert counters.get("rejected.stats_reply", 0) > 0 and counters.get("rejected.batch", 0) > 0, counters
+    # every fake metric that reached the learner was refused (the last ones may still be held at its end)
+    assert 0 < counters.get("rejected.metrics_unknown_worker", 0) <= served["metrics"], (counters, served)
+    assert seen["pool/0"]["rejected.not_an_actor"] > 0, seen
     assert not any(k.startswith("errors.") for k in counters), counters
     assert all(served[name] > 0 for name in bad), served  # every attack was tried
     assert max(seen[s]["rejected.pool_reply"] for s in ("replay/0", "replay/1")) > 0, seen

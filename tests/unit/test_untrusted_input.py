@@ -231,7 +231,8 @@ def test_episode_metrics_out_of_range_are_refused(over: dict, field: str) -> Non
 # ---- weights replies -------------------------------------------------------------------------------
 def _weights(**over) -> bytes:
     fields = dict(
-        version=7, arrays={"l0.weight": np.zeros((4, 13), np.float32)}, obs_count=10,
+        incarnation="00000000000000c1", version=7, arrays={"l0.weight": np.zeros((4, 13), np.float32)},
+        obs_count=10,
         obs_mean=np.zeros(13), obs_m2=np.ones(13), obs_clip=5.0,
     )  # fmt: skip
     fields.update(over)
