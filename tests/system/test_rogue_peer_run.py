@@ -59,6 +59,55 @@ def _bad_replies(hidden: tuple[int, ...]) -> dict[str, list[bytes]]:
     }
 
 
+def _fake_metrics() -> bytes:
+    """Successful metrics in the name of a worker that never held a token."""
+    return EpisodeMetrics(
+        actor_id="rogue", worker=0, episode_id=1, episode_return=10.0, length=20, success=True,
+        policy_version=1, obs_count=0, obs_mean=np.zeros(OBS), obs_m2=np.zeros(OBS),
+    ).encode()  # fmt: skip
+
+
+def _send_fakes(metrics_pub: Any, episodes_pub: Any, served: Counter) -> None:
+    """20 fake successful metrics and one well-formed pool episode of that worker."""
+    for _ in range(20):
+        metrics_pub.put(_fake_metrics())
+    served["metrics"] += 20
+    served["pool"] += 1
+    episodes_pub.put(episode_record(sender="rogue.w0", seq=served["pool"]))
+
+
+def _read_counters(session: zenoh.Session, keys: Keys, seen: dict[str, Counter[str]], wanted: Any) -> None:
+    """The services' counters whose names `wanted` takes, the highest seen (they end with the run), and
+    how many stats replies came (`replies`)."""
+    for who in seen:
+        role, inst = ("worker", who) if ".w" in who else who.split("/")
+        data = _stats(session, keys, role, inst)
+        seen[who]["replies"] += bool(data)
+        for k, v in data.items():
+            if isinstance(v, int) and wanted(k):
+                seen[who][k] = max(seen[who][k], v)
+
+
+def _attack_until_it_ends(
+    run: Any, session: zenoh.Session, keys: Keys, seen: dict[str, Counter[str]], wanted: Any,
+    done: list[tuple[Any, bytes]], fakes: tuple[Any, Any], served: Counter,
+) -> int:  # fmt: skip
+    """Every 2 s until `der run` ends (480 s at most): read the counters, publish the fake Done messages
+    and the fake metrics and episodes. Returns its exit code."""
+    deadline = time.monotonic() + 480
+    while run.poll() is None and time.monotonic() < deadline:
+        _read_counters(session, keys, seen, wanted)
+        for pub, payload in done:
+            pub.put(payload)
+        served["done"] += 1
+        _send_fakes(*fakes, served)
+        time.sleep(2.0)
+    code = run.poll()
+    if code is None:
+        code, _ = terminate(run)
+    return code
+
+
 def _answer(payloads: list[bytes], served: Counter, name: str) -> Any:
     def answer(q: zenoh.Query) -> None:
         q.reply(q.key_expr, payloads[served[name] % len(payloads)])
@@ -114,40 +163,23 @@ def test_der_run_reaches_its_target_while_a_rogue_peer_attacks(tmp_path) -> None
         blocking_publisher(session, keys.pool_episodes),
     )
     entities += [metrics_pub, episodes_pub]
-    fake_metrics = EpisodeMetrics(
-        actor_id="rogue", worker=0, episode_id=1, episode_return=10.0, length=20, success=True,
-        policy_version=1, obs_count=0, obs_mean=np.zeros(OBS), obs_m2=np.zeros(OBS),
-    ).encode()  # fmt: skip
     seen: dict[str, Counter[str]] = {
         who: Counter() for who in ("replay/0", "replay/1", "pool/0", "0.w0", "0.w1")
     }
     try:
-        deadline = time.monotonic() + 480
-        while run.poll() is None and time.monotonic() < deadline:
-            for who in seen:  # the services' counters, the highest seen (they end with the run)
-                role, inst = ("worker", who) if ".w" in who else who.split("/")
-                for k, v in _stats(session, keys, role, inst).items():
-                    if isinstance(v, int) and (k.startswith("rejected") or k in ("acked", "sent")):
-                        seen[who][k] = max(seen[who][k], v)
-            for d in fake_done:
-                done_pub.put(d)
-            served["done"] += 1
-            for _ in range(20):
-                metrics_pub.put(fake_metrics)
-            served["metrics"] += 20
-            served["pool"] += 1
-            episodes_pub.put(episode_record(sender="rogue.w0", seq=served["pool"]))
-            time.sleep(2.0)
-        code = run.poll()
-        if code is None:
-            code, _ = terminate(run)
+        code = _attack_until_it_ends(
+            run, session, keys, seen,
+            lambda k: k.startswith("rejected") or k in ("acked", "sent", "weights_version", "weights_taken"),
+            [(done_pub, d) for d in fake_done], (metrics_pub, episodes_pub), served,
+        )  # fmt: skip
     finally:
         for e in entities:
             e.undeclare()
         session.close()
         terminate(run)
     log = (tmp_path / "run.log").read_text(errors="replace")
-    assert code == 0, log[-4000:]
+    # On a failure, the workers' weights versions say whether they were kept from the learner's weights.
+    assert code == 0, (log[-4000:], seen)
     run_dir = next(d for d in tmp_path.iterdir() if d.is_dir())
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["best_success_rate"] >= TARGET and summary["reason"].startswith("success_rate"), summary

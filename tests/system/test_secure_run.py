@@ -13,7 +13,6 @@ import time
 from collections import Counter
 from typing import Any
 
-import numpy as np
 import pytest
 import zenoh
 
@@ -21,10 +20,9 @@ from shared import certs
 from shared.bus import blocking_publisher, open_session, zenoh_config
 from shared.config import BusConfig, load_config
 from shared.keys import Keys
-from shared.messages import Done, EpisodeMetrics
-from tests.factories import episode_record
+from shared.messages import Done
 from tests.system.conftest import REPO, free_port, script, start, terminate
-from tests.system.test_rogue_peer_run import OBS, TARGET, _answer, _bad_replies, _stats
+from tests.system.test_rogue_peer_run import TARGET, _answer, _attack_until_it_ends, _bad_replies
 
 pytestmark = pytest.mark.system
 
@@ -67,35 +65,15 @@ def test_der_run_with_tls_trains_while_an_outsider_and_an_insider_attack(tmp_pat
     metrics_pub = blocking_publisher(insider, keys.episode_metrics)
     episodes_pub = blocking_publisher(insider, keys.pool_episodes)
     entities += [*done_pubs, metrics_pub, episodes_pub]
-    fake_metrics = EpisodeMetrics(
-        actor_id="rogue", worker=0, episode_id=1, episode_return=10.0, length=20, success=True,
-        policy_version=1, obs_count=0, obs_mean=np.zeros(OBS), obs_m2=np.zeros(OBS),
-    ).encode()  # fmt: skip
     fake_done = Done(reason=f"success_rate 1.0 >= {TARGET}", run_dir=str(cfg.run_dir)).encode()
     seen: dict[str, Counter[str]] = {
         who: Counter() for who in ("replay/0", "replay/1", "pool/0", "0.w0", "0.w1")
     }
     try:
-        deadline = time.monotonic() + 480
-        while run.poll() is None and time.monotonic() < deadline:
-            for who in seen:  # the services' counters, the highest seen (they end with the run)
-                role, inst = ("worker", who) if ".w" in who else who.split("/")
-                data = _stats(observer, keys, role, inst)
-                seen[who]["replies"] += bool(data)
-                for k, v in data.items():
-                    if isinstance(v, int) and k.startswith("rejected"):
-                        seen[who][k] = max(seen[who][k], v)
-            for pub in done_pubs:
-                pub.put(fake_done)
-            served["done"] += 1
-            for _ in range(20):
-                metrics_pub.put(fake_metrics)
-            served["pool"] += 1
-            episodes_pub.put(episode_record(sender="rogue.w0", seq=served["pool"]))
-            time.sleep(2.0)
-        code = run.poll()
-        if code is None:
-            code, _ = terminate(run)
+        code = _attack_until_it_ends(
+            run, observer, keys, seen, lambda k: k.startswith("rejected"),
+            [(pub, fake_done) for pub in done_pubs], (metrics_pub, episodes_pub), served,
+        )  # fmt: skip
         assert list(outsider.info.peers_zid()) == []
     finally:
         for e in entities:
@@ -112,7 +90,7 @@ def test_der_run_with_tls_trains_while_an_outsider_and_an_insider_attack(tmp_pat
     counters = summary["counters"]
     # Nothing of the attacks reached a service, so there was nothing to refuse: no query went to the
     # rogues' queryables, no fake Done reached `der run`, no bogus token reached the learner.
-    assert {k: v for k, v in served.items() if k not in ("done", "pool")} == {}, served
+    assert {k: v for k, v in served.items() if k not in ("done", "metrics", "pool")} == {}, served
     assert served["done"] >= 3 and "the learner did not send" not in log, log[-4000:]
     assert counters.get("rejected.stats_reply", 0) == 0 and counters.get("rejected_liveliness", 0) == 0, (
         counters
