@@ -225,12 +225,12 @@ def check_run(
 def check_security(cfg: RunConfig, roles: tuple[str, ...]) -> list[str]:
     """With bus.security on: each role's certificate (readable, signed for that role, not expired) and its
     usrpwd line; one line saying what is on. `der run` also checks the observer's (its own session)."""
-    from shared.certs import CertError, check_role_cert
-    from shared.security import SecurityError, acl_enabled, cert_paths, read_password
-
     sec = cfg.bus.security
     if not (sec.tls or sec.usrpwd_file):
         return []
+    from shared.certs import CertError, check_role_cert
+    from shared.security import SecurityError, acl_enabled, cert_paths, read_password
+
     for role in roles:
         try:
             if sec.tls:

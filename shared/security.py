@@ -17,10 +17,12 @@ import json
 import socket
 import ssl
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from shared.certs import CertError, CertPaths, check_role_cert, role_paths
 from shared.config import BusConfig
+
+if TYPE_CHECKING:  # shared.certs loads cryptography (~70 ms): only sessions with TLS on import it
+    from shared.certs import CertPaths
 
 ROOT_ANY_RUN = "der/*"
 ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
@@ -152,6 +154,8 @@ def secure_endpoint(endpoint: str, tls: bool) -> str:
 
 
 def cert_paths(bus: BusConfig, role: str) -> CertPaths:
+    from shared.certs import CertPaths, role_paths
+
     sec = bus.security
     default = role_paths(sec.certs_dir, role)
     return CertPaths(
@@ -186,6 +190,8 @@ def session_inserts(bus: BusConfig, role: str, run_id: str) -> list[tuple[str, s
     sec = bus.security
     out: list[tuple[str, str]] = []
     if sec.tls:
+        from shared.certs import CertError, check_role_cert
+
         paths = cert_paths(bus, role)
         try:
             check_role_cert(paths, role)
