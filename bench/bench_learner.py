@@ -190,7 +190,7 @@ FRAG = 50
 # Where the learner's time goes: each category is the cumulative time of these functions (by file and
 # name) inside the profiled window, as a share of the main loop's (Service.run) time in that window.
 CATEGORIES = {
-    "update (DDPG.update)": [("ddpg.py", "update")],
+    "update (DDPG.update)": [("offpolicy.py", "update")],
     "handing |TD| back to the feeder (_tell_feeder)": [("service.py", "_tell_feeder")],
     "publishing weights (_publish_weights)": [("service.py", "_publish_weights")],
     "reading the feeder's pipe (FeederLink.messages)": [("feeder_link.py", "messages")],
@@ -218,7 +218,7 @@ def _in_learner_step(svc: Any) -> None:
     the shards, the loop, the slots) stays as it is, so the two arms differ only in the step."""
     from services.learner.ddpg import _as_tensors  # the views DDPG.update makes of a checked batch
 
-    ddpg, ours = svc.ddpg, svc.ddpg.update
+    ddpg, ours = svc.algo, svc.algo.update
     bare = BareDDPG(ADAMS["fused"])
     mode = ["ours"]
 

@@ -164,13 +164,33 @@ class ActorConfig(Section):
 
 
 class LearnerConfig(Section):
+    algorithm: Literal["ddpg", "td3", "sac"] = Field(
+        "ddpg",
+        description="ddpg (the paper's Ape-X DDPG), td3 (twin critics, smoothed targets, delayed actor) or "
+        "sac (Gaussian policy, learned entropy temperature); workers act to match",
+    )
     hidden: list[int] = Field(default_factory=lambda: [64, 64], description="hidden layer sizes of both nets")
     actor_lr: float = Field(1e-3, gt=0.0, description="Adam learning rate of the actor")
     critic_lr: float = Field(1e-3, gt=0.0, description="Adam learning rate of the critic")
     actor_loss_coeff: float = Field(0.1, gt=0.0, description="actor loss coefficient (paper appendix)")
     critic_loss_coeff: float = Field(1.0, gt=0.0, description="critic loss coefficient")
     huber_delta: float = Field(1.0, gt=0.0, description="Huber loss threshold of the critic")
+    critic_loss: Literal["huber", "mse"] = Field(
+        "huber", description="per-row critic loss: huber (RLlib Ape-X) or mse (SB3, the TD3 and SAC papers)"
+    )
     target_update_samples: int = Field(50_000, ge=1, description="hard target update every N trained samples")
+    target_tau: float | None = Field(
+        None, gt=0.0, le=1.0,
+        description="Polyak target averaging per target step (SB3: 0.005); None: hard copies every "
+        "target_update_samples",
+    )  # fmt: skip
+    policy_delay: int = Field(2, ge=1, description="td3: critic steps per actor and target step")
+    target_noise: float = Field(0.2, ge=0.0, description="td3: std of the target action's smoothing noise")
+    target_noise_clip: float = Field(0.5, ge=0.0, description="td3: that noise is clipped to +-this")
+    init_alpha: float = Field(1.0, gt=0.0, description="sac: initial entropy temperature")
+    learn_alpha: bool = Field(True, description="sac: learn the temperature towards target_entropy")
+    alpha_lr: float | None = Field(None, gt=0.0, description="sac: Adam rate of log alpha (None: actor_lr)")
+    target_entropy: float | None = Field(None, description="sac: entropy target (None: -action dims)")
     l2_reg: float = Field(1e-6, ge=0.0, description="l2 regularisation of both nets")
     train_batch_size: int = Field(512, ge=1, le=65_536, description="transitions per learner update")
     learning_starts: int = Field(50_000, ge=1, description="transitions in replay before training starts")
@@ -178,6 +198,13 @@ class LearnerConfig(Section):
     sample_timeout_s: float = Field(
         2.0, gt=0.0, le=60.0, description="a sample query unanswered this long is given up (its slot reused)"
     )
+    replay_ratio: float | None = Field(
+        None, gt=0.0,
+        description="trained samples per env step to hold (sample efficiency as a setting; SB3's "
+        "train_freq=1, gradient_steps=1 at batch B is B): the shards' rate control keeps it, slowing the "
+        "actors or the learner, whichever is ahead (sets replay.samples_per_insert); None: as fast as each "
+        "side goes",
+    )  # fmt: skip
     max_replay_ratio: float | None = Field(
         None, gt=0.0, description="cap on trained samples per env step (None: train as fast as possible)"
     )
@@ -281,6 +308,22 @@ class RunConfig(Section):
     def needs_demos(self) -> bool:
         """Whether the shards preload human demos (every structure but none)."""
         return self.replay.structure != "none"
+
+    @property
+    def samples_per_insert(self) -> float | None:
+        """The shards' rate-control target: replay.samples_per_insert, or learner.replay_ratio."""
+        r = self.replay.samples_per_insert
+        return r if r is not None else self.learner.replay_ratio
+
+    @model_validator(mode="after")
+    def _one_replay_ratio(self) -> RunConfig:
+        r, spi = self.learner.replay_ratio, self.replay.samples_per_insert
+        if r is not None and spi is not None and r != spi:
+            raise ValueError(
+                f"learner.replay_ratio ({r:g}) and replay.samples_per_insert ({spi:g}) are the same setting "
+                "(trained samples per agent transition); set one of them"
+            )
+        return self
 
     @model_validator(mode="after")
     def _demos_for_structure(self) -> RunConfig:

@@ -16,22 +16,26 @@ def _policy_from_checkpoint(path: str, env: Any):
     """A greedy policy (obs -> action) from a learner checkpoint, plus the env kwargs it trained on."""
     import torch
 
-    from shared.nets import Actor
+    from shared.nets import make_policy
     from shared.normalize import RunningMeanStd
 
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)
-        ddpg, norm_state = state["ddpg"], state["normalizer"]
+        learner, norm_state = state.get("learner", state.get("ddpg")), state["normalizer"]
+        obs_dim, act_dim = int(learner["obs_dim"]), int(learner["act_dim"])
     except Exception as e:  # torch.load raises pickle, zip, OS and runtime errors alike
         raise SystemExit(f"der render: {path}: not a der learner checkpoint ({e})") from None
-    obs_dim, act_dim = int(ddpg["obs_dim"]), int(ddpg["act_dim"])
     if env.observation_space.shape != (obs_dim,) or env.action_space.shape != (act_dim,):
         raise SystemExit(
             f"der render: {path} was trained with obs/act dims {obs_dim}/{act_dim}, the env has "
             f"{env.observation_space.shape}/{env.action_space.shape}"
         )
-    actor = Actor(obs_dim, act_dim, tuple(ddpg["config"]["hidden"]))
-    actor.load_state_dict(ddpg["actor"])
+    try:
+        hidden = tuple(learner["config"]["hidden"])
+        actor = make_policy(learner.get("algorithm", "ddpg"), obs_dim, act_dim, hidden)
+        actor.load_state_dict(learner["actor"])
+    except (KeyError, ValueError, RuntimeError) as e:
+        raise SystemExit(f"der render: {path}: its policy does not load ({e})") from None
     actor.eval()
     norm = RunningMeanStd.from_dict(norm_state)
 

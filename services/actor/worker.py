@@ -46,7 +46,7 @@ from shared.messages import (
     WeightsRequest,
     decode_message,
 )
-from shared.nets import Actor, actor_tensors
+from shared.nets import actor_tensors, make_policy
 from shared.normalize import ObsStatsAccumulator, RunningMeanStd
 from shared.spec import env_info, run_spec
 
@@ -101,7 +101,10 @@ class ActorWorker:
             if a.noise_type == "ou"
             else GaussianNoise(self.spec.act_dim, scale=scale, rng=self.np_rng)
         )
-        self.policy = Actor(self.spec.obs_dim, self.spec.act_dim, tuple(cfg.learner.hidden))
+        # DDPG and TD3 workers add noise to a deterministic policy; SAC's sample their Gaussian policy.
+        self.sampled = cfg.learner.algorithm == "sac"
+        self.policy = make_policy(cfg.learner.algorithm, self.spec.obs_dim, self.spec.act_dim,
+                                  tuple(cfg.learner.hidden))  # fmt: skip
         self.norm = RunningMeanStd(self.spec.obs_dim, clip=cfg.learner.obs_clip)
         self.version = -1
         self.follower = WeightsFollower()  # which learner incarnation's weights it takes
@@ -209,8 +212,13 @@ class ActorWorker:
     def _act(self, obs: np.ndarray) -> np.ndarray:
         if self.steps < self.cfg.actor.exploration_steps or self.version < 0:
             return self.np_rng.uniform(-1.0, 1.0, self.spec.act_dim).astype(np.float32)
+        x = torch.from_numpy(self.norm.normalize(obs)[None])
         with torch.no_grad():
-            a = self.policy(torch.from_numpy(self.norm.normalize(obs)[None]))[0].numpy()
+            if self.sampled:  # a = tanh(mu + sigma * eps), eps from the worker's own seeded generator
+                mu, log_std = (v[0].numpy() for v in self.policy.dist(x))
+                u = mu + np.exp(log_std) * self.np_rng.standard_normal(self.spec.act_dim)
+                return np.tanh(u).astype(np.float32)
+            a = self.policy(x)[0].numpy()
         return np.clip(a + self.noise.sample(), -1.0, 1.0).astype(np.float32)
 
     def _send_fragment(self, cols: dict[str, np.ndarray], stop: threading.Event) -> None:
@@ -271,8 +279,9 @@ class ActorWorker:
         rule = SuccessRule.for_env(self.cfg.env)
         obs_stats = ObsStatsAccumulator(self.spec.obs_dim)
         self.log.info(
-            "worker %d started (incarnation %s, seed %d, noise scale %.4g)", self.worker_index,
-            self.sender.incarnation, self.seed, self.noise.scale,
+            "worker %d started (incarnation %s, seed %d, %s)", self.worker_index,
+            self.sender.incarnation, self.seed,
+            "actions sampled from the SAC policy" if self.sampled else f"noise scale {self.noise.scale:.4g}",
         )  # fmt: skip
         try:
             while not stop.is_set() and not self.shards.members() and not self._orphaned():

@@ -15,15 +15,16 @@ from typing import Any
 
 import torch
 
-from services.learner.ddpg import DDPG
+from services.learner.offpolicy import OffPolicyLearner
 from shared.config import RunConfig
 from shared.normalize import RunningMeanStd
 
 log = logging.getLogger("der.learner.checkpoint")
 
 
-def save_checkpoint(run_dir: Path, name: str, ddpg: DDPG, norm: RunningMeanStd, counters: dict[str, Any],
-                    cfg: RunConfig, extra: dict[str, Any] | None = None) -> Path:  # fmt: skip
+def save_checkpoint(run_dir: Path, name: str, algo: OffPolicyLearner, norm: RunningMeanStd,
+                    counters: dict[str, Any], cfg: RunConfig,
+                    extra: dict[str, Any] | None = None) -> Path:  # fmt: skip
     """checkpoints/<name>.pt: networks, optimisers, targets, normaliser, counters, RNGs and the config.
 
     Written to a temp file, fsynced and renamed, so a crash never leaves a half-written checkpoint.
@@ -31,7 +32,7 @@ def save_checkpoint(run_dir: Path, name: str, ddpg: DDPG, norm: RunningMeanStd, 
     ckpt_dir = run_dir / "checkpoints"
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     state = {
-        "ddpg": ddpg.state_dict(),
+        "learner": algo.state_dict(),
         "normalizer": norm.to_dict(),
         "counters": dict(counters),
         "config": cfg.model_dump(mode="json"),
@@ -47,11 +48,17 @@ def save_checkpoint(run_dir: Path, name: str, ddpg: DDPG, norm: RunningMeanStd, 
     return path
 
 
+def learner_state(state: dict[str, Any]) -> dict[str, Any]:
+    """The algorithm's part of a checkpoint (saved as "ddpg" before TD3 and SAC came)."""
+    found = state.get("learner", state.get("ddpg"))
+    return found if isinstance(found, dict) else {}
+
+
 def _progress(state: dict[str, Any]) -> tuple[int, int, float]:
     c = state.get("counters", {})
     return (
         int(c.get("iteration", -1)),
-        int(state.get("ddpg", {}).get("updates", -1)),
+        int(learner_state(state).get("updates", -1)),
         float(c.get("elapsed_s", 0)),
     )
 

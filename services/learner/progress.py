@@ -21,7 +21,7 @@ def progress_columns(num_shards: int) -> list[str]:
         "episode_reward_mean", "episode_len_mean", "learner_updates", "samples_trained", "samples_per_s",
         "updates_per_s", "critic_loss", "actor_loss", "mean_q", "weights_version", "pool_episodes",
         "pool_transitions", "zone_human_total", "zone_pool_total", "samples_per_insert", "inserts_deferred",
-        "samples_refused",
+        "samples_refused", "replay_ratio",
     ]  # fmt: skip
     for k in range(num_shards):
         cols += [f"shard{k}_size", f"shard{k}_zone_human", f"shard{k}_zone_pool", f"shard{k}_zone_agent"]
@@ -144,6 +144,9 @@ class IterationLog:
         row["samples_per_insert"] = round(sampled / inserted, 4) if inserted else ""
         row["inserts_deferred"] = sum(int(v.get("inserts_deferred", 0)) for v in shard_stats.values())
         row["samples_refused"] = sum(int(v.get("samples_refused", 0)) for v in shard_stats.values())
+        # Trained samples per env step over the run, from the learner's own counts (env steps of finished
+        # episodes): what learner.replay_ratio sets, whether or not rate control is on.
+        row["replay_ratio"] = round(state["samples"] / state["env_steps"], 4) if state["env_steps"] else ""
         if self._csv is not None:
             self._csv.writerow(row)
             self._file.flush()

@@ -1,6 +1,7 @@
-"""Learner service: trains DDPG on the batches its feeder process (feeder.py) samples from the shards,
-hands |TD| back to it as priorities, and serves versioned weights. Iterations and stop rules are in
-progress.py, its files in checkpoint.py, what it knows of the shards and the pool in cluster_stats.py."""
+"""Learner service: trains DDPG, TD3 or SAC (learner.algorithm) on the batches its feeder process
+(feeder.py) samples from the shards, hands |TD| back to it as priorities, and serves versioned weights.
+Iterations and stop rules are in progress.py, its files in checkpoint.py, what it knows of the shards
+and the pool in cluster_stats.py."""
 
 from __future__ import annotations
 
@@ -14,11 +15,17 @@ import numpy as np
 import torch
 import zenoh
 
-from services.learner.checkpoint import VersionLease, load_resume_state, save_checkpoint, write_summary
+from services.learner.checkpoint import (
+    VersionLease,
+    learner_state,
+    load_resume_state,
+    save_checkpoint,
+    write_summary,
+)
 from services.learner.cluster_stats import ClusterStats
-from services.learner.ddpg import DDPG, DDPGConfig
 from services.learner.feeder_link import EXITED, FeederDied, FeederLink
 from services.learner.metrics_gate import MetricsGate, worker_id
+from services.learner.offpolicy import make_learner
 from services.learner.progress import IterationLog
 from shared.bus import LiveSet, blocking_publisher, new_incarnation
 from shared.config import RunConfig, config_to_yaml
@@ -54,21 +61,7 @@ class LearnerService(Service):
         self.resume = resume
         lc = cfg.learner
         torch.set_num_threads(lc.torch_threads)
-        self.ddpg = DDPG(
-            spec.obs_dim,
-            spec.act_dim,
-            DDPGConfig(
-                hidden=tuple(lc.hidden),
-                actor_lr=lc.actor_lr,
-                critic_lr=lc.critic_lr,
-                actor_loss_coeff=lc.actor_loss_coeff,
-                critic_loss_coeff=lc.critic_loss_coeff,
-                huber_delta=lc.huber_delta,
-                target_update_samples=lc.target_update_samples,
-                l2_reg=lc.l2_reg,
-            ),
-            seed=cfg.seed,
-        )
+        self.algo = make_learner(lc.model_dump(), spec.obs_dim, spec.act_dim, seed=cfg.seed)
         self.norm = RunningMeanStd(spec.obs_dim, clip=lc.obs_clip)
         self.rng = random.Random(cfg.seed + 99)
         self.version = 0
@@ -124,8 +117,8 @@ class LearnerService(Service):
         now = time.monotonic()
         self.iter_start = self._last_poll = now
         self.t0 = now - self._elapsed0  # time_s and the time budget count training time over all lives
-        self._iter_updates0 = self.ddpg.updates
-        self._iter_samples0 = self.ddpg.samples_trained
+        self._iter_updates0 = self.algo.updates
+        self._iter_samples0 = self.algo.samples_trained
 
     def _resume(self) -> bool:
         """Load the newest learner checkpoint of the run; False when there is none."""
@@ -133,7 +126,10 @@ class LearnerService(Service):
         if found is None:
             return False
         path, state, refused = found
-        self.ddpg.load_state_dict(state["ddpg"])
+        try:
+            self.algo.load_state_dict(learner_state(state))
+        except (KeyError, ValueError) as e:  # e.g. a checkpoint of another algorithm or net size
+            raise ValueError(f"cannot resume from {path}: {e}") from None
         self.norm = RunningMeanStd.from_dict(state["normalizer"])
         c = state["counters"]
         self.env_steps, self.episodes = int(c["env_steps"]), int(c["episodes"])
@@ -142,7 +138,7 @@ class LearnerService(Service):
         self.version = self.versions.start_after(int(c["weights_version"]))
         self.rng.setstate(state["rng"]["python"])
         torch.set_rng_state(state["rng"]["torch"])
-        self.resumed = {"checkpoint": str(path), "iteration": self.iteration, "updates": self.ddpg.updates,
+        self.resumed = {"checkpoint": str(path), "iteration": self.iteration, "updates": self.algo.updates,
                         "weights_version_from": self.version + 1, "refused": refused}  # fmt: skip
         self.log.info("resumed from %s: %s", path.name, self.resumed)
         return True
@@ -238,7 +234,7 @@ class LearnerService(Service):
         self.weights_bytes = Weights(
             incarnation=self.incarnation,
             version=self.version,
-            arrays=self.ddpg.actor_weights(),
+            arrays=self.algo.actor_weights(),
             obs_count=int(self.norm.count),
             obs_mean=self.norm.mean.astype(np.float64),
             obs_m2=self.norm.m2.astype(np.float64),
@@ -296,7 +292,7 @@ class LearnerService(Service):
     # ---- sampling and training ---------------------------------------------------------------------
     def _ratio_ok(self) -> bool:
         cap = self.cfg.learner.max_replay_ratio
-        return cap is None or self.ddpg.samples_trained < cap * max(self.env_steps, 1)
+        return cap is None or self.algo.samples_trained < cap * max(self.env_steps, 1)
 
     @property
     def in_flight(self) -> int:
@@ -309,9 +305,9 @@ class LearnerService(Service):
         slots = self.feeder.slots
         # The feeder validated the batch (finite float32 rows of the run's layout, finite weights >= 0) and
         # only it writes the slot: no second pass here. The losses are read every few updates.
-        read_metrics = not self.last_metrics or (self.ddpg.updates + 1) % METRICS_EVERY_UPDATES == 0
+        read_metrics = not self.last_metrics or (self.algo.updates + 1) % METRICS_EVERY_UPDATES == 0
         try:
-            metrics, td_abs = self.ddpg.update(
+            metrics, td_abs = self.algo.update(
                 PackedColumns(slots.rows(slot, rows), self.spec.obs_dim), slots.weights(slot, rows),
                 checked=True, metrics=read_metrics,
             )  # fmt: skip
@@ -323,7 +319,7 @@ class LearnerService(Service):
         self._note_feeder_failure(self.feeder.give_back(slot, done=True))
         if metrics:
             self.last_metrics = metrics
-        if self.ddpg.updates % self.cfg.learner.publish_every_updates == 0:
+        if self.algo.updates % self.cfg.learner.publish_every_updates == 0:
             self._publish_weights()
 
     # ---- stats of the shards and the pool (cluster_stats.py) ----------------------------------------
@@ -361,14 +357,14 @@ class LearnerService(Service):
     def close_iteration(self, now: float) -> None:
         state = {
             "time_s": now - self.t0, "dt": now - self.iter_start, "env_steps": self.env_steps,
-            "episodes": self.episodes, "updates": self.ddpg.updates, "samples": self.ddpg.samples_trained,
+            "episodes": self.episodes, "updates": self.algo.updates, "samples": self.algo.samples_trained,
             "updates0": self._iter_updates0, "samples0": self._iter_samples0, "metrics": self.last_metrics,
             "weights_version": self.version,
         }  # fmt: skip
         row = self.iterations.close(state, self.cluster.shards, self.cluster.pool)
         self.progress_pub.put(Progress(row=row).encode())
         self.iter_start = now
-        self._iter_updates0, self._iter_samples0 = self.ddpg.updates, self.ddpg.samples_trained
+        self._iter_updates0, self._iter_samples0 = self.algo.updates, self.algo.samples_trained
         self.checkpoint("latest")  # every iteration: a resumed learner repeats at most one
         if self.iteration % self.cfg.learner.checkpoint_every_iters == 0:
             self.checkpoint(f"iter_{self.iteration:05d}")
@@ -386,7 +382,7 @@ class LearnerService(Service):
             "iterations": self.iterations.state(),
             "rng": {"python": self.rng.getstate(), "torch": torch.get_rng_state()},
         }
-        return save_checkpoint(self.run_dir, name, self.ddpg, self.norm, counters, self.cfg, extra)
+        return save_checkpoint(self.run_dir, name, self.algo, self.norm, counters, self.cfg, extra)
 
     def _write_summary(self, reason: str) -> None:
         summary = {
@@ -395,11 +391,13 @@ class LearnerService(Service):
             "iterations": self.iteration,
             "env_steps": self.env_steps,
             "episodes": self.episodes,
-            "learner_updates": self.ddpg.updates,
-            "samples_trained": self.ddpg.samples_trained,
+            "learner_updates": self.algo.updates,
+            "samples_trained": self.algo.samples_trained,
             "final_success_rate": self.iterations.last_success,
             "best_success_rate": self.iterations.best_success,
             "time_s": round(time.monotonic() - self.t0, 2),
+            "algorithm": self.algo.algorithm,
+            "replay_ratio": round(self.algo.samples_trained / self.env_steps, 4) if self.env_steps else None,
             "der_enabled": self.cfg.der.enabled,
             "structure": self.cfg.replay.structure,
             "pool": self.cluster.pool,
@@ -414,7 +412,7 @@ class LearnerService(Service):
             **self.feed_counts,
             **super().stats(),
             "iteration": self.iteration,
-            "updates": self.ddpg.updates,
+            "updates": self.algo.updates,
             "env_steps": self.env_steps,
             "weights_version": self.version,
             "training": self.training,

@@ -38,17 +38,14 @@ WAL_FRAGMENT, WAL_EPISODE = b"F", b"E"
 
 
 def rate_limiter(cfg: RunConfig) -> RateLimiter | None:
-    """The shard's samples-per-insert limiter (replay.samples_per_insert), or None when it is off."""
-    r = cfg.replay
-    if r.samples_per_insert is None:
+    """The shard's samples-per-insert limiter (replay.samples_per_insert or learner.replay_ratio), or None
+    when it is off."""
+    r, spi = cfg.replay, cfg.samples_per_insert
+    if spi is None:
         return None
     batch, frag = cfg.learner.train_batch_size, cfg.actor.sample_batch_size
-    tolerance = (
-        r.rate_tolerance if r.rate_tolerance is not None else 2 * (batch + r.samples_per_insert * frag)
-    )
-    return RateLimiter(
-        r.samples_per_insert, tolerance, cfg.learner.learning_starts // r.num_shards, batch, frag
-    )
+    tolerance = r.rate_tolerance if r.rate_tolerance is not None else 2 * (batch + spi * frag)
+    return RateLimiter(spi, tolerance, cfg.learner.learning_starts // r.num_shards, batch, frag)
 
 
 class ReplayService(DurableService):

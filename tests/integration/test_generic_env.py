@@ -45,7 +45,7 @@ def test_pendulum_trains_end_to_end(make_cfg):
     assert (spec.obs_dim, spec.act_dim, spec.max_episode_steps) == (3, 1, 200)
     learner, services = _services(cfg, spec, use_threads=True)
     with client_session(cfg) as session, running(session, cfg, services):
-        wait_for(lambda: learner.episodes >= 3 and learner.ddpg.updates >= 20, timeout=90, what="training")
+        wait_for(lambda: learner.episodes >= 3 and learner.algo.updates >= 20, timeout=90, what="training")
     assert learner.env_steps >= 600  # three whole 200-step episodes
     assert learner.counters["rejected"] == 0
     assert all(s.counters["rejected"] == 0 for s in services[:3])
@@ -66,6 +66,6 @@ def test_lap_joint_runs_through_the_services(make_cfg):
     assert (spec.obs_dim, spec.act_dim, spec.max_episode_steps) == (13, 6, 300)
     learner, services = _services(cfg, spec, use_threads=False)
     with client_session(cfg) as session, running(session, cfg, services):
-        wait_for(lambda: learner.episodes >= 2 and learner.ddpg.updates >= 20, timeout=120, what="training")
+        wait_for(lambda: learner.episodes >= 2 and learner.algo.updates >= 20, timeout=120, what="training")
     assert learner.env_steps >= 600
     assert all(s.counters["rejected"] == 0 for s in (*services[:3], learner))

@@ -1,5 +1,6 @@
 """All four services in one process, each with its own Zenoh session on loopback, train point-insertion
-with DER; the pool's episodes must reach every shard's demo zone (issue 2).
+with DER; the pool's episodes must reach every shard's demo zone (issue 2), with each learner algorithm
+(issue 9: the pool, zone and refresh paths do not depend on it).
 
 The actor service runs in this process too; its env workers are spawned processes as always (issue 2:
 "N worker processes"), so the learner is not starved by the GIL of env threads.
@@ -32,10 +33,12 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_inprocess_training_reaches_success_with_der(tmp_path):
+@pytest.mark.parametrize("algorithm", ["ddpg", "td3", "sac"])
+def test_inprocess_training_reaches_success_with_der(tmp_path, algorithm):
     cfg = load_config(
         "configs/point-insertion.yaml",
         [
+            f"learner.algorithm={algorithm}",
             f"bus.hub=tcp/127.0.0.1:{_free_port()}",
             f"out_dir={tmp_path}",
             "run_id=inproc",
@@ -81,3 +84,4 @@ def test_inprocess_training_reaches_success_with_der(tmp_path):
     assert sum(s.counters["batches_prefetched"] for s in shards) > 0
     assert all(s.counters["priorities_applied"] > 0 for s in shards)
     assert (cfg.run_dir / "checkpoints" / "final.pt").is_file()
+    assert summary["algorithm"] == algorithm

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from services.learner.ddpg import DDPG, DDPGConfig
+from tests.learner_refs import fixed_batch, mlp_numpy
 
 pytestmark = pytest.mark.unit
 
@@ -18,31 +19,7 @@ OBS, ACT = 5, 2
 
 
 def _batch(rows: int = 32, seed: int = 0) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    rng = np.random.default_rng(seed)
-    batch = {
-        "obs": rng.standard_normal((rows, OBS)),
-        "action": rng.uniform(-1, 1, (rows, ACT)),
-        "reward": rng.standard_normal(rows),
-        "next_obs": rng.standard_normal((rows, OBS)),
-        "done": (rng.random(rows) < 0.3).astype(float),
-        "discount": 0.99 ** rng.integers(1, 4, rows),
-    }
-    weights = rng.uniform(0.2, 1.0, rows)
-    return {k: v.astype(np.float32) for k, v in batch.items()}, weights.astype(np.float32)
-
-
-def _mlp_numpy(state: dict[str, torch.Tensor], x: np.ndarray) -> np.ndarray:
-    """Naive forward pass of shared.nets._mlp from its state dict (Linear, ReLU, ..., Linear)."""
-    layers = sorted({int(k.split(".")[1]) for k in state})
-    x = x.astype(np.float64)
-    for i, layer in enumerate(layers):
-        x = (
-            x @ state[f"body.{layer}.weight"].double().numpy().T
-            + state[f"body.{layer}.bias"].double().numpy()
-        )
-        if i < len(layers) - 1:
-            x = np.maximum(x, 0.0)
-    return x
+    return fixed_batch(rows, seed, OBS, ACT)
 
 
 def test_step_gives_finite_losses_and_one_priority_per_sample() -> None:
@@ -74,10 +51,10 @@ def test_td_error_and_critic_loss_match_naive_recomputation() -> None:
     state = ddpg.state_dict()
     batch, weights = _batch(64, seed=4)
 
-    next_action = np.tanh(_mlp_numpy(state["actor_target"], batch["next_obs"]))
-    q_next = _mlp_numpy(state["critic_target"], np.concatenate([batch["next_obs"], next_action], 1))[:, 0]
+    next_action = np.tanh(mlp_numpy(state["actor_target"], batch["next_obs"]))
+    q_next = mlp_numpy(state["critic_target"], np.concatenate([batch["next_obs"], next_action], 1))[:, 0]
     y = batch["reward"] + batch["discount"] * (1 - batch["done"]) * q_next
-    q = _mlp_numpy(state["critic"], np.concatenate([batch["obs"], batch["action"]], 1))[:, 0]
+    q = mlp_numpy(state["critic"], np.concatenate([batch["obs"], batch["action"]], 1))[:, 0]
     td = q - y
     huber = np.where(np.abs(td) < 0.5, 0.5 * td**2, 0.5 * (np.abs(td) - 0.25))
     l2 = sum(
@@ -92,8 +69,8 @@ def test_td_error_and_critic_loss_match_naive_recomputation() -> None:
 
     # The actor loss uses the pre-step actor against the just-updated critic.
     new_critic = ddpg.state_dict()["critic"]
-    pi = np.tanh(_mlp_numpy(state["actor"], batch["obs"]))
-    q_pi = _mlp_numpy(new_critic, np.concatenate([batch["obs"], pi], 1))[:, 0]
+    pi = np.tanh(mlp_numpy(state["actor"], batch["obs"]))
+    q_pi = mlp_numpy(new_critic, np.concatenate([batch["obs"], pi], 1))[:, 0]
     actor_l2 = sum(
         0.5 * (v.double().numpy() ** 2).sum() for k, v in state["actor"].items() if k.endswith("weight")
     )

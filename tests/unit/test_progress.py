@@ -7,7 +7,7 @@ import csv
 import pytest
 
 from services.learner.progress import IterationLog, progress_columns
-from shared.config import load_config
+from shared.config import ConfigError, load_config
 
 pytestmark = pytest.mark.unit
 
@@ -65,3 +65,21 @@ def test_samples_per_insert_is_the_ratio_the_shards_hold_when_rate_control_is_on
     assert row["samples_refused"] == 6
     plain = {k: {"shard": {"inserted": {"agent": 1000}}} for k in (0, 1)}
     assert log.close(_state(samples=4000), plain, {})["samples_per_insert"] == 2.0  # rate control off
+
+
+def test_replay_ratio_is_trained_samples_per_env_step_and_sets_the_shards_rate(tmp_path) -> None:
+    cfg = load_config(None, ["learner.replay_ratio=256"])
+    assert cfg.samples_per_insert == 256 and cfg.replay.samples_per_insert is None
+    from services.replay.service import rate_limiter
+
+    limiter = rate_limiter(cfg)
+    assert limiter is not None and limiter.spi == 256
+    log = IterationLog(cfg, tmp_path / "p.csv")
+    row = log.close(_state(samples=512_000, env_steps=2000), {}, {})
+    assert row["replay_ratio"] == 256.0
+    assert log.close(_state(samples=0, env_steps=0), {}, {})["replay_ratio"] == ""
+    same = ["learner.replay_ratio=8", "replay.samples_per_insert=8"]
+    assert load_config(None, same).samples_per_insert == 8
+    with pytest.raises(ConfigError, match="learner.replay_ratio .* and replay.samples_per_insert .* set one"):
+        load_config(None, ["learner.replay_ratio=8", "replay.samples_per_insert=4"])
+    assert rate_limiter(load_config(None, [])) is None
