@@ -224,6 +224,9 @@ class StopConfig(Section):
     )
     iterations: int | None = Field(None, ge=1, description="stop after this many iterations")
     time_s: float | None = Field(None, gt=0.0, description="stop after this many seconds of training")
+    env_steps: int | None = Field(
+        None, ge=1, description="stop at the first iteration close with this many env steps counted"
+    )
 
 
 class SecurityConfig(Section):

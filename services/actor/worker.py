@@ -50,6 +50,8 @@ from shared.nets import actor_tensors, make_policy
 from shared.normalize import ObsStatsAccumulator, RunningMeanStd
 from shared.spec import env_info, run_spec
 
+RATE_CONTROLLED_UNACKED = 2  # messages in flight per worker when the shards hold a replay ratio
+
 
 def worker_seed(cfg: RunConfig, actor_id: str, worker_index: int) -> int:
     return (cfg.seed * 1_000_003 + zlib.crc32(actor_id.encode()) * 1009 + worker_index) % (2**31 - 1)
@@ -267,8 +269,16 @@ class ActorWorker:
         env = make_env(self.cfg.env.id, **self.cfg.env.kwargs)
         self.session = open_session(self.cfg.bus, "actor", self.cfg.run_id)
         a = self.cfg.actor
+        # Under rate control (learner.replay_ratio) a deferred fragment must hold the worker back at once:
+        # with the usual window it could run max_unacked fragments (3,200 steps at the defaults) ahead of
+        # what the shards took, and the ratio per env step would sag by that much.
+        self.max_unacked = (
+            a.max_unacked
+            if self.cfg.samples_per_insert is None
+            else min(a.max_unacked, RATE_CONTROLLED_UNACKED)
+        )
         self.sender = AckedSender(
-            self.session, self.sender_id, self.keys, a.ack_timeout_s, a.max_unacked, a.max_attempts
+            self.session, self.sender_id, self.keys, a.ack_timeout_s, self.max_unacked, a.max_attempts
         )
         self.shards = LiveSet.shards(self.session, self.keys, self.cfg.replay.num_shards)
         self.metrics_pub = blocking_publisher(self.session, self.keys.episode_metrics)
@@ -322,7 +332,7 @@ class ActorWorker:
             rest = frags.flush()
             live_key = self._pick_shard()
             # At shutdown never wait for capacity: the shards may be stopping too.
-            if rest is not None and live_key is not None and self.sender.in_flight < a.max_unacked:
+            if rest is not None and live_key is not None and self.sender.in_flight < self.max_unacked:
                 seq = self.sender.next_seq()
                 payload = ExperienceFragment.encode_rows(
                     self.sender_id, self.sender.incarnation, seq, self.worker_index, self.version, rest

@@ -166,7 +166,62 @@ class IterationLog:
             return f"reached {st.iterations} iterations"
         if st.time_s is not None and elapsed_s >= st.time_s:
             return f"time budget {st.time_s:g} s spent"
+        if st.env_steps is not None and int(row["env_steps"]) >= st.env_steps:
+            return f"env step budget {st.env_steps} reached"
         return None
+
+    def close_file(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
+EPISODE_COLUMNS = ["time_s", "env_steps", "actor_id", "worker", "episode_id", "episode_return", "length",
+                   "success", "policy_version"]  # fmt: skip
+
+
+class EpisodeLog:
+    """episodes.csv: one row per episode the learner counted, with the run's env steps and training time at
+    that moment, so curves can be drawn per env step or per second at any resolution (bench_learners)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._file: Any = None
+        self._csv: csv.writer | None = None
+
+    def open(self, resume_env_steps: int | None = None) -> None:
+        """Start the file, or on resume keep the rows up to the checkpoint's env steps and append."""
+        kept: list[list[str]] = []
+        if resume_env_steps is not None and self.path.is_file():
+            with open(self.path, newline="") as f:
+                reader = csv.reader(f)
+                header = next(reader, None)
+                if header == EPISODE_COLUMNS:
+                    for row in reader:
+                        try:
+                            if int(row[1]) <= resume_env_steps:
+                                kept.append(row)
+                        except (IndexError, ValueError):  # a torn last line of a killed learner
+                            continue
+        tmp = self.path.with_suffix(".csv.tmp")
+        with open(tmp, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(EPISODE_COLUMNS)
+            w.writerows(kept)
+        tmp.replace(self.path)
+        self._file = open(self.path, "a", newline="")  # noqa: SIM115 - closed in close_file
+        self._csv = csv.writer(self._file)
+
+    def add(self, time_s: float, env_steps: int, actor_id: str, worker: int, episode_id: int,
+            episode_return: float, length: int, success: bool, policy_version: int) -> None:  # fmt: skip
+        if self._csv is not None:
+            row = [round(time_s, 3), env_steps, actor_id, worker, episode_id, round(float(episode_return), 6),
+                   length, int(success), policy_version]  # fmt: skip
+            self._csv.writerow(row)
+
+    def flush(self) -> None:
+        if self._file is not None:
+            self._file.flush()
 
     def close_file(self) -> None:
         if self._file is not None:

@@ -26,7 +26,7 @@ from services.learner.cluster_stats import ClusterStats
 from services.learner.feeder_link import EXITED, FeederDied, FeederLink
 from services.learner.metrics_gate import MetricsGate, worker_id
 from services.learner.offpolicy import make_learner
-from services.learner.progress import IterationLog
+from services.learner.progress import EpisodeLog, IterationLog
 from shared.bus import LiveSet, blocking_publisher, new_incarnation
 from shared.config import RunConfig, config_to_yaml
 from shared.members import KnownMembers, watch_members
@@ -80,6 +80,7 @@ class LearnerService(Service):
         self.finished: str | None = None
         self.run_dir = cfg.run_dir
         self.iterations = IterationLog(cfg, self.run_dir / "progress.csv")
+        self.episode_log = EpisodeLog(self.run_dir / "episodes.csv")
         self.versions = VersionLease(self.run_dir / "checkpoints" / "weights_version")
         self.resumed: dict[str, Any] | None = None
         self._elapsed0 = 0.0  # training time of earlier lives (resume)
@@ -100,11 +101,13 @@ class LearnerService(Service):
         self.run_dir.mkdir(parents=True, exist_ok=True)
         if self.resume and self._resume():
             self.iterations.open(resume_at=self.iteration)
+            self.episode_log.open(resume_env_steps=self.env_steps)
         else:
             if self.resume:
                 self.log.info("nothing to resume in %s; starting fresh", self.run_dir / "checkpoints")
             (self.run_dir / "config.yaml").write_text(config_to_yaml(self.cfg))
             self.iterations.open()
+            self.episode_log.open()
         self._start_feeder()
         self.shards = LiveSet.shards(self.session, self.keys, self.cfg.replay.num_shards)
         self.declare(self.shards)
@@ -149,6 +152,7 @@ class LearnerService(Service):
         self._write_summary(reason)
         self.done_pub.put(Done(reason=reason, run_dir=str(self.run_dir)).encode())
         self.iterations.close_file()
+        self.episode_log.close_file()
 
     def should_stop(self) -> bool:
         return self.finished is not None
@@ -288,6 +292,8 @@ class LearnerService(Service):
         self.env_steps += m.length
         self.episodes += 1
         self.iterations.add_episode(m.episode_return, m.length, m.success)
+        self.episode_log.add(time.monotonic() - self.t0, self.env_steps, m.actor_id, m.worker, m.episode_id,
+                             m.episode_return, m.length, m.success, m.policy_version)  # fmt: skip
 
     # ---- sampling and training ---------------------------------------------------------------------
     def _ratio_ok(self) -> bool:
@@ -362,6 +368,7 @@ class LearnerService(Service):
             "weights_version": self.version,
         }  # fmt: skip
         row = self.iterations.close(state, self.cluster.shards, self.cluster.pool)
+        self.episode_log.flush()
         self.progress_pub.put(Progress(row=row).encode())
         self.iter_start = now
         self._iter_updates0, self._iter_samples0 = self.algo.updates, self.algo.samples_trained

@@ -6,7 +6,7 @@ import csv
 
 import pytest
 
-from services.learner.progress import IterationLog, progress_columns
+from services.learner.progress import EPISODE_COLUMNS, EpisodeLog, IterationLog, progress_columns
 from shared.config import ConfigError, load_config
 
 pytestmark = pytest.mark.unit
@@ -46,6 +46,8 @@ def test_rows_follow_the_columns_and_the_window(tmp_path) -> None:
         (["stop.success_rate=null", "stop.iterations=1"], [], 1.0, "reached 1 iterations"),
         (["stop.success_rate=null", "stop.time_s=5"], [], 6.0, "time budget 5 s spent"),
         (["stop.success_rate=null", "stop.time_s=5"], [], 4.0, None),
+        (["stop.success_rate=null", "stop.env_steps=1000"], [], 1.0, "env step budget 1000 reached"),
+        (["stop.success_rate=null", "stop.env_steps=1001"], [], 1.0, None),  # _state has 1000
     ],
 )
 def test_stop_rules(tmp_path, sets, episodes, elapsed, expect) -> None:
@@ -83,3 +85,25 @@ def test_replay_ratio_is_trained_samples_per_env_step_and_sets_the_shards_rate(t
     with pytest.raises(ConfigError, match="learner.replay_ratio .* and replay.samples_per_insert .* set one"):
         load_config(None, ["learner.replay_ratio=8", "replay.samples_per_insert=4"])
     assert rate_limiter(load_config(None, [])) is None
+
+
+def test_episode_log_keeps_one_row_per_episode_and_drops_rows_past_a_resumed_checkpoint(tmp_path) -> None:
+    path = tmp_path / "episodes.csv"
+    log = EpisodeLog(path)
+    log.open()
+    for i in range(1, 5):
+        log.add(i * 1.5, i * 200, "a,b", 0, i, -100.0 * i, 200, i == 4, i)
+    log.close_file()
+    rows = list(csv.reader(path.read_text().splitlines()))
+    assert rows[0] == EPISODE_COLUMNS and len(rows) == 5
+    assert rows[1] == ["1.5", "200", "a,b", "0", "1", "-100.0", "200", "0", "1"]
+    with open(path, "a") as f:
+        f.write("9.0,not-a-number\n")  # a torn line, as a killed learner may leave
+    log = EpisodeLog(path)
+    log.open(resume_env_steps=400)  # the checkpoint had counted 400 env steps
+    log.add(4.0, 600, "a", 0, 3, -1.0, 200, False, 7)
+    log.close_file()
+    rows = list(csv.DictReader(path.read_text().splitlines()))
+    assert [int(r["env_steps"]) for r in rows] == [200, 400, 600]
+    EpisodeLog(path).open()  # a fresh run starts the file again
+    assert path.read_text().splitlines() == [",".join(EPISODE_COLUMNS)]
