@@ -31,7 +31,6 @@ actor:
 learner:
   train_batch_size: 256
   learning_starts: 1000
-  target_update_samples: 20000
   min_iter_time_s: 10
 stop:
   success_rate: 0.9

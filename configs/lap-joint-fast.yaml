@@ -24,6 +24,9 @@ learner:
   hidden: [256, 256]
   train_batch_size: 256
   learning_starts: 2000
+  # Hard target copies every 20,000 trained samples, as this config was measured with (der's default
+  # averages the targets every update, tau 0.005; docs/experiments.md).
+  target_tau: null
   target_update_samples: 20000
   min_iter_time_s: 20
 stop:

@@ -23,6 +23,9 @@ learner:
   hidden: [256, 256]
   train_batch_size: 512
   learning_starts: 50000
+  # The paper's Ape-X DDPG: hard target copies every 50,000 trained samples (der's default averages
+  # the targets every update, tau 0.005; docs/experiments.md).
+  target_tau: null
   target_update_samples: 50000
   min_iter_time_s: 20
 stop:

@@ -27,6 +27,10 @@ actor:
 learner:
   train_batch_size: 256
   learning_starts: 2000
+  # Hard target copies every 20,000 trained samples, as this config was measured with: here they reached
+  # 0.9 in 29k env steps (mean of 3 seeds) against 45k with der's default Polyak averaging
+  # (docs/experiments.md).
+  target_tau: null
   target_update_samples: 20000
   min_iter_time_s: 10
 stop:

@@ -178,11 +178,13 @@ class LearnerConfig(Section):
     critic_loss: Literal["huber", "mse"] = Field(
         "huber", description="per-row critic loss: huber (RLlib Ape-X) or mse (SB3, the TD3 and SAC papers)"
     )
-    target_update_samples: int = Field(50_000, ge=1, description="hard target update every N trained samples")
+    target_update_samples: int = Field(
+        50_000, ge=1, description="with target_tau None: hard target copy every N trained samples"
+    )
     target_tau: float | None = Field(
-        None, gt=0.0, le=1.0,
-        description="Polyak target averaging per target step (SB3: 0.005); None: hard copies every "
-        "target_update_samples",
+        0.005, gt=0.0, le=1.0,
+        description="Polyak target averaging per target step (as SB3, TD3 and SAC); None: hard copies every "
+        "target_update_samples (the paper's Ape-X DDPG; configs/peg-in-hole.yaml and lap-joint.yaml)",
     )  # fmt: skip
     policy_delay: int = Field(2, ge=1, description="td3: critic steps per actor and target step")
     target_noise: float = Field(0.2, ge=0.0, description="td3: std of the target action's smoothing noise")

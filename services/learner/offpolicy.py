@@ -42,8 +42,8 @@ class OffPolicyConfig:
     """Huber loss threshold on the TD error."""
     target_update_samples: int = 50_000
     """Hard target copy (tau = 1) each time this many more samples have been trained on (target_tau None)."""
-    target_tau: float | None = None
-    """Polyak averaging target <- (1 - tau) target + tau online after each target update step (SB3: 0.005);
+    target_tau: float | None = 0.005
+    """Polyak averaging target <- (1 - tau) target + tau online at each target step (as SB3, TD3, SAC);
     None: hard copies every target_update_samples (the paper's Ape-X)."""
     l2_reg: float = 1e-6
     """L2 coefficient: l2_reg * sum(w**2) / 2 over non-bias weights, as RLlib's tf.nn.l2_loss."""

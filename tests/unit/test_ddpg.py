@@ -84,7 +84,7 @@ def _same(a: torch.nn.Module, b: torch.nn.Module) -> bool:
 
 
 def test_hard_target_update_exactly_at_sample_threshold() -> None:
-    ddpg = DDPG(OBS, ACT, DDPGConfig(hidden=(8,), target_update_samples=100), seed=0)
+    ddpg = DDPG(OBS, ACT, DDPGConfig(hidden=(8,), target_update_samples=100, target_tau=None), seed=0)
     assert _same(ddpg.actor, ddpg.actor_target) and _same(ddpg.critic, ddpg.critic_target)
     initial_target = {k: v.clone() for k, v in ddpg.critic_target.state_dict().items()}
     for i in range(1, 4):  # 25, 50, 75 samples
@@ -166,7 +166,7 @@ def test_a_trusted_update_on_packed_rows_trains_exactly_like_a_checked_one() -> 
     float32 rounding: a strided view may take another BLAS path)."""
     from shared.transitions import pack_columns
 
-    cfg = DDPGConfig(hidden=(16, 8), l2_reg=1e-3, target_update_samples=40)
+    cfg = DDPGConfig(hidden=(16, 8), l2_reg=1e-3, target_update_samples=40, target_tau=None)
     a, b = DDPG(OBS, ACT, cfg, seed=5), DDPG(OBS, ACT, cfg, seed=5)
     for step in range(3):
         batch, weights = _batch(32, seed=step)

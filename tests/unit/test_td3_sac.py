@@ -107,7 +107,9 @@ def test_td3_actor_and_polyak_targets_move_every_policy_delay_steps() -> None:
 
 
 def test_td3_hard_targets_count_trained_samples() -> None:
-    td3 = TD3(OBS, ACT, TD3Config(hidden=(8,), policy_delay=2, target_update_samples=60), seed=0)
+    td3 = TD3(
+        OBS, ACT, TD3Config(hidden=(8,), policy_delay=2, target_update_samples=60, target_tau=None), seed=0
+    )
     counts = [td3.update(*_batch(20, seed=i))[0]["target_updates"] for i in range(6)]
     # As DDPG's, a hard copy follows each multiple of 60 trained samples, but only on an actor step
     # (updates 2, 4, 6, ...): 60 is passed at update 3 and copied at 4, 120 at update 6 itself.
