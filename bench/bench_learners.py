@@ -13,7 +13,7 @@ A run's score at a budget is the mean return of its training episodes (with thei
 as both libraries report them) that ended in the window before it: per env step, the last WINDOW_STEPS;
 per second of training, the last 20% of the time. Seeds give a mean and a 95% t-interval.
 
-    python bench/bench_learners.py                      # everything: 2 tasks x 3 algorithms x 3 seeds
+    python bench/bench_learners.py                      # Pendulum and InvertedPendulum (MuJoCo) x 3 x 3
     python bench/bench_learners.py --tasks pendulum --algos td3 --seeds 0,1
     python bench/bench_learners.py --report-only        # tables and plot from the runs already made
 
@@ -27,6 +27,7 @@ import argparse
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -52,6 +53,10 @@ TASKS: dict[str, dict[str, Any]] = {
     "pendulum": {
         "env_id": "Pendulum-v1", "kwargs": {}, "steps": 20_000, "window": 2_000, "noise": 0.1,
         "der": ["env.success=return_threshold", "env.return_threshold=-200"],
+    },
+    "inverted-pendulum": {
+        "env_id": "InvertedPendulum-v5", "kwargs": {}, "steps": 15_000, "window": 3_000, "noise": 0.1,
+        "der": ["env.success=return_threshold", "env.return_threshold=950"],
     },
     "point-insertion": {
         "env_id": "point-insertion", "kwargs": {"success_reward": 10.0}, "steps": 30_000, "window": 3_000,
@@ -96,6 +101,8 @@ def run_der(task: str, algo: str, seed: int, run_dir: Path, wide: bool) -> None:
     cmd = [str(Path(sys.executable).parent / "der"), "run", str(ROOT / "configs/gymnasium.yaml")]
     for s in sets:
         cmd += ["--set", s]
+    if run_dir.exists():  # an interrupted run of an earlier bench: start it again
+        shutil.rmtree(run_dir)
     log = run_dir.parent / f"{run_dir.name}.log"
     with open(log, "w") as f:
         rc = subprocess.call(cmd, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT)
@@ -124,14 +131,16 @@ def sb3_child(task: str, algo: str, seed: int, out: Path) -> None:
     torch.set_num_threads(1)
     t = TASKS[task]
     env = Monitor(gym.make(shared.envs.resolve_env_id(t["env_id"]), **t["kwargs"]))
-    half_range = (env.action_space.high - env.action_space.low) / 2.0
     kw: dict[str, Any] = dict(
         # RATIO = batch_size x gradient_steps / train_freq
         learning_starts=LEARNING_STARTS, batch_size=BATCH, train_freq=1, gradient_steps=1,
         gamma=GAMMA, policy_kwargs={"net_arch": HIDDEN}, seed=seed, device="cpu", buffer_size=1_000_000,
     )  # fmt: skip
     if algo != "sac":
-        kw["action_noise"] = NormalActionNoise(np.zeros_like(half_range), t["noise"] * half_range)
+        # SB3 adds action noise to the action scaled to [-1, 1] and clips there (OffPolicyAlgorithm.
+        # _sample_action): its sigma is in policy units already, as der's.
+        dims = env.action_space.shape
+        kw["action_noise"] = NormalActionNoise(np.zeros(dims), t["noise"] * np.ones(dims))
     model = {"ddpg": DDPG, "td3": TD3, "sac": SAC}[algo]("MlpPolicy", env, **kw)
     episodes: list[list[float]] = []
 
@@ -311,7 +320,9 @@ def main() -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=__doc__,
     )
-    ap.add_argument("--tasks", default=",".join(TASKS), help=f"comma-separated, of {', '.join(TASKS)}")
+    ap.add_argument(
+        "--tasks", default="pendulum,inverted-pendulum", help=f"comma-separated, of {', '.join(TASKS)}"
+    )
     ap.add_argument("--algos", default=",".join(ALGOS), help="comma-separated, of ddpg, td3, sac")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--arms", default=",".join(ARMS), help="comma-separated, of der, sb3, der-wide")

@@ -58,6 +58,7 @@ dcfg = DDPGConfig(
     actor_lr=lc.actor_lr,
     critic_lr=lc.critic_lr,
     target_update_samples=lc.target_update_samples,
+    target_tau=lc.target_tau,
     actor_loss_coeff=lc.actor_loss_coeff,
 )
 ddpg = DDPG(spec.obs_dim, spec.act_dim, dcfg, seed=seed)

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import io
-
 import numpy as np
 import pytest
 import torch
@@ -99,26 +97,6 @@ def test_hard_target_update_exactly_at_sample_threshold() -> None:
         assert ddpg.update(*_batch(25, seed=i))[0]["target_updates"] == 1
     assert ddpg.update(*_batch(40, seed=8))[0]["target_updates"] == 2  # 215 crosses 200
     assert ddpg.update(*_batch(250, seed=9))[0]["target_updates"] == 3  # 465 crosses 300 and 400: one copy
-
-
-def test_state_dict_round_trip_gives_identical_outputs() -> None:
-    cfg = DDPGConfig(hidden=(16, 16), target_update_samples=64, grad_clip=1.0)
-    ddpg = DDPG(OBS, ACT, cfg, seed=0)
-    for i in range(3):
-        ddpg.update(*_batch(32, seed=i))
-    buffer = io.BytesIO()
-    torch.save(ddpg.state_dict(), buffer)
-    buffer.seek(0)
-    restored = DDPG(OBS, ACT, cfg, seed=99)
-    restored.load_state_dict(torch.load(buffer, weights_only=False))
-    batch, weights = _batch(32, seed=10)
-    np.testing.assert_array_equal(restored.act(batch["obs"]), ddpg.act(batch["obs"]))
-    # The next step matches too, so optimiser moments, targets and counters all came back.
-    m1, p1 = ddpg.update(batch, weights)
-    m2, p2 = restored.update(batch, weights)
-    assert m1 == m2
-    np.testing.assert_array_equal(p1, p2)
-    np.testing.assert_array_equal(restored.act(batch["obs"]), ddpg.act(batch["obs"]))
 
 
 def test_state_dict_is_a_snapshot_and_checks_dimensions() -> None:

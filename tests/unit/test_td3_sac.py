@@ -203,9 +203,14 @@ def test_gaussian_actor_acts_with_tanh_of_its_mean_and_clamps_log_std() -> None:
 
 
 # ---- shared ----------------------------------------------------------------------------------------
-@pytest.mark.parametrize("cls, cfg_cls", [(DDPG, DDPGConfig), (TD3, TD3Config), (SAC, SACConfig)])
-def test_checkpoint_round_trip_continues_identically(cls, cfg_cls) -> None:
-    cfg = cfg_cls(hidden=(16,), target_tau=0.02)
+@pytest.mark.parametrize(
+    "cls, cfg_cls, targets",
+    [(DDPG, DDPGConfig, {"target_tau": None, "target_update_samples": 64}), (DDPG, DDPGConfig, {}),
+     (TD3, TD3Config, {}), (SAC, SACConfig, {})],
+)  # fmt: skip
+def test_checkpoint_round_trip_continues_identically(cls, cfg_cls, targets) -> None:
+    """Optimiser moments, targets, counters and the noise generator all come back."""
+    cfg = cfg_cls(hidden=(16,), grad_clip=1.0, **targets)
     a = cls(OBS, ACT, cfg, seed=0)
     for i in range(3):
         a.update(*_batch(32, seed=i))
