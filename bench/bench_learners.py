@@ -5,13 +5,16 @@ SB3 as its own `model.learn()` in a child process. Both have one torch thread, t
 (64x64 actor and critic), batch 256, the same replay ratio (256 trained samples per env step: SB3's
 train_freq=1, gradient_steps=1; der's learner.replay_ratio=256), the same first 1,000 uniform random
 actions, the same Gaussian exploration noise for DDPG and TD3 (std in [-1, 1] policy units), gamma 0.99.
-Everything else is each library's default (der: n-step 3, PER, Huber loss, DER on with the agent's own
-successes; SB3: 1-step, uniform replay, MSE). A third arm, `der-wide`, runs der with more workers and a
-lower replay ratio, for the wall-clock comparison.
+Everything else is each library's default (der: n-step 3, PER, Huber loss, observation normalisation,
+DER on with the agent's own successes; SB3: 1-step, uniform replay, MSE; both: Polyak targets, tau
+0.005). A third arm, `der-wide`, runs der with more workers and a
+lower replay ratio, for the wall-clock comparison (it spends the env-step budget sooner, so the arms are
+compared at half and all of the time both ran).
 
 A run's score at a budget is the mean return of its training episodes (with their exploration noise,
-as both libraries report them) that ended in the window before it: per env step, the last WINDOW_STEPS;
-per second of training, the last 20% of the time. Seeds give a mean and a 95% t-interval.
+as both libraries report them) that ended in the window before it: per env step, the task's `window`
+(2,000 steps on Pendulum, 3,000 on InvertedPendulum); per second of training, the last 20% of the
+time. Seeds give a mean and a 95% t-interval.
 
     python bench/bench_learners.py                      # Pendulum and InvertedPendulum (MuJoCo) x 3 x 3
     python bench/bench_learners.py --tasks pendulum --algos td3 --seeds 0,1
@@ -193,7 +196,7 @@ def score_at_time(episodes: np.ndarray, t: float) -> float:
 
 def late_collapse(episodes: np.ndarray, window: float, steps: int, drop: float) -> bool:
     """Whether the final window is `drop` or more below the best window after the first quarter."""
-    grid = np.arange(steps / 4, steps + 1, window)
+    grid = np.arange(steps, steps / 4 - 1, -window)[::-1]  # windows back from the end, the last one included
     scores = [score_at_steps(episodes, b, window) for b in grid]
     scores = [s for s in scores if np.isfinite(s)]
     return bool(scores) and max(scores) - scores[-1] >= drop
@@ -250,12 +253,14 @@ def report(out: Path, tasks: list[str], algos: list[str], seeds: list[int]) -> l
                 if budget == t["steps"]:
                     name = f"learners_{task}_{algo}_{budget}steps"
                     lines.append(bench_line(name, mean_ci(d)[0], mean_ci(b)[0], "mean_return", 1))
-            # Wall clock: at half and all of the median time SB3 took for the whole budget.
+            # Wall clock: at half and all of the time both arms ran (the shorter of their median run times;
+            # der-wide spends the same env-step budget sooner).
             t_sb3 = float(np.median([e[-1, 1] for e in sb3]))
             for arm in ("der", "der-wide"):
                 got = runs.get((task, algo, arm), [])
+                t_both = min(t_sb3, float(np.median([e[-1, 1] for e in got]))) if got else 0.0
                 for frac in (0.5, 1.0) if got else ():
-                    tt = frac * t_sb3
+                    tt = frac * t_both
                     d, b = [score_at_time(e, tt) for e in got], [score_at_time(e, tt) for e in sb3]
                     md.append(_md_row(task, f"{algo} ({arm})", f"{tt:.0f} s", d, b, ""))
                     results[f"{task}/{algo}/{arm}/{tt:.0f}s"] = {"der": d, "sb3": b}
@@ -296,7 +301,8 @@ def _plot(out: Path, runs: dict, tasks: list[str], algos: list[str]) -> None:
                         xs = np.linspace(t["window"], t["steps"], 20)
                         ys = np.array([[score_at_steps(e, x, t["window"]) for x in xs] for e in got])
                     else:
-                        xs = np.linspace(1.0, max(e[-1, 1] for e in got), 20)
+                        end = max(e[-1, 1] for e in got)
+                        xs = np.linspace(0.1 * end, end, 20)  # the first seconds hold too few episodes
                         ys = np.array([[score_at_time(e, x) for x in xs] for e in got])
                     stats = [mean_ci(list(ys[:, k])) for k in range(len(xs))]
                     m = np.array([s[0] for s in stats])

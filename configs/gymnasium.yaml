@@ -21,10 +21,11 @@ demos:
   count: 6
 actor:
   workers: 2
-  # As in point-insertion: Gaussian exploration, worker 0 with std 0.8 (in [-1, 1] policy units),
-  # worker 1 nearly greedy (Ape-X's 0.4^(1+7i/(N-1))).
+  # Gaussian exploration: worker 0 with std 0.1 in [-1, 1] policy units (SB3's usual), worker 1 nearly
+  # greedy (Ape-X's 0.4^(1+7i/(N-1))); with one worker, std 0.1. Point-insertion's std 0.8 left one
+  # Pendulum seed in three stuck near -200 (docs/experiments.md).
   noise_type: gaussian
-  noise_scale: 2.0
+  noise_scale: 0.25
   exploration_steps: 1000
   # Leave a core to the learner on 2 cores.
   max_steps_per_s: 200

@@ -384,10 +384,17 @@ def _train(cfg: RunConfig, args: argparse.Namespace, findings: list[str]) -> int
         print(
             f"note: ignored {rejected_done} Done message(s) this run's learner did not send", file=sys.stderr
         )
-    if failed and not (cfg.run_dir / "summary.json").is_file():
-        return 1
+    if failed and not _written_since(cfg.run_dir / "summary.json", started_wall):
+        return 1  # no summary of this life: one of an earlier run in the directory would mislead
     code = _print_summary(cfg, interrupted)
     return 1 if failed else code
+
+
+def _written_since(path: Path, started_wall: float) -> bool:
+    try:
+        return path.stat().st_mtime >= started_wall - 1.0
+    except OSError:
+        return False
 
 
 def genuine_done(cfg: RunConfig, msg: Any, started_wall: float) -> bool:
@@ -413,8 +420,9 @@ def _print_summary(cfg: RunConfig, interrupted: bool) -> int:
         return 1
     s = json.loads(path.read_text())
     print(f"\nrun {s['run_id']} finished: {s['reason']}")
+    algorithm = s.get("algorithm", "ddpg")
     print(f"  iterations {s['iterations']}, env steps {s['env_steps']}, episodes {s['episodes']}, "
-          f"learner updates {s['learner_updates']}, {s['time_s']} s")  # fmt: skip
+          f"learner updates {s['learner_updates']} ({algorithm}), {s['time_s']} s")  # fmt: skip
     print(f"  success rate: final {s['final_success_rate']:.3f}, best {s['best_success_rate']:.3f}")
     print(f"  run directory: {cfg.run_dir} (progress.csv, summary.json, checkpoints/, logs/)")
     return 130 if interrupted else 0

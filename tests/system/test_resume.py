@@ -103,6 +103,17 @@ def test_der_run_resume_continues_a_finished_run(tmp_path: Path) -> None:
     assert "resumed from final.pt" in (run_dir / "logs" / "learner.log").read_text()
     for shard in ("replay-0", "replay-1"):
         assert "restored:" in (run_dir / "logs" / f"{shard}.log").read_text()
+    # episodes.csv kept the first life's episodes (up to its checkpoint) and goes on from there.
+    steps = [int(r["env_steps"]) for r in csv.DictReader((run_dir / "episodes.csv").read_text().splitlines())]
+    assert steps and steps == sorted(steps) and steps[-1] >= int(rows[1]["env_steps"])
+    # Resuming with another algorithm is refused by name, and no summary of an earlier life is shown.
+    third = subprocess.run(
+        [script("der"), "run", "--resume", str(run_dir), "--set", "learner.algorithm=sac"],
+        cwd=REPO, capture_output=True, text=True, timeout=180, stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+    assert third.returncode == 1, third.stdout[-2000:] + third.stderr[-2000:]
+    assert "algorithm is 'ddpg', expected 'sac'" in third.stderr
+    assert "finished:" not in third.stdout
 
 
 def test_resume_refuses_what_is_not_a_run_directory(tmp_path: Path) -> None:
