@@ -216,7 +216,7 @@ def _in_learner_step(svc: Any) -> None:
     loop's step (BareDDPG, built here) on the batch the feeder handed it, |TD| from that step going back
     as priorities; after OURS_IN_LEARNER, DDPG.update again. Everything else (the process, its feeder,
     the shards, the loop, the slots) stays as it is, so the two arms differ only in the step."""
-    from services.learner.ddpg import _as_tensors  # the views DDPG.update makes of a checked batch
+    from services.learner.offpolicy import as_tensors  # the views DDPG.update makes of a checked batch
 
     ddpg, ours = svc.algo, svc.algo.update
     bare = BareDDPG(ADAMS["fused"])
@@ -225,7 +225,7 @@ def _in_learner_step(svc: Any) -> None:
     def update(batch: Any, weights: np.ndarray, *, checked: bool = False, metrics: bool = True) -> Any:
         if mode[0] == "ours":
             return ours(batch, weights, checked=checked, metrics=metrics)
-        td = bare.step(_as_tensors(batch, weights), td=True)
+        td = bare.step(as_tensors(batch, weights), td=True)
         assert td is not None  # noqa: S101 (td=True)
         td_abs = td.abs().numpy()
         ddpg.updates += 1

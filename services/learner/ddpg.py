@@ -9,10 +9,8 @@ from typing import Any
 
 import torch
 
-from services.learner.offpolicy import Net, OffPolicyConfig, OffPolicyLearner, as_tensors, frozen_copy
+from services.learner.offpolicy import Net, OffPolicyConfig, OffPolicyLearner, frozen_copy
 from shared.nets import Actor, Critic
-
-_as_tensors = as_tensors  # the name bench/bench_learner.py uses
 
 
 @dataclass
@@ -37,7 +35,6 @@ class DDPG(OffPolicyLearner):
         self.critic_target = frozen_copy(self.critic)
         self.actor_net = Net(self.actor, self.cfg.actor_lr)
         self.critic_net = Net(self.critic, self.cfg.critic_lr)
-        self.actor_opt, self.critic_opt = self.actor_net.opt, self.critic_net.opt
 
     def _target_pairs(self) -> list[tuple[torch.nn.Module, torch.nn.Module]]:
         return [(self.actor, self.actor_target), (self.critic, self.critic_target)]
@@ -45,7 +42,8 @@ class DDPG(OffPolicyLearner):
     def _stateful(self) -> dict[str, Any]:
         return {
             "actor": self.actor, "critic": self.critic, "actor_target": self.actor_target,
-            "critic_target": self.critic_target, "actor_opt": self.actor_opt, "critic_opt": self.critic_opt,
+            "critic_target": self.critic_target, "actor_opt": self.actor_net.opt,
+            "critic_opt": self.critic_net.opt,
         }  # fmt: skip
 
     def td_targets(

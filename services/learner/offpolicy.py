@@ -8,6 +8,7 @@ the new priorities, so replay, n-step, PER, DER and transport do not depend on w
 
 from __future__ import annotations
 
+import abc
 import copy
 import dataclasses
 from dataclasses import dataclass
@@ -119,7 +120,7 @@ class Net:
         self.opt = torch.optim.Adam(self.params, lr=lr, fused=True)
 
 
-class OffPolicyLearner:
+class OffPolicyLearner(abc.ABC):
     """The common part of an off-policy actor-critic learner; subclasses build their networks in
     `_build()` and implement `_update(t, metrics)`."""
 
@@ -137,6 +138,7 @@ class OffPolicyLearner:
             self._build()
         self.generator = torch.Generator().manual_seed(int(seed) + 1)
         self.samples_trained = 0
+        self._rows_before = 0  # samples_trained before the update in progress (for target_step)
         self.target_updates = 0
         self.updates = 0
         self._targets: list[tuple[nn.Module, nn.Module]] = self._target_pairs()
@@ -149,16 +151,17 @@ class OffPolicyLearner:
     def config_class(cls) -> type[OffPolicyConfig]:
         return OffPolicyConfig
 
+    @abc.abstractmethod
     def _build(self) -> None:
-        raise NotImplementedError
+        """Create the networks, their targets and optimisers (under the seeded RNG)."""
 
+    @abc.abstractmethod
     def _target_pairs(self) -> list[tuple[nn.Module, nn.Module]]:
         """(online, target) module pairs that target updates copy or average."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def _update(self, t: dict[str, torch.Tensor], metrics: bool) -> tuple[torch.Tensor, dict[str, Any]]:
         """The algorithm's losses and optimiser steps on one batch: (|TD| per row, metric tensors)."""
-        raise NotImplementedError
 
     # ---- batches -----------------------------------------------------------------------------------
     def _check_batch(self, batch: dict[str, np.ndarray], weights: np.ndarray) -> dict[str, torch.Tensor]:
@@ -299,9 +302,9 @@ class OffPolicyLearner:
         return actor_state_to_bytes_dict(self.actor)
 
     # ---- checkpoints -------------------------------------------------------------------------------
+    @abc.abstractmethod
     def _stateful(self) -> dict[str, Any]:
-        """name -> module, optimiser or tensor saved in checkpoints (subclasses add theirs)."""
-        raise NotImplementedError
+        """name -> module, optimiser or tensor saved in checkpoints."""
 
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to resume training (a deep copy: later updates do not change it)."""

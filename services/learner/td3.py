@@ -58,6 +58,7 @@ class TD3(OffPolicyLearner):
         self.critic_net = Net(self.critic, self.cfg.critic_lr)
         self._actor_loss = torch.zeros(())  # the last actor step's, for metrics between actor steps
         self._actor_l2 = torch.zeros(())
+        self._last_target_rows = 0  # trained samples at the last target step (hard copies count from there)
 
     def _target_pairs(self) -> list[tuple[torch.nn.Module, torch.nn.Module]]:
         return [(self.actor, self.actor_target), (self.critic, self.critic_target)]
@@ -104,8 +105,6 @@ class TD3(OffPolicyLearner):
         values = {"critic_data": critic_data, "critic_l2": critic_l2, "actor_data": self._actor_loss.detach(),
                   "actor_l2": self._actor_l2, "mean_q": q1.mean()} if metrics else {}  # fmt: skip
         return td, values
-
-    _last_target_rows = 0  # trained samples at the last target step (hard copies count from there)
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         super().load_state_dict(state)
