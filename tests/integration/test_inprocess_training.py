@@ -39,6 +39,9 @@ def test_inprocess_training_reaches_success_with_der(tmp_path, algorithm):
         "configs/point-insertion.yaml",
         [
             f"learner.algorithm={algorithm}",
+            # Refresh each second once the pool has an episode: a run that reached 0.5 within 20 s, one
+            # pool episode in, ended before every shard had inserted another 1,000 transitions.
+            "der.refresh_interval_s=1.0",
             f"bus.hub=tcp/127.0.0.1:{_free_port()}",
             f"out_dir={tmp_path}",
             "run_id=inproc",
