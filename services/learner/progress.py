@@ -19,13 +19,19 @@ def progress_columns(num_shards: int) -> list[str]:
     cols = [
         "iteration", "time_s", "env_steps", "episodes", "episodes_this_iter", "success_rate",
         "episode_reward_mean", "episode_len_mean", "learner_updates", "samples_trained", "samples_per_s",
-        "updates_per_s", "critic_loss", "actor_loss", "mean_q", "weights_version", "pool_episodes",
+        "updates_per_s", "critic_loss", "actor_loss", "mean_q", "td_abs_mean", "alpha", "entropy",
+        "weights_version", "pool_episodes",
         "pool_transitions", "zone_human_total", "zone_pool_total", "samples_per_insert", "inserts_deferred",
         "samples_refused", "replay_ratio",
     ]  # fmt: skip
     for k in range(num_shards):
         cols += [f"shard{k}_size", f"shard{k}_zone_human", f"shard{k}_zone_pool", f"shard{k}_zone_agent"]
     return cols
+
+
+def _opt(value: Any, digits: int) -> float | str:
+    """A metric rounded, or "" where the learner has none (e.g. alpha for DDPG)."""
+    return "" if value is None else round(float(value), digits)
 
 
 class IterationLog:
@@ -114,6 +120,10 @@ class IterationLog:
             "critic_loss": round(metrics.get("critic_loss", float("nan")), 6),
             "actor_loss": round(metrics.get("actor_loss", float("nan")), 6),
             "mean_q": round(metrics.get("mean_q", float("nan")), 4),
+            # Mean |TD| of the last batch, and SAC's temperature and policy entropy (empty for DDPG/TD3).
+            "td_abs_mean": _opt(metrics.get("td_abs_mean"), 6),
+            "alpha": _opt(metrics.get("alpha"), 6),
+            "entropy": _opt(metrics.get("entropy"), 4),
             "weights_version": state["weights_version"],
             "pool_episodes": pool_stats.get("episodes", 0),
             "pool_transitions": pool_stats.get("transitions", 0),

@@ -107,3 +107,18 @@ def test_episode_log_keeps_one_row_per_episode_and_drops_rows_past_a_resumed_che
     assert [int(r["env_steps"]) for r in rows] == [200, 400, 600]
     EpisodeLog(path).open()  # a fresh run starts the file again
     assert path.read_text().splitlines() == [",".join(EPISODE_COLUMNS)]
+
+
+def test_sac_temperature_and_entropy_have_columns_left_empty_for_other_learners(tmp_path) -> None:
+    log = IterationLog(load_config(None, []), tmp_path / "p.csv")
+    log.open()
+    sac = {"critic_loss": 0.5, "actor_loss": -1.0, "mean_q": 3.0, "td_abs_mean": 0.25, "alpha": 0.0123456789,
+           "entropy": -0.98765}  # fmt: skip
+    row = log.close(_state(metrics=sac), {}, {})
+    assert (row["td_abs_mean"], row["alpha"], row["entropy"]) == (0.25, 0.012346, -0.9877)
+    ddpg = {"critic_loss": 0.5, "actor_loss": -1.0, "mean_q": 3.0, "td_abs_mean": 0.25}
+    row = log.close(_state(metrics=ddpg), {}, {})
+    assert (row["alpha"], row["entropy"]) == ("", "")
+    log.close_file()
+    rows = list(csv.DictReader((tmp_path / "p.csv").open()))
+    assert rows[0]["alpha"] == "0.012346" and rows[1]["alpha"] == ""
