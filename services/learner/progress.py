@@ -60,9 +60,12 @@ class IterationLog:
             with open(self.path, newline="") as f:
                 reader = csv.DictReader(f)
                 if reader.fieldnames is not None and list(reader.fieldnames) != self.columns:
+                    missing = [c for c in self.columns if c not in reader.fieldnames]
+                    extra = [c for c in reader.fieldnames if c not in self.columns]
                     raise ValueError(
-                        f"{self.path}: its columns differ from this run's (replay.num_shards changed?); "
-                        "resume with the run's own config"
+                        f"{self.path}: its columns differ from this run's (missing {missing[:6]}, extra "
+                        f"{extra[:6]}): replay.num_shards changed, or an older der wrote it; resume with "
+                        "the run's own config and der version"
                     )
                 seen: set[int] = set()
                 for row in reader:

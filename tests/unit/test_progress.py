@@ -122,3 +122,15 @@ def test_sac_temperature_and_entropy_have_columns_left_empty_for_other_learners(
     log.close_file()
     rows = list(csv.DictReader((tmp_path / "p.csv").open()))
     assert rows[0]["alpha"] == "0.012346" and rows[1]["alpha"] == ""
+
+
+def test_resuming_a_progress_csv_with_other_columns_names_them(tmp_path) -> None:
+    path = tmp_path / "progress.csv"
+    two = IterationLog(load_config(None, ["replay.num_shards=2"]), path)
+    two.open()
+    two.close(_state(), {}, {})
+    two.close_file()
+    one = IterationLog(load_config(None, ["replay.num_shards=1"]), path)
+    with pytest.raises(ValueError, match=r"missing \[\], extra \['shard1_size'"):
+        one.open(resume_at=1)
+    assert len(list(csv.DictReader(path.open()))) == 1  # the refused resume left the file as it was
