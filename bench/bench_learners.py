@@ -16,12 +16,14 @@ as both libraries report them) that ended in the window before it: per env step,
 (2,000 steps on Pendulum, 3,000 on InvertedPendulum); per second of training, the last 20% of the
 time. Seeds give a mean and a 95% t-interval.
 
-    python bench/bench_learners.py                      # Pendulum and InvertedPendulum (MuJoCo) x 3 x 3
+    python bench/bench_learners.py                      # Pendulum, InvertedPendulum x 3 algos x 5 seeds
     python bench/bench_learners.py --tasks pendulum --algos td3 --seeds 0,1
     python bench/bench_learners.py --report-only        # tables and plot from the runs already made
 
 Runs are kept under --out (default runs/bench-learners/): one that finished is not rerun. Results go to
-<out>/results.json, results.md and learners.png; copy the figures into docs/benchmarks.md by hand.
+<out>/results.json, results.md, learners_steps.png and learners_time.png; copy them into docs/benchmarks.md
+(and docs/images/) by hand. Each line of results.md also gives the late collapses of both libraries by
+the same test (`late_collapse`).
 """
 
 from __future__ import annotations
@@ -233,7 +235,7 @@ def report(out: Path, tasks: list[str], algos: list[str], seeds: list[int]) -> l
     lines: list[str] = []
     md = [
         "| task | algorithm | budget | der (mean ± 95% CI) | SB3 (mean ± 95% CI) | SB3 seeds (min..max) "
-        "| der within SB3 spread or better | der late collapse |",
+        "| der within SB3 spread or better | late collapse: der / SB3 |",
         "|---|---|---|---|---|---|---|---|",
     ]
     results: dict[str, Any] = {}
@@ -244,11 +246,15 @@ def report(out: Path, tasks: list[str], algos: list[str], seeds: list[int]) -> l
             if not der or not sb3:
                 continue
             drop = 0.2 * (abs(np.median([e[:, 2].mean() for e in sb3])) + 1.0)
-            collapsed = sum(late_collapse(e, t["window"], t["steps"], drop) for e in der)
+            # The same test for both libraries: a collapse is a property of the algorithm on the task
+            # as much as of the implementation (SB3's seeds only collapse once they have learned).
+            win, steps = t["window"], t["steps"]
+            c_der, c_sb3 = [sum(late_collapse(e, win, steps, drop) for e in r) for r in (der, sb3)]
+            collapsed = f"{c_der} of {len(der)} / {c_sb3} of {len(sb3)}"
             for budget in (t["steps"] // 4, t["steps"] // 2, t["steps"]):
                 d = [score_at_steps(e, budget, t["window"]) for e in der]
                 b = [score_at_steps(e, budget, t["window"]) for e in sb3]
-                md.append(_md_row(task, algo, f"{budget:,} steps", d, b, f"{collapsed} of {len(der)}"))
+                md.append(_md_row(task, algo, f"{budget:,} steps", d, b, collapsed))
                 results[f"{task}/{algo}/{budget}steps"] = {"der": d, "sb3": b}
                 if budget == t["steps"]:
                     name = f"learners_{task}_{algo}_{budget}steps"
@@ -330,7 +336,7 @@ def main() -> None:
         "--tasks", default="pendulum,inverted-pendulum", help=f"comma-separated, of {', '.join(TASKS)}"
     )
     ap.add_argument("--algos", default=",".join(ALGOS), help="comma-separated, of ddpg, td3, sac")
-    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--seeds", default="0,1,2,3,4")
     ap.add_argument("--arms", default=",".join(ARMS), help="comma-separated, of der, sb3, der-wide")
     ap.add_argument("--out", default=str(ROOT / "runs" / "bench-learners"))
     ap.add_argument("--steps", type=int, help="env-step budget of every task (a quick look)")
