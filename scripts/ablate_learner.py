@@ -1,4 +1,4 @@
-"""Why der's DDPG learned slower per env step than SB3's (issue 9): a synchronous ablation on Pendulum-v1.
+"""Why der's DDPG learned slower per env step than SB3's (issue 9): a synchronous ablation.
 
 One process, one env, one update of batch 256 per env step after 1,000 uniform random actions (SB3's
 train_freq=1, gradient_steps=1), Gaussian exploration std 0.1 in policy units, 64x64 nets, for both
@@ -19,6 +19,10 @@ ARM: `sb3`, `der` (der's DDPG as configs/gymnasium.yaml set it before issue 9: h
 and optional suffixes: `@128` one update every second env step (replay ratio 128), `~X` exploration std X,
 `^N` the exploring actor and normaliser are copies refreshed every N env steps (a worker's
 weight_sync_steps). docs/experiments.md has what 3 seeds of each gave.
+
+Environment variables: ABLATE_ENV (gymnasium id, default Pendulum-v1; e.g. InvertedPendulum-v5),
+ABLATE_TOTAL (env steps, default 20000), ABLATE_EVAL_EVERY (env steps between evaluations, default 2500),
+ABLATE_ACTOR_LR (the der arms' actor learning rate, default learner.actor_lr's 1e-3).
 """
 
 from __future__ import annotations
@@ -45,7 +49,8 @@ EVAL_SEEDS = [10_000 + i for i in range(5)]
 LEARNING_STARTS = 1000
 BATCH = 256
 NOISE = 0.1  # std in [-1, 1] policy units
-ENV_ID = "Pendulum-v1"
+ENV_ID = os.environ.get("ABLATE_ENV", "Pendulum-v1")
+ACTOR_LR = float(os.environ["ABLATE_ACTOR_LR"]) if os.environ.get("ABLATE_ACTOR_LR") else None
 
 
 def evaluate(policy) -> float:
@@ -102,7 +107,7 @@ def run_der(seed: int, changes: str, every: int, noise_std: float, sync: int) ->
     lc, rc, ac = LearnerConfig(), ReplayConfig(), ActorConfig()
     use_norm = "f" not in changes
     cfg = DDPGConfig(
-        hidden=tuple(lc.hidden), actor_lr=lc.actor_lr, critic_lr=lc.critic_lr,
+        hidden=tuple(lc.hidden), actor_lr=ACTOR_LR or lc.actor_lr, critic_lr=lc.critic_lr,
         actor_loss_coeff=1.0 if "e" in changes else 0.1, critic_loss="mse" if "d" in changes else "huber",
         huber_delta=1.0, target_tau=0.005 if "a" in changes else None, target_update_samples=20_000,
         l2_reg=lc.l2_reg,
@@ -214,7 +219,10 @@ def main() -> None:
     t0 = time.monotonic()
     evals = run_sb3(args.seed) if args.arm == "sb3" else run_der(args.seed, *parse_arm(args.arm))
     os.makedirs(args.out, exist_ok=True)
-    record = {"arm": args.arm, "seed": args.seed, "evals": evals, "wall_s": round(time.monotonic() - t0, 1)}
+    record = {
+        "arm": args.arm, "seed": args.seed, "env": ENV_ID, "actor_lr": ACTOR_LR, "evals": evals,
+        "wall_s": round(time.monotonic() - t0, 1),
+    }  # fmt: skip
     Path(args.out, f"{args.arm}_s{args.seed}.json").write_text(json.dumps(record))
     print(json.dumps(record))
 
