@@ -215,6 +215,12 @@ class LearnerConfig(Section):
     checkpoint_every_iters: int = Field(
         10, ge=1, description="checkpoint every K iterations (and at the end)"
     )
+    obs_norm: bool = Field(
+        True,
+        description="normalise observations by the running mean/std of the workers' observations (false: "
+        "the statistics are never updated, so observations reach the nets as they are, clipped to "
+        "+-obs_clip; raise obs_clip to keep large raw values)",
+    )
     obs_clip: float = Field(5.0, gt=0.0, description="normalised observations are clipped to +-this")
     torch_threads: int = Field(1, ge=1, description="torch threads of the learner")
 

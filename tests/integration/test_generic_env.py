@@ -29,8 +29,10 @@ def _services(cfg, spec, use_threads: bool) -> tuple[LearnerService, list]:
     ]
 
 
-def test_pendulum_trains_end_to_end(make_cfg):
+@pytest.mark.parametrize("obs_norm", [True, False])
+def test_pendulum_trains_end_to_end(make_cfg, obs_norm):
     cfg = make_cfg(
+        f"learner.obs_norm={str(obs_norm).lower()}",
         "env.id=Pendulum-v1",
         "env.success=return_threshold",
         "env.return_threshold=-400",
@@ -50,6 +52,12 @@ def test_pendulum_trains_end_to_end(make_cfg):
     assert learner.counters["rejected"] == 0
     assert all(s.counters["rejected"] == 0 for s in services[:3])
     assert learner.version > 1
+    # The workers' observation statistics reach the normaliser only with learner.obs_norm on; off, it
+    # stays the identity (count 0) and what the workers are sent says so.
+    if obs_norm:
+        assert learner.norm.count >= 600 and bool((learner.norm.m2 > 0).all())
+    else:
+        assert learner.norm.count == 0 and list(learner.norm.mean) == [0.0, 0.0, 0.0]
 
 
 def test_lap_joint_runs_through_the_services(make_cfg):
