@@ -70,6 +70,7 @@ TASKS: dict[str, dict[str, Any]] = {
 }  # fmt: skip
 ALGOS = ("ddpg", "td3", "sac")
 WIDE_WORKERS, WIDE_RATIO = 2, 64  # der-wide: more env steps per second, fewer updates per step
+DER_EXTRA_SETS: list[str] = []  # --der-set: overrides after the bench's own, for a variant of der
 
 
 def _t95(n: int) -> float:
@@ -101,7 +102,7 @@ def run_der(task: str, algo: str, seed: int, run_dir: Path, wide: bool) -> None:
         "actor.max_steps_per_s=null", f"learner.algorithm={algo}", f"learner.hidden={HIDDEN}",
         f"learner.train_batch_size={BATCH}", f"learner.learning_starts={LEARNING_STARTS}",
         f"learner.replay_ratio={ratio}", f"actor.gamma={GAMMA}", "learner.min_iter_time_s=5",
-        "stop.success_rate=null", f"stop.env_steps={t['steps']}", "stop.time_s=3600",
+        "stop.success_rate=null", f"stop.env_steps={t['steps']}", "stop.time_s=3600", *DER_EXTRA_SETS,
     ]  # fmt: skip
     cmd = [str(Path(sys.executable).parent / "der"), "run", str(ROOT / "configs/gymnasium.yaml")]
     for s in sets:
@@ -342,6 +343,11 @@ def main() -> None:
     ap.add_argument("--steps", type=int, help="env-step budget of every task (a quick look)")
     ap.add_argument("--report-only", action="store_true", help="only tables and plots from existing runs")
     ap.add_argument(
+        "--der-set", action="append", default=[], metavar="KEY=VALUE",
+        help="an extra der config override for the der arms (repeatable), e.g. learner.obs_norm=false; "
+        "give such a variant its own --out (with the SB3 runs copied or linked in, to reuse them)",
+    )  # fmt: skip
+    ap.add_argument(
         "--child", nargs=5, metavar=("TASK", "ALGO", "SEED", "STEPS", "OUT"), help=argparse.SUPPRESS
     )
     args = ap.parse_args()
@@ -366,6 +372,7 @@ def main() -> None:
     if args.steps:
         for t in TASKS.values():
             t["steps"], t["window"] = args.steps, max(args.steps // 10, 1)
+    DER_EXTRA_SETS.extend(args.der_set)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     todo = [(t, a, arm, s) for t in tasks for a in algos for s in seeds for arm in arms]
