@@ -70,7 +70,6 @@ TASKS: dict[str, dict[str, Any]] = {
 }  # fmt: skip
 ALGOS = ("ddpg", "td3", "sac")
 WIDE_WORKERS, WIDE_RATIO = 2, 64  # der-wide: more env steps per second, fewer updates per step
-DER_EXTRA_SETS: list[str] = []  # --der-set: overrides after the bench's own, for a variant of der
 
 
 def _t95(n: int) -> float:
@@ -90,7 +89,8 @@ def mean_ci(values: list[float]) -> tuple[float, float]:
 
 
 # ---- the two kinds of run ------------------------------------------------------------------------
-def run_der(task: str, algo: str, seed: int, run_dir: Path, wide: bool) -> None:
+def run_der(task: str, algo: str, seed: int, run_dir: Path, wide: bool, extra: list[str]) -> None:
+    """One der arm; `extra` (--der-set) overrides come after the bench's own, for a variant of der."""
     t = TASKS[task]
     workers, ratio = (WIDE_WORKERS, WIDE_RATIO) if wide else (1, RATIO)
     # With N workers the Ape-X schedule gives worker 0 the std 0.4 * noise_scale.
@@ -102,7 +102,7 @@ def run_der(task: str, algo: str, seed: int, run_dir: Path, wide: bool) -> None:
         "actor.max_steps_per_s=null", f"learner.algorithm={algo}", f"learner.hidden={HIDDEN}",
         f"learner.train_batch_size={BATCH}", f"learner.learning_starts={LEARNING_STARTS}",
         f"learner.replay_ratio={ratio}", f"actor.gamma={GAMMA}", "learner.min_iter_time_s=5",
-        "stop.success_rate=null", f"stop.env_steps={t['steps']}", "stop.time_s=3600", *DER_EXTRA_SETS,
+        "stop.success_rate=null", f"stop.env_steps={t['steps']}", "stop.time_s=3600", *extra,
     ]  # fmt: skip
     cmd = [str(Path(sys.executable).parent / "der"), "run", str(ROOT / "configs/gymnasium.yaml")]
     for s in sets:
@@ -372,7 +372,6 @@ def main() -> None:
     if args.steps:
         for t in TASKS.values():
             t["steps"], t["window"] = args.steps, max(args.steps // 10, 1)
-    DER_EXTRA_SETS.extend(args.der_set)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     todo = [(t, a, arm, s) for t in tasks for a in algos for s in seeds for arm in arms]
@@ -385,7 +384,7 @@ def main() -> None:
         if arm == "sb3":
             run_sb3(task, algo, seed, run_dir)
         else:
-            run_der(task, algo, seed, run_dir, wide=arm == "der-wide")
+            run_der(task, algo, seed, run_dir, wide=arm == "der-wide", extra=args.der_set)
         print(f"{time.monotonic() - t0:.0f} s", flush=True)
     for line in report(out, tasks, algos, seeds):
         print(line)

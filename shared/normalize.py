@@ -38,6 +38,15 @@ def _count(name: str, x: Any) -> int:
     return value
 
 
+def checked_moments(dim: int, count: Any, mean: Any, m2: Any) -> tuple[int, np.ndarray, np.ndarray]:
+    """A (count, mean, m2) summary from elsewhere as arrays, or ValueError naming the bad field."""
+    count = _count("count", count)
+    mean, m2 = _vector("mean", mean, dim), _vector("m2", m2, dim)
+    if np.any(m2 < 0):
+        raise ValueError("m2: sums of squared deviations must be >= 0")
+    return count, mean, m2
+
+
 def batch_moments(batch: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
     """(count, mean, m2) of a [n, dim] float64 batch; m2 is the sum of squared deviations."""
     n = batch.shape[0]
@@ -94,11 +103,7 @@ class RunningMeanStd:
 
     def merge(self, count: int, mean: np.ndarray, m2: np.ndarray) -> None:
         """Fold in a summary from elsewhere (e.g. a worker's ObsStatsAccumulator.take())."""
-        count = _count("count", count)
-        mean, m2 = _vector("mean", mean, self.dim), _vector("m2", m2, self.dim)
-        if np.any(m2 < 0):
-            raise ValueError("m2: sums of squared deviations must be >= 0")
-        self._fold((count, mean, m2))
+        self._fold(checked_moments(self.dim, count, mean, m2))
 
     def _fold(self, other: tuple[int, np.ndarray, np.ndarray]) -> None:
         self.count, self.mean, self.m2 = merge_moments((self.count, self.mean, self.m2), other)

@@ -40,7 +40,7 @@ from shared.messages import (
     Weights,
     WeightsRequest,
 )
-from shared.normalize import RunningMeanStd
+from shared.normalize import RunningMeanStd, checked_moments
 from shared.service import Service
 from shared.transitions import PackedColumns
 from shared.wire import WireError
@@ -284,14 +284,14 @@ class LearnerService(Service):
 
     def _count_metrics(self, m: EpisodeMetrics) -> None:
         if m.obs_count > 0:
-            # With learner.obs_norm off the statistics are still checked (a bad summary is refused the
-            # same way), then dropped: the normaliser stays at count 0, the identity up to the clip.
-            norm = self.norm if self.cfg.learner.obs_norm else RunningMeanStd(self.norm.dim, self.norm.clip)
             try:
-                norm.merge(m.obs_count, m.obs_mean, m.obs_m2)
+                if self.cfg.learner.obs_norm:
+                    self.norm.merge(m.obs_count, m.obs_mean, m.obs_m2)
+                    self._norm_dirty = True  # the feeder gets the new statistics at the next tick
+                else:  # checked all the same, then dropped: the normaliser stays the identity up to the clip
+                    checked_moments(self.norm.dim, m.obs_count, m.obs_mean, m.obs_m2)
             except ValueError as e:
                 raise WireError("episode_metrics.obs_m2", str(e)) from None
-            self._norm_dirty = self._norm_dirty or norm is self.norm  # the feeder gets them at the next tick
         self.env_steps += m.length
         self.episodes += 1
         self.iterations.add_episode(m.episode_return, m.length, m.success)
