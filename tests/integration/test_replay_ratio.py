@@ -47,9 +47,10 @@ def test_the_replay_ratio_is_held_by_slowing_the_faster_side(make_cfg, ratio, st
     assert abs(ratio * (rate["inserted"] - LEARNING_STARTS) - rate["sampled"]) <= tolerance, rate
     assert shard.counters[held_back] > 0, (held_back, dict(shard.counters))
     # The learner's own count of trained samples per env step agrees: it counts the env steps of whole
-    # episodes (200 steps) as their metrics arrive, the shard the fragments it took; a CI run saw the
-    # learner 300 steps ahead of the shard (a finished episode's last fragments still being resent), so
-    # two episodes of slack either way.
-    lo = ratio * (env_steps - LEARNING_STARTS - 400) - tolerance
-    hi = ratio * (env_steps + 300 - LEARNING_STARTS) + tolerance
+    # episodes (200 steps) as their metrics arrive, the shard the fragments it took. CI runs saw the
+    # learner 300 steps ahead of the shard (a finished episode's last fragments still being resent) and
+    # the shard 500 ahead of the learner (the running episode and a finished one's metrics in flight),
+    # so three episodes of slack either way.
+    lo = ratio * (env_steps - LEARNING_STARTS - 600) - tolerance
+    hi = ratio * (env_steps + 600 - LEARNING_STARTS) + tolerance
     assert lo <= trained <= hi, (trained, env_steps, rate)
