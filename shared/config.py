@@ -221,6 +221,13 @@ class LearnerConfig(Section):
         "the statistics are never updated, so observations reach the nets as they are, clipped to "
         "+-obs_clip; raise obs_clip to keep large raw values)",
     )
+    obs_norm_freeze_steps: int | None = Field(
+        None,
+        ge=1,
+        description="with obs_norm on, hold the statistics once this many agent env steps are counted (the "
+        "scaling learnt early is kept and the nets' inputs stop shifting as a good policy's states narrow); "
+        "None: update them for the whole run",
+    )
     obs_clip: float = Field(5.0, gt=0.0, description="normalised observations are clipped to +-this")
     torch_threads: int = Field(1, ge=1, description="torch threads of the learner")
 

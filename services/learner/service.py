@@ -25,6 +25,7 @@ from services.learner.checkpoint import (
 from services.learner.cluster_stats import ClusterStats
 from services.learner.feeder_link import EXITED, FeederDied, FeederLink
 from services.learner.metrics_gate import MetricsGate, worker_id
+from services.learner.obs_stats import ObsStats
 from services.learner.offpolicy import make_learner
 from services.learner.progress import EpisodeLog, IterationLog
 from shared.bus import LiveSet, blocking_publisher, new_incarnation
@@ -40,7 +41,6 @@ from shared.messages import (
     Weights,
     WeightsRequest,
 )
-from shared.normalize import RunningMeanStd, checked_moments
 from shared.service import Service
 from shared.transitions import PackedColumns
 from shared.wire import WireError
@@ -62,7 +62,7 @@ class LearnerService(Service):
         lc = cfg.learner
         torch.set_num_threads(lc.torch_threads)
         self.algo = make_learner(lc.model_dump(), spec.obs_dim, spec.act_dim, seed=cfg.seed)
-        self.norm = RunningMeanStd(spec.obs_dim, clip=lc.obs_clip)
+        self.obs = ObsStats(spec.obs_dim, lc.obs_clip, lc.obs_norm, lc.obs_norm_freeze_steps)
         self.rng = random.Random(cfg.seed + 99)
         self.version = 0
         # This process life's: weights versions only grow within it (a resumed learner is a new one).
@@ -88,7 +88,6 @@ class LearnerService(Service):
         self.feeder: FeederLink | None = None
         self._feeder_failure: str | None = None
         self._want = False
-        self._norm_dirty = True
         self._ready: collections.deque[tuple[int, int, int]] = collections.deque()  # (slot, rows, shard)
         self._next_control = 0.0
 
@@ -133,7 +132,7 @@ class LearnerService(Service):
             self.algo.load_state_dict(learner_state(state))
         except (KeyError, ValueError) as e:  # e.g. a checkpoint of another algorithm or net size
             raise ValueError(f"cannot resume from {path}: {e}") from None
-        self.norm = RunningMeanStd.from_dict(state["normalizer"])
+        self.obs.load(state["normalizer"])
         c = state["counters"]
         self.env_steps, self.episodes = int(c["env_steps"]), int(c["episodes"])
         self.iterations.load_state(state["iterations"])
@@ -177,8 +176,9 @@ class LearnerService(Service):
             self._feeder_failure = self._feeder_failure or failure
 
     def _send_norm(self) -> None:
-        self._norm_dirty = False
-        self._tell_feeder("norm", self.norm.mean.copy(), self.norm.std.copy(), float(self.norm.clip))
+        self.obs.dirty = False
+        norm = self.obs.norm
+        self._tell_feeder("norm", norm.mean.copy(), norm.std.copy(), float(norm.clip))
 
     def _stop_feeder(self) -> None:
         feeder, self.feeder = self.feeder, None
@@ -235,14 +235,15 @@ class LearnerService(Service):
     def _publish_weights(self) -> None:
         self.version += 1
         self.versions.reserve(self.version)
+        norm = self.obs.norm
         self.weights_bytes = Weights(
             incarnation=self.incarnation,
             version=self.version,
             arrays=self.algo.actor_weights(),
-            obs_count=int(self.norm.count),
-            obs_mean=self.norm.mean.astype(np.float64),
-            obs_m2=self.norm.m2.astype(np.float64),
-            obs_clip=self.norm.clip,
+            obs_count=int(norm.count),
+            obs_mean=norm.mean.astype(np.float64),
+            obs_m2=norm.m2.astype(np.float64),
+            obs_clip=norm.clip,
         ).encode()
 
     def on_weights(self, payload: bytes, query: zenoh.Query) -> Message | bytes:
@@ -284,12 +285,8 @@ class LearnerService(Service):
 
     def _count_metrics(self, m: EpisodeMetrics) -> None:
         if m.obs_count > 0:
-            try:
-                if self.cfg.learner.obs_norm:
-                    self.norm.merge(m.obs_count, m.obs_mean, m.obs_m2)
-                    self._norm_dirty = True  # the feeder gets the new statistics at the next tick
-                else:  # checked all the same, then dropped: the normaliser stays the identity up to the clip
-                    checked_moments(self.norm.dim, m.obs_count, m.obs_mean, m.obs_m2)
+            try:  # folded in (the feeder gets them at the next tick) or, off or frozen, checked and dropped
+                self.obs.take(self.env_steps, m.obs_count, m.obs_mean, m.obs_m2)
             except ValueError as e:
                 raise WireError("episode_metrics.obs_m2", str(e)) from None
         self.env_steps += m.length
@@ -352,7 +349,7 @@ class LearnerService(Service):
             raise FeederDied(self._feeder_failure)
         if len(self.metrics_gate):
             self._check_held(now)
-        if self._norm_dirty:
+        if self.obs.dirty:
             self._send_norm()
         want = self.training and self._ratio_ok()
         if want != self._want:
@@ -392,7 +389,7 @@ class LearnerService(Service):
             "iterations": self.iterations.state(),
             "rng": {"python": self.rng.getstate(), "torch": torch.get_rng_state()},
         }
-        return save_checkpoint(self.run_dir, name, self.algo, self.norm, counters, self.cfg, extra)
+        return save_checkpoint(self.run_dir, name, self.algo, self.obs.norm, counters, self.cfg, extra)
 
     def _write_summary(self, reason: str) -> None:
         summary = {
@@ -433,4 +430,5 @@ class LearnerService(Service):
             "weights_incarnation": self.incarnation,
             "workers": self.workers.stats(),
             "metrics_held_now": len(self.metrics_gate),
+            **self.obs.stats(),
         }

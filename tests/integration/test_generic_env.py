@@ -29,10 +29,11 @@ def _services(cfg, spec, use_threads: bool) -> tuple[LearnerService, list]:
     ]
 
 
-@pytest.mark.parametrize("obs_norm", [True, False])
+@pytest.mark.parametrize("obs_norm", ["on", "off", "frozen"])
 def test_pendulum_trains_end_to_end(make_cfg, obs_norm):
     cfg = make_cfg(
-        f"learner.obs_norm={str(obs_norm).lower()}",
+        f"learner.obs_norm={str(obs_norm != 'off').lower()}",
+        f"learner.obs_norm_freeze_steps={200 if obs_norm == 'frozen' else 'null'}",
         "env.id=Pendulum-v1",
         "env.success=return_threshold",
         "env.return_threshold=-400",
@@ -53,11 +54,17 @@ def test_pendulum_trains_end_to_end(make_cfg, obs_norm):
     assert all(s.counters["rejected"] == 0 for s in services[:3])
     assert learner.version > 1
     # The workers' observation statistics reach the normaliser only with learner.obs_norm on; off, it
-    # stays the identity (count 0) and what the workers are sent says so.
-    if obs_norm:
-        assert learner.norm.count >= 600 and bool((learner.norm.m2 > 0).all())
+    # stays the identity (count 0). Frozen at 200 env steps, only the first episode's (200 steps, and the
+    # reset observation) reach it: the next ones arrive with 200 steps counted.
+    norm = learner.obs.norm
+    if obs_norm == "on":
+        assert norm.count >= 600 and bool((norm.m2 > 0).all())
+        assert learner.stats()["obs_norm_frozen_at"] is None
+    elif obs_norm == "off":
+        assert norm.count == 0 and list(norm.mean) == [0.0, 0.0, 0.0]
     else:
-        assert learner.norm.count == 0 and list(learner.norm.mean) == [0.0, 0.0, 0.0]
+        assert 200 <= norm.count <= 201 and bool((norm.m2 > 0).all())
+        assert learner.stats()["obs_norm_frozen_at"] == 200
 
 
 def test_lap_joint_runs_through_the_services(make_cfg):

@@ -156,7 +156,7 @@ def test_metrics_of_a_worker_that_never_held_a_token_are_refused_and_not_counted
             assert s["metrics_held"] >= 6 and s["metrics_held_now"] == 0, s  # the rogue's 5 and late's 1
             window = list(learner.iterations.window)  # what the success rate and stop rule will read
             assert len(window) == 5 and not any(success for _, _, success in window), window
-            assert float(learner.norm.m2.max()) < 1e5  # the rogue's statistics never reached the normaliser
+            assert float(learner.obs.norm.m2.max()) < 1e5  # the rogue never reached the normaliser
         finally:
             pub.undeclare()
             for t in (member, gone, late):
