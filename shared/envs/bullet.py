@@ -101,11 +101,26 @@ def disconnect(cid: int) -> int:
     return -1
 
 
+def safety_stop_reward(d: float, steps_done: int, max_episode_steps: int) -> float:
+    """The reward of the step a safety stop ends: -d for it and -d for every step the episode had left.
+
+    A safety stop terminates (no bootstrap), so with -d per step alone, crashing early would save the
+    rest of the episode's costs: a shortcut the agent learns to take. Charged as if the piece held still
+    at distance d until the step limit, a stop is worth exactly what holding still is (undiscounted) and
+    less than it once discounted, so it is never worth more than the best way of going on; the agent still
+    prefers getting closer to either. A truncation (bootstrapped) would remove the shortcut too, but would
+    make a stop free, and on a robot the force limit is a limit the policy should learn to respect.
+    """
+    remaining = max(int(max_episode_steps) - int(steps_done), 0)
+    return -float(d) * (1 + remaining)
+
+
 class TaskStep:
     """Mixin for the tasks' step ending: safety stop, reward -d (+ R on success), termination, info.
 
     Needs ``safety_force``, ``success_eps``, ``success_reward``, ``max_episode_steps``, ``_steps``,
-    ``_distance(pos, orn)`` and ``_obs(pos, orn)`` on the env.
+    ``_distance(pos, orn)`` and ``_obs(pos, orn)`` on the env. A safety stop terminates with
+    safety_stop_reward (the rest of the episode's -d charged at once).
     """
 
     def _finish_step(self, pos, orn, contact_force: float):
@@ -114,6 +129,8 @@ class TaskStep:
         d = self._distance(pos, orn)
         success = (not safety) and d <= self.success_eps
         reward = -d + (self.success_reward if success else 0.0)
+        if safety:
+            reward = safety_stop_reward(d, self._steps, self.max_episode_steps)
         terminated = success or safety
         truncated = (not terminated) and self._steps >= self.max_episode_steps
         return (

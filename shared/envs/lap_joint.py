@@ -59,8 +59,9 @@ and its 180-degree turn about z, both timbers being symmetric). Each step's rewa
 (``success_eps`` 0.005); with 5 mm the held piece must be well inside the notch (its bottom at most 5 mm
 above the notch floor, i.e. 12 mm below the ground's top). A contact-force safety limit: when the summed
 contact normal force between the timbers (checked at the end of each decision) exceeds ``safety_force``
-(200 N) the episode terminates as a failure with ``info["safety_stop"] = True``. Truncated after
-``max_episode_steps`` decisions.
+(200 N) the episode terminates as a failure with ``info["safety_stop"] = True``; its step's reward is
+``-d * (1 + steps left)``, the rest of the episode charged at once as if the piece held still, so a stop
+is never a shortcut (``bullet.safety_stop_reward``). Truncated after ``max_episode_steps`` decisions.
 """
 
 from __future__ import annotations

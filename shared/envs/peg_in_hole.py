@@ -50,6 +50,8 @@ under the square peg's 90-degree symmetry). Each step's reward is ``-d``, plus `
 on success; success (``info["is_success"]``, ``terminated=True``) is ``d <= success_eps`` (5 mm): the tip
 at most about 5 mm above the floor of a 40 mm hole. When the summed contact normal force on the peg
 exceeds ``safety_force`` (300 N) the episode terminates as a failure with ``info["safety_stop"] = True``.
+Its step's reward is ``-d * (1 + steps left)``: the rest of the episode charged at once, as if the peg
+held still, so a stop is never a shortcut (``bullet.safety_stop_reward``).
 Truncated after ``max_episode_steps`` decisions.
 
 Initial state: the peg upright, its tip ``init_height`` (15 mm) above the hole's mouth on the hole axis; its

@@ -175,7 +175,7 @@ def test_safety_stop():
         obs, r, term, trunc, info = press(env, DOWN, 40)
         assert term and not trunc
         assert info["safety_stop"] and not info["is_success"]
-        assert r < 0
+        assert r == pytest.approx(-info["distance"] * (1 + env.max_episode_steps - env._steps))
     finally:
         env.close()
 

@@ -198,9 +198,46 @@ def test_safety_stop():
         obs, r, term, trunc, info = drive(env, DOWN, 40)
         assert term and not trunc
         assert info["safety_stop"] and not info["is_success"]
-        assert r < 0
+        # The rest of the episode is charged at once, at the distance of the stop.
+        assert r == pytest.approx(-info["distance"] * (1 + env.max_episode_steps - env._steps))
     finally:
         env.close()
+
+
+def _discounted(rewards: list[float], gamma: float) -> float:
+    return float(sum(r * gamma**t for t, r in enumerate(rewards)))
+
+
+def test_a_safety_stop_is_never_a_shortcut():
+    """Press into the box until the stop; the same episode with no force limit, holding still from that
+    step on (an option the agent always has), is worth at least as much, discounted or not."""
+    actions = [PLUS_X] * 30 + [DOWN] * 40
+    crash, hold = aligned(safety_force=50.0), aligned(safety_force=1e9)
+    try:
+        crash.reset(seed=0)
+        hold.reset(seed=0)
+        r_crash, r_hold = [], []
+        for a in actions:
+            _, r, term, _, info = crash.step(a)
+            r_crash.append(r)
+            if term:
+                break
+        assert info["safety_stop"]
+        k = len(r_crash)
+        for t in range(hold.max_episode_steps):
+            _, r, term, trunc, _ = hold.step(actions[t] if t < k else np.zeros(6, np.float32))
+            r_hold.append(r)
+            if term or trunc:
+                break
+        assert not term and len(r_hold) == hold.max_episode_steps  # held still to the step limit
+        np.testing.assert_allclose(r_crash[:-1], r_hold[: k - 1])  # the same episode up to the stop
+        # Before the fix, the stop saved the rest of the episode's -d: 0.05+ per step for 130 steps.
+        assert sum(r_crash) <= sum(r_hold) + 1e-3 * abs(sum(r_hold))
+        for gamma in (0.99, 0.999):
+            assert _discounted(r_crash, gamma) < _discounted(r_hold, gamma)
+    finally:
+        crash.close()
+        hold.close()
 
 
 def test_truncates_at_max_steps_and_respects_joint_limits():
