@@ -353,7 +353,7 @@ def _train(cfg: RunConfig, args: argparse.Namespace, findings: list[str]) -> int
             if not up and launcher.all_started():
                 up = True
                 print(f"all services up after {time.monotonic() - t0:.1f} s; training starts after "
-                      f"{cfg.learner.learning_starts} transitions", flush=True)  # fmt: skip
+                      f"{cfg.learner.learning_starts} agent env steps", flush=True)  # fmt: skip
             learner = launcher.procs["learner"]
             if learner.poll() is not None and not done:
                 why = launcher.exit_reason("learner")

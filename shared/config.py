@@ -195,7 +195,12 @@ class LearnerConfig(Section):
     target_entropy: float | None = Field(None, description="sac: entropy target (None: -action dims)")
     l2_reg: float = Field(1e-6, ge=0.0, description="l2 regularisation of both nets")
     train_batch_size: int = Field(512, ge=1, le=65_536, description="transitions per learner update")
-    learning_starts: int = Field(50_000, ge=1, description="transitions in replay before training starts")
+    learning_starts: int = Field(
+        50_000,
+        ge=1,
+        description="agent env steps (transitions the actors sent) before training "
+        "starts; demos in the zones do not count",
+    )
     requests_in_flight: int = Field(2, ge=1, le=64, description="sample queries kept outstanding")
     sample_timeout_s: float = Field(
         2.0, gt=0.0, le=60.0, description="a sample query unanswered this long is given up (its slot reused)"

@@ -127,4 +127,9 @@ class ClusterStats:
             self.pool = _parse(PoolStatsView, msg.data, "pool")
 
     def replay_size(self) -> int:
+        """Transitions the shards hold, demos in their zones included."""
         return sum(s["shard"]["size"] for s in self.shards.values())
+
+    def agent_inserted(self) -> int:
+        """Agent transitions (one per env step) the shards have taken in, demos not counted."""
+        return sum(s["shard"]["inserted"]["agent"] for s in self.shards.values())

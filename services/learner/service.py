@@ -335,6 +335,12 @@ class LearnerService(Service):
     def replay_size(self) -> int:
         return self.cluster.replay_size()
 
+    def agent_steps(self) -> int:
+        """Agent env steps so far, as RLlib counts them for learning_starts: the shards' agent inserts (live,
+        mid-episode) or the episodes counted, whichever is ahead (a resumed run's shards may start empty).
+        Demo transitions in the zones never count, so DER on and off start training at the same point."""
+        return max(self.cluster.agent_inserted(), self.env_steps)
+
     # ---- the loop ----------------------------------------------------------------------------------
     def tick(self) -> bool:
         now = time.monotonic()
@@ -342,9 +348,10 @@ class LearnerService(Service):
         if now - self._last_poll >= STATS_POLL_S:
             self._last_poll = now
             self.cluster.poll(self.session, self.inbox, self.shards.members())
-        if not self.training and self.replay_size() >= self.cfg.learner.learning_starts:
+        if not self.training and self.agent_steps() >= self.cfg.learner.learning_starts:
             self.training = True
-            self.log.info("learning starts: %d transitions in replay", self.replay_size())
+            self.log.info("learning starts: %d agent transitions in replay (%d with the demos)",
+                          self.agent_steps(), self.replay_size())  # fmt: skip
         if self._feeder_failure:
             raise FeederDied(self._feeder_failure)
         if len(self.metrics_gate):
