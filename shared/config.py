@@ -45,7 +45,13 @@ class ReplayConfig(Section):
     alpha: float = Field(0.5, ge=0.0, le=1.0, description="PER priority exponent")
     beta: float = Field(0.4, ge=0.0, le=1.0, description="PER importance-sampling exponent")
     eps: float = Field(1e-6, gt=0.0, description="added to |TD error| so no priority is zero")
-    demo_fraction: float = Field(0.01, gt=0.0, lt=0.5, description="demo zone size as a fraction of a shard")
+    demo_fraction: float = Field(
+        0.01,
+        gt=0.0,
+        lt=0.5,
+        description="least demo zone size as a fraction of a shard (it grows to hold "
+        "the human demos and one episode more)",
+    )
     structure: Literal["none", "one_shot_all", "all_shots_all", "one_shot_each"] = Field(
         "none", description="how human demos are preloaded into the shards (paper Sec. 3.2)"
     )

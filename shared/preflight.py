@@ -81,11 +81,11 @@ def check_env(env: EnvConfig) -> EnvInfo:
 
 def check_demos(cfg: RunConfig, info: EnvInfo, shard_ids: list[int]) -> str:
     """The human demos the structure needs exist for this env and fit the shards that load them."""
-    from services.replay.buffer import human_demo_plan
+    from services.replay.buffer import zone_plan
     from services.replay.structures import demos_for_shard
     from shared.demos import DemoError
     from shared.envs import has_scripted_demonstrator
-    from shared.spec import demo_capacity, matching_demos, select_demos
+    from shared.spec import demo_capacity, env_dims, matching_demos, select_demos
 
     r, d = cfg.replay, cfg.demos
     if d.source == "scripted":
@@ -108,21 +108,20 @@ def check_demos(cfg: RunConfig, info: EnvInfo, shard_ids: list[int]) -> str:
     except DemoError as e:
         raise PreflightError("demos.path", str(e)) from None
     lengths = [demo.steps for demo in demos]
-    zone = demo_capacity(cfg)
-    notes = []
+    zones = []
     for k in shard_ids:
         ids = demos_for_shard(r.structure, k, r.num_shards, len(demos))
         try:
-            keep, _ = human_demo_plan(
-                [lengths[i] for i in ids], capacity=r.shard_capacity, zone_capacity=zone,
-                der_enabled=cfg.der.enabled, protect=r.protect_human_demos,
+            zone, reserved = zone_plan(
+                [lengths[i] for i in ids], capacity=r.shard_capacity, demo_capacity=demo_capacity(cfg),
+                episode_room=env_dims(cfg.env)[2], der_enabled=cfg.der.enabled, protect=r.protect_human_demos,
             )  # fmt: skip
         except ValueError as e:
             raise PreflightError("replay", f"shard {k}: {e}") from None
-        if keep < len(ids):
-            notes.append(f"shard {k} keeps {keep} of its {len(ids)} demos (zone of {zone})")
+        held, ring = sum(lengths[i] for i in ids), r.shard_capacity - reserved
+        zones.append(f"shard {k}: zone {zone} for {held} demo transitions, agent ring {ring}")
     line = f"demos: {len(demos)} of {info.gym_id} from {d.path} ({sum(lengths)} transitions)"
-    return line + ("; " + "; ".join(notes) if notes else "")
+    return line + ("; " + "; ".join(zones) if zones else "")
 
 
 def replay_bytes(cfg: RunConfig, info: EnvInfo) -> int:

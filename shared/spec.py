@@ -77,7 +77,8 @@ def run_spec(cfg: RunConfig) -> RunSpec:
 
 
 def demo_capacity(cfg: RunConfig) -> int:
-    """Zone size C: demo_fraction of a shard, at least one whole episode (issue 2)."""
+    """The least zone size C0: demo_fraction of a shard, at least one whole episode (issue 2); a shard's zone
+    grows past it to hold its human demos and one episode more (services/replay/buffer.py: zone_plan)."""
     _, _, max_steps = env_dims(cfg.env)
     return max(math.ceil(cfg.replay.demo_fraction * cfg.replay.shard_capacity), max_steps)
 

@@ -49,7 +49,6 @@ class ShardView(_View):
     zone_by_source: PerSourceView = PerSourceView()
     inserted: PerSourceView = PerSourceView()
     inserted_total: Count = 0
-    human_episodes_dropped: Count = 0
     refreshes: Count = 0
     max_priority: Annotated[float, Field(ge=0.0, allow_inf_nan=False)] = 0.0
 

@@ -1,11 +1,15 @@
 """One prioritized replay shard with a demonstration zone (DER paper, Sec. III); pure numpy, no transport.
 
-Slot layout: the demonstration zone is slots [0, zone_capacity), the agent ring is the rest.
-- DER off: the zone is exactly the preloaded human demos, kept for good; the agent ring gets the rest.
-- DER on: the zone has a fixed capacity (demo_capacity) and is a FIFO over transitions. Human demos enter
-  first; pool episodes (add_demo_episode) then evict the oldest zone transitions. With
-  protect_human_demos the human demos are pinned at the front of the zone and the FIFO runs over the
-  remaining slots; without it they are simply the oldest and go first (the paper's behaviour).
+Slot layout: C slots [0, C) are reserved for the demonstration zone, the agent ring is [C, capacity).
+C = max(demo_capacity, human demo transitions + episode_room) (zone_plan), the same with DER on and off,
+so both arms get the same agent ring (issue 10); demos that cannot fit are refused, never dropped.
+- DER off: the zone is exactly the preloaded human demos, kept for good (the rest of the C slots stay
+  empty).
+- DER on: the zone is the C slots, a FIFO over transitions. Human demos enter first, with room for a
+  pool episode of episode_room after them; pool episodes (add_demo_episode) then evict the oldest zone
+  transitions. With protect_human_demos the human demos are pinned at the front of the zone and the
+  FIFO runs over the remaining slots; without it they are simply the oldest and go first (the paper's
+  behaviour).
 Every written slot gets the current max priority (the authors' code left stale priorities on refreshed
 demo slots, see FACTS.md) and a fresh uid, so a priority update for an overwritten slot is ignored.
 """
@@ -70,40 +74,31 @@ def _copy_into_ring(
     return empty
 
 
-def human_demo_plan(lengths: list[int], *, capacity: int, zone_capacity: int, der_enabled: bool,
-                    protect: bool) -> tuple[int, int]:  # fmt: skip
-    """(newest episodes kept, zone capacity) when human demos of these lengths are preloaded into a shard.
+def zone_plan(lengths: list[int], *, capacity: int, demo_capacity: int, episode_room: int,
+              der_enabled: bool, protect: bool) -> tuple[int, int]:  # fmt: skip
+    """(zone capacity, reserved slots C) of a shard that preloads human demos of these lengths.
 
-    DER off: all of them, the zone sized to hold them, at most capacity // 2. DER on with protection:
-    all, leaving room for one more episode as long as the longest demo. DER on without: the newest
-    whole episodes that fit the zone (the FIFO would evict the oldest first). ValueError when they
-    cannot be preloaded at all. Pure, so `der run --check` asks the same question before any shard runs.
+    C = max(demo_capacity, sum(lengths) + episode_room) slots come before the agent ring in both arms, so
+    the agent ring (capacity - C) does not depend on DER. DER on: the zone is the C slots (every demo, and
+    room for a pool episode of episode_room after them). DER off: the zone is the demos alone. ValueError,
+    naming the sizes, when C is more than half the shard, or when protected demos would leave the FIFO
+    no room for an episode as long as the longest demo. Pure, so `der run --check` asks the same question
+    before any shard runs.
     """
     total = sum(lengths)
-    if not der_enabled:
-        if total > capacity // 2:
-            raise ValueError(
-                f"human demos hold {total} transitions, more than capacity // 2 = {capacity // 2}"
-            )
-        return len(lengths), total
-    if protect:
-        if lengths and zone_capacity - total < max(lengths):
-            raise ValueError(
-                f"protected human demos hold {total} transitions; the zone of {zone_capacity} "
-                f"must keep room for one more episode of {max(lengths)} (the longest demo)"
-            )
-        return len(lengths), zone_capacity
-    keep, used = 0, 0
-    for n in reversed(lengths):
-        if used + n > zone_capacity:
-            break
-        keep, used = keep + 1, used + n
-    if lengths and keep == 0:
+    reserved = max(int(demo_capacity), total + int(episode_room))
+    if reserved > capacity // 2:
         raise ValueError(
-            f"newest human demo episode has {lengths[-1]} transitions, "
-            f"more than the zone capacity {zone_capacity}"
+            f"the demo zone needs {reserved} slots (human demos {total} + room for a pool episode "
+            f"{episode_room}, at least demo_capacity {demo_capacity}), more than half the shard "
+            f"({capacity // 2} of {capacity}): raise replay.capacity_total or load fewer demos"
         )
-    return keep, zone_capacity
+    if der_enabled and protect and lengths and reserved - total < max(lengths):
+        raise ValueError(
+            f"protected human demos hold {total} transitions; the zone of {reserved} "
+            f"must keep room for one more episode of {max(lengths)} (the longest demo)"
+        )
+    return (reserved if der_enabled else total), reserved
 
 
 class ReplayShard:
@@ -117,6 +112,7 @@ class ReplayShard:
         act_dim: int,
         demo_capacity: int,
         der_enabled: bool,
+        episode_room: int = 0,
         alpha: float = 0.5,
         beta: float = 0.4,
         eps: float = 1e-6,
@@ -126,11 +122,9 @@ class ReplayShard:
         _check_int("capacity", capacity, low=2)
         _check_int("obs_dim", obs_dim, low=1)
         _check_int("act_dim", act_dim, low=1)
-        # demo_capacity is the DER zone size; without DER it is unused (the zone is sized by the demos).
-        if der_enabled:
-            _check_int("demo_capacity", demo_capacity, low=1, high=capacity // 2)
-        else:
-            _check_int("demo_capacity", demo_capacity, low=0)
+        # The least the zone reserves (zone_plan): with DER on at least one slot, the FIFO's.
+        _check_int("demo_capacity", demo_capacity, low=1 if der_enabled else 0, high=capacity // 2)
+        _check_int("episode_room", episode_room, low=0, high=capacity // 2)
         if not (np.isfinite(alpha) and alpha >= 0):
             raise ValueError(f"alpha must be finite and >= 0, got {alpha!r}")
         if not (np.isfinite(eps) and eps > 0):
@@ -160,13 +154,14 @@ class ReplayShard:
         self._next_uid = 0
         self._size = 0
 
-        # DER off: the zone is sized by load_human_demos (0 until then); DER on: fixed at demo_capacity.
-        self._zone_capacity = int(demo_capacity) if self.der_enabled else 0
+        # The layout with no human demos; load_human_demos sets it for the demos it loads (zone_plan).
+        self.demo_capacity, self.episode_room = int(demo_capacity), int(episode_room)
+        self._ring_base = max(self.demo_capacity, self.episode_room)
+        self._zone_capacity = self._ring_base if self.der_enabled else 0
         self._zone_pinned = 0
         self._zone_ptr = 0
         self._agent_ptr = 0
         self._demos_loaded = False
-        self.human_episodes_dropped = 0
         self.refreshes = 0
         self.inserted = {name: 0 for name in SOURCE_NAMES.values()}
 
@@ -177,24 +172,24 @@ class ReplayShard:
     ) -> ReplayShard:
         """Shard ``shard_id`` of a run config (shared.config.RunConfig): capacity, zone and PER settings.
 
-        The seed defaults to the one the replay service uses (cfg.seed * 1000 + 17 + shard_id).
+        The seed defaults to the one the replay service uses (cfg.seed * 1000 + 17 + shard_id). The zone
+        reserves at least demo_capacity(cfg) slots, and room for one whole episode after the human demos.
         """
-        from shared.spec import demo_capacity
+        from shared.spec import demo_capacity, env_dims
 
         r = cfg.replay
         return cls(
             capacity=r.shard_capacity, obs_dim=obs_dim, act_dim=act_dim, demo_capacity=demo_capacity(cfg),
-            der_enabled=cfg.der.enabled, alpha=r.alpha, beta=r.beta, eps=r.eps,
-            protect_human_demos=r.protect_human_demos,
+            episode_room=env_dims(cfg.env)[2], der_enabled=cfg.der.enabled, alpha=r.alpha, beta=r.beta,
+            eps=r.eps, protect_human_demos=r.protect_human_demos,
             seed=cfg.seed * 1000 + 17 + shard_id if seed is None else seed,
         )  # fmt: skip
 
     def load_human_demos(self, episodes: list[dict[str, np.ndarray]]) -> None:
         """Preload human demonstration episodes (already n-step) into the zone; once, before any add.
 
-        DER on without protection: if the episodes exceed the zone, the newest whole episodes that fit
-        are kept (the oldest are dropped, as the FIFO would have evicted them first) and the number
-        dropped is reported in stats(); the newest episode alone not fitting raises.
+        Every episode is kept: the zone is sized for them (zone_plan), or a ValueError naming the sizes
+        refuses them all, and the shard is unchanged.
         """
         if self._demos_loaded or self._size:
             raise ValueError("load_human_demos must be called once, before any other data is added")
@@ -202,13 +197,10 @@ class ReplayShard:
         for i, (_, n) in enumerate(checked):
             if n == 0:
                 raise ValueError(f"human demo episode {i} has no transitions")
-        keep, zone = human_demo_plan(
-            [n for _, n in checked], capacity=self.capacity, zone_capacity=self._zone_capacity,
-            der_enabled=self.der_enabled, protect=self.protect_human_demos,
+        self._zone_capacity, self._ring_base = zone_plan(
+            [n for _, n in checked], capacity=self.capacity, demo_capacity=self.demo_capacity,
+            episode_room=self.episode_room, der_enabled=self.der_enabled, protect=self.protect_human_demos,
         )  # fmt: skip
-        self._zone_capacity = zone
-        self.human_episodes_dropped = len(checked) - keep
-        checked = checked[len(checked) - keep :]
         self._demos_loaded = True
         if not checked:
             return
@@ -238,7 +230,7 @@ class ReplayShard:
             columns = _rows_slice(columns, skip, n)
             self.inserted["agent"] += skip
             ptr, n = (ptr + skip) % ring, ring
-        self._write_ring(self._zone_capacity, ring, ptr, n, columns, SOURCE_AGENT)
+        self._write_ring(self._ring_base, ring, ptr, n, columns, SOURCE_AGENT)
         self._agent_ptr = (ptr + n) % ring
 
     def add_rows(self, blocks: list[np.ndarray]) -> None:
@@ -263,7 +255,7 @@ class ReplayShard:
             self.add_rows([self.rows_in(buf, o, c) for o, c in zip(offsets, counts, strict=True)])
             return
         self._demos_loaded = True  # the zone size is fixed from now on
-        base = self._zone_capacity
+        base = self._ring_base
         self._size += _copy_into_ring(
             self._rows, self.uid, self.source, base, ring, ptr, buf, np.asarray(offsets, np.int64),
             np.asarray(counts, np.int64), self._next_uid, SOURCE_AGENT,
@@ -428,8 +420,8 @@ class ReplayShard:
 
     @property
     def agent_capacity(self) -> int:
-        """Slots of the agent ring."""
-        return self.capacity - self._zone_capacity
+        """Slots of the agent ring (the same with DER on and off)."""
+        return self.capacity - self._ring_base
 
     def stats(self) -> dict:
         """Sizes, zone occupancy by source, insert totals, refreshes and max priority."""
@@ -448,7 +440,6 @@ class ReplayShard:
             "zone_by_source": {SOURCE_NAMES[s]: int(counts[s]) for s in SOURCES},
             "inserted": dict(self.inserted),
             "inserted_total": sum(self.inserted.values()),
-            "human_episodes_dropped": self.human_episodes_dropped,
             "refreshes": self.refreshes,
             "max_priority": self.max_priority,
         }
@@ -472,11 +463,11 @@ class ReplayShard:
             "max_priority": self.max_priority,
             "next_uid": int(self._next_uid),
             "zone_capacity": self._zone_capacity,
+            "ring_base": self._ring_base,
             "zone_pinned": self._zone_pinned,
             "zone_ptr": self._zone_ptr,
             "agent_ptr": self._agent_ptr,
             "demos_loaded": self._demos_loaded,
-            "human_episodes_dropped": self.human_episodes_dropped,
             "refreshes": self.refreshes,
             "inserted": dict(self.inserted),
             # PCG64's state holds 128-bit integers, which msgpack cannot: keep it as JSON text.
@@ -520,9 +511,11 @@ class ReplayShard:
                     f"shard state: {k} is {arrays[k].dtype}{arrays[k].shape}, expected {n} {dtype}"
                 )
         zone = int(meta["zone_capacity"])
-        if not 0 <= zone <= self.capacity // 2 or not 0 <= int(meta["zone_pinned"]) <= zone:
+        base = int(meta.get("ring_base", zone))  # states written before the agent ring had its own base
+        if not 0 <= zone <= base <= self.capacity // 2 or not 0 <= int(meta["zone_pinned"]) <= zone:
             raise ValueError(
-                f"shard state: zone_capacity {zone} / zone_pinned {meta['zone_pinned']} out of range"
+                f"shard state: zone_capacity {zone} / ring_base {base} / zone_pinned {meta['zone_pinned']} "
+                f"out of range"
             )
         for k in COLUMNS:
             self._data[k][slots] = arrays[f"col.{k}"]
@@ -533,12 +526,11 @@ class ReplayShard:
         self.set_beta(float(meta["beta"]))
         self.max_priority = float(meta["max_priority"])
         self._next_uid = int(meta["next_uid"])
-        self._zone_capacity = zone
+        self._zone_capacity, self._ring_base = zone, base
         self._zone_pinned = int(meta["zone_pinned"])
         self._zone_ptr = int(meta["zone_ptr"])
         self._agent_ptr = int(meta["agent_ptr"])
         self._demos_loaded = bool(meta["demos_loaded"])
-        self.human_episodes_dropped = int(meta["human_episodes_dropped"])
         self.refreshes = int(meta["refreshes"])
         self.inserted = {name: int(meta["inserted"].get(name, 0)) for name in SOURCE_NAMES.values()}
         self.rng.bit_generator.state = json.loads(meta["rng"])

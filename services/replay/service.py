@@ -82,6 +82,10 @@ class ReplayService(DurableService):
             self.demo_ids = self._preload_demos()
         else:
             self._restore(restored)
+        st = self.shard.stats()
+        self.log.info("demo zone %d slots (%d human demo transitions), agent ring %d, DER %s",
+                      st["zone_capacity"], st["zone_by_source"]["human_demo"], st["agent_capacity"],
+                      "on" if cfg.der.enabled else "off")  # fmt: skip
 
     # ---- durability --------------------------------------------------------------------------------
     def _snapshot(self) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -151,7 +155,10 @@ class ReplayService(DurableService):
             nstep_episode(e["obs"], e["action"], e["reward"], e["terminated"], a.n_step, a.gamma)
             for e in (episodes[i] for i in ids)
         ]
-        self.shard.load_human_demos(cols)
+        try:
+            self.shard.load_human_demos(cols)
+        except ValueError as e:  # refused whole, never some demos dropped quietly
+            raise ValueError(f"shard {self.shard_id} cannot preload its human demos {ids}: {e}") from None
         self.log.info("preloaded human demos %s (%s)", ids, r.structure)
         return ids
 

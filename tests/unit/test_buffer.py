@@ -160,14 +160,46 @@ def test_protected_demos_must_leave_room_for_an_episode() -> None:
         shard.load_human_demos([_cols(4), _cols(4)])
 
 
-def test_der_demos_bigger_than_zone_keep_newest_whole_episodes() -> None:
-    shard = _shard(demo_capacity=10)
+def test_der_demos_bigger_than_demo_capacity_grow_the_zone_and_all_stay() -> None:
+    """Issue 10, fix 1: the zone holds every human demo plus room for a pool episode; none is dropped."""
+    shard = _shard(demo_capacity=10, episode_room=6)
     shard.load_human_demos([_cols(4, tag=-10), _cols(5, tag=-20), _cols(5, tag=-30)])
     st = shard.stats()
-    assert st["human_episodes_dropped"] == 1 and st["zone_by_source"]["human_demo"] == 10
-    assert set(_rewards(shard, 0, 10).tolist()) == {*range(-20, -15), *range(-30, -25)}
-    with pytest.raises(ValueError, match="more than the zone capacity 10"):
-        _shard(demo_capacity=10).load_human_demos([_cols(3), _cols(11)])
+    assert st["zone_capacity"] == 14 + 6 and st["agent_capacity"] == 100 - 20
+    assert st["zone_by_source"]["human_demo"] == 14
+    assert set(_rewards(shard, 0, 14).tolist()) == {*range(-10, -6), *range(-20, -15), *range(-30, -25)}
+    shard.add_demo_episode(_cols(6, tag=100))  # the room after the demos: no human row evicted yet
+    assert shard.stats()["zone_by_source"] == {"agent": 0, "human_demo": 14, "pool_demo": 6}
+
+
+@pytest.mark.parametrize("der", [True, False])
+def test_demos_that_cannot_fit_are_refused_and_the_shard_is_unchanged(der: bool) -> None:
+    shard = _shard(capacity=50, demo_capacity=5, der_enabled=der, episode_room=5)
+    with pytest.raises(
+        ValueError, match=r"needs 26 slots \(human demos 21 \+ room for a pool episode 5.*25 of 50"
+    ):
+        shard.load_human_demos([_cols(10), _cols(11)])
+    assert shard.size == 0 and shard.stats()["zone_by_source"]["human_demo"] == 0
+    shard.load_human_demos([_cols(10), _cols(10)])  # 20 + 5 fits
+    assert shard.stats()["zone_by_source"]["human_demo"] == 20
+
+
+@pytest.mark.parametrize("demos", [[], [7], [7, 9, 3]])
+def test_der_on_and_off_get_the_same_agent_ring(demos: list[int]) -> None:
+    """Issue 10, fix 4: the same agent capacity in both arms, with or without human demos."""
+    on, off = (_shard(demo_capacity=10, episode_room=8, der_enabled=d) for d in (True, False))
+    for shard in (on, off):
+        if demos:
+            shard.load_human_demos([_cols(n) for n in demos])
+    reserved = max(10, sum(demos) + 8)
+    assert on.agent_capacity == off.agent_capacity == 100 - reserved
+    assert on.stats()["zone_capacity"] == reserved and off.stats()["zone_capacity"] == sum(demos)
+    for shard in (on, off):  # the agent ring starts after the reserved slots and never reaches the zone
+        shard.add(_cols(250, tag=1000))
+        assert (shard.source[reserved:] == SOURCE_AGENT).all() and shard.stats()[
+            "agent_size"
+        ] == 100 - reserved
+        assert (shard.uid[sum(demos) : reserved] == -1).all()  # no pool episode yet: the rest is empty
 
 
 def test_pool_episodes_enter_at_max_priority() -> None:
@@ -209,7 +241,7 @@ def test_der_off_demos_permanent_after_many_adds() -> None:
     assert st["size"] == 50 and st["zone_size"] == 10 and st["agent_size"] == 40
     assert st["zone_by_source"] == {"agent": 0, "human_demo": 10, "pool_demo": 0}
     assert st["inserted_total"] == 710
-    with pytest.raises(ValueError, match="capacity // 2 = 25"):
+    with pytest.raises(ValueError, match=r"more than half the shard \(25 of 50\)"):
         _shard(capacity=50, der_enabled=False, demo_capacity=0).load_human_demos([_cols(26)])
 
 
@@ -219,8 +251,6 @@ def test_protect_flag_is_a_no_op_without_der() -> None:
     shard.add(_cols(200))
     np.testing.assert_array_equal(_rewards(shard, 0, 5), -10 + np.arange(5))
     assert shard.stats()["zone_pinned"] == 0 and shard.agent_capacity == 45
-    # Without DER demo_capacity is unused, so a value above capacity // 2 is accepted.
-    assert _shard(capacity=50, der_enabled=False, demo_capacity=4000).agent_capacity == 50
 
 
 def test_load_human_demos_only_before_adds() -> None:
@@ -332,7 +362,9 @@ def test_insert_across_the_ring_end_gets_consecutive_uids_and_max_priority() -> 
         ({"obs_dim": 0}, "obs_dim"),
         ({"demo_capacity": 0}, r"demo_capacity must be in \[1, 50\], got 0"),
         ({"demo_capacity": 51}, "got 51"),
-        ({"der_enabled": False, "demo_capacity": -1}, "demo_capacity must be >= 0"),
+        ({"der_enabled": False, "demo_capacity": -1}, r"demo_capacity must be in \[0, 50\], got -1"),
+        ({"der_enabled": False, "demo_capacity": 51}, "got 51"),
+        ({"episode_room": 51}, r"episode_room must be in \[0, 50\], got 51"),
         ({"alpha": -0.1}, "alpha"),
         ({"beta": 1.5}, "beta"),
         ({"eps": 0.0}, "eps"),

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from services.replay.buffer import human_demo_plan
+from services.replay.buffer import zone_plan
 from shared.config import load_config
 from shared.preflight import PreflightError, check_run
 
@@ -59,16 +59,27 @@ def test_demos_that_do_not_fit_a_shard_are_refused_before_it_starts():
     # DER off keeps every demo for good, in at most half of a shard: 6 paper-preset demos need far more.
     e = _refused("der.enabled=false", "replay.capacity_total=4000", "env.kwargs.preset=paper",
                  config="peg-in-hole-fast")  # fmt: skip
-    assert e.key == "replay" and "more than capacity // 2" in e.reason
+    assert e.key == "replay" and "more than half the shard (1000 of 2000)" in e.reason
+    # DER on: the zone grows to hold every demo (13,249 transitions of peg-in-hole's paper preset) and
+    # an episode more, and the agent ring is the same as with DER off (issue 10, fixes 1 and 4).
+    lines = {
+        der: check_run(load_config(CONFIGS / "peg-in-hole.yaml", [f"der.enabled={der}"]), ("replay",))
+        for der in ("true", "false")
+    }
+    assert "shard 0: zone 17249 for 13249 demo transitions, agent ring 316084" in "\n".join(lines["true"])
+    assert "shard 0: zone 13249 for 13249 demo transitions, agent ring 316084" in "\n".join(lines["false"])
 
 
-def test_human_demo_plan_matches_the_shards_rules():
-    assert human_demo_plan([3, 4], capacity=20, zone_capacity=5, der_enabled=False, protect=False) == (2, 7)
-    assert human_demo_plan([3, 4, 2], capacity=100, zone_capacity=6, der_enabled=True, protect=False) == (
-        2,
-        6,
+def test_zone_plan_matches_the_shards_rules():
+    # DER off: the zone is the demos; both arms reserve max(demo_capacity, demos + room) slots.
+    plan = {"capacity": 100, "demo_capacity": 5, "episode_room": 4, "protect": False}
+    assert zone_plan([3, 4], der_enabled=False, **plan) == (7, 11)
+    assert zone_plan([3, 4], der_enabled=True, **plan) == (11, 11)
+    assert zone_plan([], der_enabled=True, **plan) == (5, 5) and zone_plan([], der_enabled=False, **plan) == (
+        0,
+        5,
     )
-    with pytest.raises(ValueError, match="more than the zone capacity"):
-        human_demo_plan([3, 7], capacity=100, zone_capacity=6, der_enabled=True, protect=False)
+    with pytest.raises(ValueError, match=r"needs 51 slots"):
+        zone_plan([40, 7], der_enabled=True, **plan)
     with pytest.raises(ValueError, match="must keep room"):
-        human_demo_plan([3, 3], capacity=100, zone_capacity=8, der_enabled=True, protect=True)
+        zone_plan([3, 3], capacity=100, demo_capacity=8, episode_room=0, der_enabled=True, protect=True)
