@@ -56,6 +56,13 @@ class ReplayConfig(Section):
         "none", description="how human demos are preloaded into the shards (paper Sec. 3.2)"
     )
     protect_human_demos: bool = Field(False, description="DER on: never evict human demos from the zone")
+    demo_priority: Literal["td", "top", "bonus"] = Field(
+        "td",
+        description="priority of the zone's demos (human and pool) after the learner's updates: td (like any "
+        "row: |TD| + eps; they enter at max priority), top (the highest priority the shard has seen, as the "
+        "paper's 'kept with top priorities'), bonus (|TD| + demo_priority_bonus, DDPGfD's epsilon_D)",
+    )
+    demo_priority_bonus: float = Field(1.0, ge=0.0, description="demo_priority=bonus: added to a demo's |TD|")
     samples_per_insert: float | None = Field(
         None, gt=0.0,
         description="rate control (Reverb's samples per insert): each shard keeps trained samples per agent "

@@ -45,6 +45,7 @@ def _rows_slice(columns: dict[str, np.ndarray], start: int, stop: int) -> dict[s
 
 
 SOURCES = (SOURCE_AGENT, SOURCE_HUMAN, SOURCE_POOL)
+DEMO_PRIORITIES = ("td", "top", "bonus")  # what a zone row's priority is after an update (update_priorities)
 
 
 @_jit
@@ -117,6 +118,8 @@ class ReplayShard:
         beta: float = 0.4,
         eps: float = 1e-6,
         protect_human_demos: bool = False,
+        demo_priority: str = "td",
+        demo_bonus: float = 1.0,
         seed: int | None = None,
     ) -> None:
         _check_int("capacity", capacity, low=2)
@@ -127,6 +130,12 @@ class ReplayShard:
         _check_int("episode_room", episode_room, low=0, high=capacity // 2)
         if not (np.isfinite(alpha) and alpha >= 0):
             raise ValueError(f"alpha must be finite and >= 0, got {alpha!r}")
+        if demo_priority not in DEMO_PRIORITIES:
+            raise ValueError(
+                f"demo_priority must be one of {', '.join(DEMO_PRIORITIES)}, got {demo_priority!r}"
+            )
+        if not (np.isfinite(demo_bonus) and demo_bonus >= 0):
+            raise ValueError(f"demo_bonus must be finite and >= 0, got {demo_bonus!r}")
         if not (np.isfinite(eps) and eps > 0):
             raise ValueError(f"eps must be finite and > 0 (keeps every stored row sampleable), got {eps!r}")
         self.capacity = int(capacity)
@@ -135,6 +144,7 @@ class ReplayShard:
         # Without DER the demos are permanent anyway, so protection only matters (and is only kept) with DER.
         self.protect_human_demos = bool(protect_human_demos) and self.der_enabled
         self.alpha, self.eps = float(alpha), float(eps)
+        self.demo_priority, self.demo_bonus = demo_priority, float(demo_bonus)
         self.set_beta(beta)
         self.rng = np.random.default_rng(seed)
         self.max_priority = 1.0
@@ -181,7 +191,8 @@ class ReplayShard:
         return cls(
             capacity=r.shard_capacity, obs_dim=obs_dim, act_dim=act_dim, demo_capacity=demo_capacity(cfg),
             episode_room=env_dims(cfg.env)[2], der_enabled=cfg.der.enabled, alpha=r.alpha, beta=r.beta,
-            eps=r.eps, protect_human_demos=r.protect_human_demos,
+            eps=r.eps, protect_human_demos=r.protect_human_demos, demo_priority=r.demo_priority,
+            demo_bonus=r.demo_priority_bonus,
             seed=cfg.seed * 1000 + 17 + shard_id if seed is None else seed,
         )  # fmt: skip
 
@@ -394,6 +405,8 @@ class ReplayShard:
             )
         if idx.size == 0:
             return 0
+        if self.demo_priority != "td":
+            prio = self._demo_priorities(idx, prio)
         # One compiled pass: validate, keep the live rows (uid still there), set (p + eps) ** alpha.
         status, applied, pmax = self._tree._update_live(self.uid, idx, uid, prio, self.eps, self.alpha)
         if status == 1:
@@ -405,6 +418,28 @@ class ReplayShard:
         if applied:
             self.max_priority = max(self.max_priority, pmax)
         return applied
+
+    def _demo_priorities(self, idx: np.ndarray, prio: np.ndarray) -> np.ndarray:
+        """The priorities with the zone's rows (human and pool demos) raised: `bonus` adds demo_bonus to
+        their |TD| (DDPGfD's epsilon_D), `top` sets them to the highest priority the shard has seen, this
+        update's included (the paper keeps demos "with top priorities"). Checked first, as the compiled
+        pass would, so a bad update is refused before anything is changed."""
+        if idx.min() < 0 or idx.max() >= self.capacity:
+            raise ValueError(f"update_priorities: indices must lie in [0, {self.capacity})")
+        if not np.isfinite(prio).all():
+            raise ValueError("update_priorities: priorities hold NaN or inf")
+        if prio.min() < 0:
+            raise ValueError(f"update_priorities: priorities must be >= 0, got {prio.min()}")
+        demo = self.source[idx] != SOURCE_AGENT
+        if not demo.any():
+            return prio
+        prio = prio.copy()
+        if self.demo_priority == "bonus":
+            prio[demo] += self.demo_bonus
+        else:
+            agent = prio[~demo]
+            prio[demo] = max(self.max_priority, float(agent.max()) if agent.size else 0.0)
+        return prio
 
     def set_beta(self, beta: float) -> None:
         """Set the IS exponent (for annealing towards 1)."""

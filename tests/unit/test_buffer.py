@@ -462,3 +462,61 @@ def test_add_rows_of_a_burst_stores_what_one_add_each_stores(sizes: list[int], c
     assert len(np.unique(live)) == live.size  # uids stay unique
     burst.add_rows([])
     assert burst.size == one.size
+
+
+# ------------------------------------------------------------------------ demo priority (issue 10, 7)
+def _zone_and_ring(mode: str) -> ReplayShard:
+    """A DER shard with 4 human-demo rows and a 3-row pool episode in the zone, and 10 agent rows."""
+    shard = _shard(demo_capacity=10, alpha=0.5, eps=1e-6, demo_priority=mode, demo_bonus=0.25)
+    shard.load_human_demos([_cols(4, tag=-10)])
+    shard.add_demo_episode(_cols(3, tag=100))
+    shard.add(_cols(10, tag=1000))
+    return shard
+
+
+def _naive_leaves(mode: str, sources: np.ndarray, td: np.ndarray, max_before: float) -> np.ndarray:
+    """The leaves (p + eps) ** alpha a slow reference computes for one update of every row."""
+    demo = sources != SOURCE_AGENT
+    p = td.astype(np.float64).copy()
+    if mode == "bonus":
+        p[demo] += 0.25
+    elif mode == "top":
+        p[demo] = max(max_before, td[~demo].max())
+    return (p + 1e-6) ** 0.5
+
+
+@pytest.mark.parametrize("mode", ["td", "top", "bonus"])
+def test_demo_priority_modes_against_a_naive_reference(mode: str) -> None:
+    shard = _zone_and_ring(mode)
+    slots = np.r_[np.arange(7), 10 + np.arange(10)]  # the zone's 7 rows and the ring's 10
+    assert (shard.source[:4] == SOURCE_HUMAN).all() and (shard.source[4:7] == SOURCE_POOL).all()
+    rng = np.random.default_rng(3)
+    for _ in range(3):  # repeated updates: `top` follows the shard's max as it grows
+        td = rng.uniform(0.0, 3.0, slots.size)
+        max_before = shard.max_priority
+        assert shard.update_priorities(slots, shard.uid[slots], td) == slots.size
+        want = _naive_leaves(mode, shard.source[slots], td, max_before)
+        np.testing.assert_allclose(shard._tree.values(slots), want, rtol=1e-12)
+    if mode == "top":  # every demo row is at the shard's top priority (max_priority holds p + eps)
+        np.testing.assert_allclose(shard._tree.values(np.arange(7)), shard.max_priority**0.5, rtol=1e-6)
+        assert shard._tree.values(np.arange(7)).min() >= shard._tree.values(slots).max()
+
+
+@pytest.mark.parametrize("mode", ["top", "bonus"])
+def test_a_bad_update_is_refused_whole_in_every_demo_mode(mode: str) -> None:
+    shard = _zone_and_ring(mode)
+    slots = np.arange(7)
+    before = shard._tree.values(np.arange(20)).copy()
+    for prio, match in (([np.nan] + [1.0] * 6, "NaN"), ([-1.0] + [1.0] * 6, ">= 0")):
+        with pytest.raises(ValueError, match=match):
+            shard.update_priorities(slots, shard.uid[slots], np.asarray(prio))
+    with pytest.raises(ValueError, match=r"indices must lie in \[0, 100\)"):
+        shard.update_priorities(np.array([0, 100]), np.array([0, 0]), np.array([1.0, 1.0]))
+    np.testing.assert_array_equal(shard._tree.values(np.arange(20)), before)
+
+
+def test_demo_priority_settings_are_checked() -> None:
+    with pytest.raises(ValueError, match="demo_priority must be one of td, top, bonus"):
+        _shard(demo_priority="max")
+    with pytest.raises(ValueError, match="demo_bonus"):
+        _shard(demo_bonus=-1.0)
