@@ -205,6 +205,16 @@ def late_collapse(episodes: np.ndarray, window: float, steps: int, drop: float) 
     return bool(scores) and max(scores) - scores[-1] >= drop
 
 
+def return_scale(runs: list[np.ndarray], window: float, steps: int) -> float:
+    """The returns the runs span on a task: from the median of their first windows (near a random
+    policy's) to the best window any of them reached. A task's own scale, the same for both libraries."""
+    grid = np.arange(window, steps + 1, window)
+    windows = [[score_at_steps(e, b, window) for b in grid] for e in runs]
+    first = np.nanmedian([w[0] for w in windows])
+    return float(np.nanmax([np.nanmax(w) for w in windows]) - first)
+
+
+COLLAPSE_DROP = 0.2  # a late collapse loses this fraction of the task's return scale from the best window
 ARMS = ("der", "sb3", "der-wide")
 
 
@@ -246,7 +256,7 @@ def report(out: Path, tasks: list[str], algos: list[str], seeds: list[int]) -> l
             der, sb3 = runs.get((task, algo, "der"), []), runs.get((task, algo, "sb3"), [])
             if not der or not sb3:
                 continue
-            drop = 0.2 * (abs(np.median([e[:, 2].mean() for e in sb3])) + 1.0)
+            drop = COLLAPSE_DROP * return_scale([*der, *sb3], t["window"], t["steps"])
             # The same test for both libraries: a collapse is a property of the algorithm on the task
             # as much as of the implementation (SB3's seeds only collapse once they have learned).
             win, steps = t["window"], t["steps"]

@@ -32,6 +32,13 @@ actor:
 learner:
   train_batch_size: 256
   learning_starts: 1000
+  # Observations reach the nets as the env gives them, as in SB3: classic-control and MuJoCo envs are
+  # already well scaled. A running mean/std shifts the nets' inputs under them once a good policy's
+  # states narrow (a balanced pole sits near 0); on InvertedPendulum that dropped DDPG and SAC from 1,000
+  # in one seed in five, and turning it off kept them there (docs/experiments.md). Force/torque tasks keep
+  # it on (configs/point-insertion.yaml, peg-in-hole, lap-joint). The clip is then only a guard.
+  obs_norm: false
+  obs_clip: 1000000.0
   min_iter_time_s: 10
 stop:
   success_rate: 0.9

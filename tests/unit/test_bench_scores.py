@@ -54,3 +54,18 @@ def test_late_collapse_compares_the_last_window_with_the_best_after_the_first_qu
     assert not bl.late_collapse(dropped, 1000, 8000, drop=20.5)
     early = run([500, 10, 20, 30, 40, 50, 60, 70])  # the best is in the first quarter: not counted
     assert not bl.late_collapse(early, 1000, 8000, drop=5.0)
+
+
+def test_return_scale_spans_the_median_first_window_to_the_best_window_of_any_run() -> None:
+    def run(window_returns: list[float]) -> np.ndarray:
+        return _episodes([(1000 * (i + 1), i, r) for i, r in enumerate(window_returns)])
+
+    runs = [run([10, 50, 900, 1000]), run([8, 20, 30, 40]), run([12, 60, 70, 300])]
+    # First windows 10, 8, 12 (median 10); the best window of any run 1,000.
+    assert bl.return_scale(runs, 1000, 4000) == 990.0
+    neg = [run([-1250, -600, -150]), run([-1150, -900, -400]), run([-1200, -1000, -700])]
+    assert bl.return_scale(neg, 1000, 3000) == -150 - (-1200)
+    # So on a 0..1,000 task a collapse is a drop of 20% of 990 from the best window.
+    drop = bl.COLLAPSE_DROP * bl.return_scale(runs, 1000, 4000)
+    assert bl.late_collapse(run([10, 50, 1000, 801]), 1000, 4000, drop)
+    assert not bl.late_collapse(run([10, 50, 1000, 803]), 1000, 4000, drop)
