@@ -574,11 +574,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     from shared.certs_cli import add_certs_commands
     from shared.demo_cli import add_demo_commands
+    from shared.experiment_cli import add_experiment_command
+    from shared.plot_cli import add_plot_command
     from shared.render_cli import add_render_command
 
     add_certs_commands(sub)
     add_demo_commands(sub)
     add_render_command(sub)
+    add_experiment_command(sub)
+    add_plot_command(sub)
     return p
 
 

@@ -1,0 +1,205 @@
+"""`der experiment GRID.yaml`: every run of a grid (shared/experiment.py), each a `der run` in its own
+process, N at a time; finished runs are never rerun, interrupted ones continue with --resume."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shlex
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from shared.experiment import Grid, GridError, load_grid, read_index, run_result, run_state, write_index
+
+POLL_S = 0.5
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _der() -> list[str]:
+    """How to start `der` with this interpreter (the console script beside it, else the module)."""
+    script = Path(sys.executable).parent / "der"
+    return [str(script)] if script.is_file() else [sys.executable, "-m", "shared.cli"]
+
+
+def run_command(grid: Grid, name: str, overrides: list[str], resume: bool) -> list[str]:
+    """The `der run` of one grid run: a hub port of its own, so runs side by side never share one."""
+    hub = f"bus.hub=tcp/127.0.0.1:{_free_port()}"
+    if resume:
+        return [*_der(), "run", "--resume", str(grid.out / name), "--set", hub]
+    cmd = [*_der(), "run", str(grid.base)]
+    for s in [*overrides, f"out_dir={grid.out}", f"run_id={name}", hub]:
+        cmd += ["--set", s]
+    return cmd
+
+
+def plan(grid: Grid, resume: bool) -> tuple[list[tuple[str, bool]], dict[str, dict[str, Any]], list[str]]:
+    """(runs to start as (name, resume?), the index entries of runs already done, runs that block the grid:
+    unfinished ones when --resume is not given)."""
+    todo, status, blocked = [], {}, []
+    for run in grid.runs:
+        state = run_state(grid.out / run.name)
+        if state == "done":
+            status[run.name] = {"status": "done", **run_result(grid.out / run.name)}
+        elif state == "absent":
+            todo.append((run.name, False))
+        elif not resume:
+            blocked.append(run.name)
+        else:
+            todo.append((run.name, state == "resumable"))
+    return todo, status, blocked
+
+
+def _restart_dir(path: Path) -> None:
+    """A run directory with no checkpoint to resume from is kept beside the new run, not deleted."""
+    if path.exists():
+        k = 1
+        while path.with_name(f"{path.name}.unfinished-{k}").exists():
+            k += 1
+        path.rename(path.with_name(f"{path.name}.unfinished-{k}"))
+
+
+class GridRunner:
+    """Starts the grid's runs N at a time, watches them end, keeps index.json up to date."""
+
+    def __init__(self, grid: Grid, status: dict[str, dict[str, Any]], parallel: int):
+        self.grid, self.status, self.parallel = grid, status, parallel
+        self.by_name = {r.name: r for r in grid.runs}
+        self.running: dict[str, tuple[subprocess.Popen, float, Any]] = {}
+        self.failed = 0
+        self.interrupted = False
+
+    def done(self) -> int:
+        return sum(1 for s in self.status.values() if s["status"] == "done")
+
+    def run(self, todo: list[tuple[str, bool]]) -> None:
+        def _on_signal(signum: int, _frame: Any) -> None:
+            self.interrupted = True
+
+        old = signal.signal(signal.SIGINT, _on_signal), signal.signal(signal.SIGTERM, _on_signal)
+        queue = list(todo)
+        try:
+            while (queue or self.running) and not self.interrupted:
+                while queue and len(self.running) < self.parallel:
+                    self._start(*queue.pop(0))
+                time.sleep(POLL_S)
+                for name in [n for n, (p, _, _) in self.running.items() if p.poll() is not None]:
+                    self._ended(name)
+        finally:
+            self._stop_all()
+            signal.signal(signal.SIGINT, old[0])
+            signal.signal(signal.SIGTERM, old[1])
+
+    def _log(self, name: str) -> Path:
+        return self.grid.out / f"{name}.log"
+
+    def _start(self, name: str, resume: bool) -> None:
+        g = self.grid
+        if not resume:
+            _restart_dir(g.out / name)
+        g.out.mkdir(parents=True, exist_ok=True)
+        log = open(self._log(name), "a")  # noqa: SIM115 - closed when the run ends
+        cmd = run_command(g, name, self.by_name[name].overrides, resume)
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                start_new_session=True)  # fmt: skip
+        self.running[name] = (proc, time.monotonic(), log)
+        self.status[name] = {"status": "running"}
+        write_index(g.out, g, self.status)
+        verb = "resuming" if resume else "starting"
+        print(f"[{self.done()}/{len(g.runs)} done] {verb} {name} (log {self._log(name)})", flush=True)
+
+    def _ended(self, name: str) -> None:
+        proc, t0, log = self.running.pop(name)
+        log.close()
+        rc, run_dir = proc.returncode, self.grid.out / name
+        result = run_result(run_dir)
+        ok = rc == 0 and run_state(run_dir) == "done"
+        self.status[name] = {"status": "done" if ok else "failed", "exit_code": rc, **result}
+        self.failed += not ok
+        write_index(self.grid.out, self.grid, self.status)
+        line = f"  {'done' if ok else 'FAILED'}: {name} in {time.monotonic() - t0:.0f} s: "
+        line += str(result.get("reason", f"exit code {rc}"))
+        if isinstance(result.get("best_success_rate"), float):
+            line += f", best success {result['best_success_rate']:.3f}"
+        print(line + ("" if ok else f" (see {self._log(name)})"), flush=True)
+
+    def _stop_all(self) -> None:
+        """Interrupted: each running der run gets SIGINT (it stops and checkpoints), SIGKILL after 60 s."""
+        for proc, _, _ in self.running.values():
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGINT)
+        deadline = time.monotonic() + 60.0
+        for name, (proc, _, log) in self.running.items():
+            try:
+                proc.wait(timeout=max(deadline - time.monotonic(), 1.0))
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+            log.close()
+            self.status[name] = {"status": "interrupted", **run_result(self.grid.out / name)}
+        self.running.clear()
+        write_index(self.grid.out, self.grid, self.status)
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    if args.parallel < 1:
+        print(f"error: --parallel: expected >= 1, got {args.parallel}", file=sys.stderr)
+        return 2
+    try:
+        grid = load_grid(args.grid, out=args.out)
+        read_index(grid.out)  # an unreadable index stops here, before anything is started
+    except GridError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    todo, status, blocked = plan(grid, args.resume)
+    total = len(grid.runs)
+    print(f"grid {grid.path}: {total} runs of {grid.base} ({' x '.join(grid.keys)}) in {grid.out}; "
+          f"{len(status)} done, {len(todo)} to run", flush=True)  # fmt: skip
+    if blocked:
+        names = ", ".join(blocked[:4]) + (", ..." if len(blocked) > 4 else "")
+        print(f"error: {len(blocked)} run(s) started earlier did not finish ({names}); pass --resume to "
+              "continue them", file=sys.stderr)  # fmt: skip
+        return 2
+    if args.dry_run:
+        by_name = {r.name: r for r in grid.runs}
+        for name, resume in todo:
+            print(shlex.join(run_command(grid, name, by_name[name].overrides, resume)))
+        return 0
+    write_index(grid.out, grid, status)
+    runner = GridRunner(grid, status, args.parallel)
+    runner.run(todo)
+    print(f"{runner.done()}/{total} runs done, {runner.failed} failed; index {grid.out / 'index.json'}; "
+          f"figures and table: der plot {grid.out}", flush=True)  # fmt: skip
+    if runner.interrupted:
+        print(f"interrupted: continue with der experiment {grid.path} --resume", file=sys.stderr)
+        return 130
+    return 1 if runner.failed else 0
+
+
+def add_experiment_command(sub: Any) -> None:
+    p = sub.add_parser(
+        "experiment",
+        help="run a grid of runs (task x structure x DER on/off x seed, or any config key), each a der run",
+        description=__doc__ + "\n\n" + (sys.modules["shared.experiment"].__doc__ or ""),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("grid", help="grid YAML, e.g. configs/experiments/point-insertion-fast.yaml")
+    p.add_argument(
+        "--parallel", type=int, default=1, metavar="N",
+        help="runs at a time (default 1: each der run already uses several processes)",
+    )  # fmt: skip
+    p.add_argument("--resume", action="store_true",
+                   help="continue runs that started and did not finish (from their checkpoints; a run with "
+                   "none starts again, its old directory kept as NAME.unfinished-K)")  # fmt: skip
+    p.add_argument("--out", help="results directory (default: the grid's out, else runs/experiments/<name>)")
+    p.add_argument("--dry-run", action="store_true", help="print the der run commands and exit")
+    p.set_defaults(func=cmd_experiment)

@@ -1,0 +1,134 @@
+"""Experiment grids (shared/experiment.py, the planning half of shared/experiment_cli.py): parsing and
+checking a grid file, run names, a run directory's state, what a second invocation starts or resumes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from shared.experiment import GridError, load_grid, read_index, run_names, run_state, write_index
+from shared.experiment_cli import plan, run_command
+
+pytestmark = pytest.mark.unit
+
+REPO = Path(__file__).resolve().parents[2]
+BASE = str(REPO / "configs" / "point-insertion.yaml")
+
+
+def _grid(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "grid.yaml"
+    p.write_text(text)
+    return p
+
+
+def test_every_combination_is_a_run_with_its_overrides(tmp_path: Path) -> None:
+    g = load_grid(_grid(tmp_path, f"""
+base: {BASE}
+set: [stop.time_s=30]
+grid:
+  replay.structure: [none, all_shots_all]
+  der.enabled: [true, false]
+  seed: [0, 1, 2]
+"""))  # fmt: skip
+    assert len(g.runs) == 12 and g.keys == ["replay.structure", "der.enabled", "seed"]
+    assert g.out == Path("runs/experiments/grid")
+    first = g.runs[0]
+    assert first.name == "replay.structure-none_der.enabled-true_seed-0"
+    assert first.params == {"replay.structure": "none", "der.enabled": True, "seed": 0}
+    assert first.overrides == ["stop.time_s=30", "replay.structure=none", "der.enabled=true", "seed=0"]
+    assert len({r.name for r in g.runs}) == 12
+    cmd = run_command(g, first.name, first.overrides, resume=False)
+    assert cmd[1:3] == ["run", BASE] and "run_id=" + first.name in cmd and f"out_dir={g.out}" in cmd
+    assert any(c.startswith("bus.hub=tcp/127.0.0.1:") for c in cmd)
+    again = run_command(g, first.name, first.overrides, resume=True)
+    assert again[1:4] == ["run", "--resume", str(g.out / first.name)]
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ("grid: {seed: [0]}", "base: Field required"),
+        (f"base: {BASE}\ngrid: {{}}", "grid: .*at least one key"),
+        (f"base: {BASE}\ngrid: {{seed: []}}", "seed: needs at least one value"),
+        (f"base: {BASE}\ngrid: {{seed: [1, 1]}}", "seed: a value is listed twice"),
+        (f"base: {BASE}\ngrid: {{seed: [0]}}\nset: [nokey]", "set: .*KEY=VALUE"),
+        (f"base: {BASE}\ngrid: {{seed: [0]}}\nextra: 1", "extra: Extra inputs"),
+        ("base: no/such.yaml\ngrid: {seed: [0]}", "base: no/such.yaml not found"),
+        (f"base: {BASE}\ngrid: {{run_id: [a, b]}}", "run_id is set by der experiment"),
+        (
+            f"base: {BASE}\ngrid: {{replay.structure: [none, sideways]}}",
+            "(?s)run replay.structure-sideways: .*replay.structure: Input should be",
+        ),
+        (f"base: {BASE}\ngrid: {{learner.no_such_key: [1]}}", "no_such_key"),
+        ("[1, 2]", "expected a mapping"),
+        ("base: [unclosed", "not YAML"),
+    ],
+)
+def test_a_bad_grid_is_refused_naming_the_field_before_any_run(tmp_path: Path, text: str, match: str) -> None:
+    with pytest.raises(GridError, match=match):
+        load_grid(_grid(tmp_path, text))
+
+
+def test_names_stay_distinct_when_values_differ_only_in_dropped_characters() -> None:
+    names = run_names(["env.kwargs"], [({"a": 1},), ({"a": 2},)])
+    assert names == ["env.kwargs-a-1", "env.kwargs-a-2"]
+    clash = run_names(["x"], [("a/b",), ("a b",)])
+    assert len(set(clash)) == 2
+
+
+def _done(run_dir: Path, reason: str = "success_rate 0.920 >= 0.9") -> None:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.yaml").write_text("seed: 0\n")
+    (run_dir / "summary.json").write_text(json.dumps({"reason": reason, "env_steps": 1000,
+                                                      "best_success_rate": 0.92}))  # fmt: skip
+
+
+def _checkpointed(run_dir: Path) -> None:
+    (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.yaml").write_text("seed: 0\n")
+    (run_dir / "checkpoints" / "latest.pt").write_bytes(b"x")
+
+
+def test_run_state(tmp_path: Path) -> None:
+    assert run_state(tmp_path / "a") == "absent"
+    _done(tmp_path / "b")
+    assert run_state(tmp_path / "b") == "done"
+    _done(tmp_path / "c", reason="stopped")  # a Ctrl-C'd run writes a summary too: not done
+    assert run_state(tmp_path / "c") == "started"
+    _checkpointed(tmp_path / "c")
+    assert run_state(tmp_path / "c") == "resumable"
+    (tmp_path / "d").mkdir()
+    (tmp_path / "d" / "summary.json").write_text("{not json")
+    assert run_state(tmp_path / "d") == "started"
+
+
+def test_a_second_invocation_skips_done_runs_and_needs_resume_for_unfinished(tmp_path: Path) -> None:
+    g = load_grid(_grid(tmp_path, f"base: {BASE}\nout: {tmp_path / 'out'}\ngrid: {{seed: [0, 1, 2, 3]}}"))
+    names = [r.name for r in g.runs]
+    _done(g.out / names[0])
+    _checkpointed(g.out / names[1])
+    (g.out / names[2]).mkdir(parents=True)  # started, nothing to resume from
+    todo, status, blocked = plan(g, resume=False)
+    assert status[names[0]]["status"] == "done" and status[names[0]]["env_steps"] == 1000
+    assert todo == [(names[3], False)] and blocked == [names[1], names[2]]
+    todo, status, blocked = plan(g, resume=True)
+    assert todo == [(names[1], True), (names[2], False), (names[3], False)] and not blocked
+    index = write_index(g.out, g, status)
+    data = read_index(g.out)
+    assert index.name == "index.json" and [r["name"] for r in data["runs"]] == names
+    assert data["runs"][0]["status"] == "done" and data["runs"][3]["status"] == "pending"
+    assert data["runs"][1]["params"] == {"seed": 1} and data["keys"] == ["seed"]
+    (g.out / "index.json").write_text("[")
+    with pytest.raises(GridError, match="not a readable index"):
+        read_index(g.out)
+
+
+@pytest.mark.parametrize(
+    "path", sorted((REPO / "configs" / "experiments").glob("*.yaml")), ids=lambda p: p.name
+)
+def test_the_shipped_grids_resolve_every_run(path: Path) -> None:
+    g = load_grid(path)  # every run's config resolves (check=True)
+    assert g.runs and all("learner.replay_ratio" in " ".join(r.overrides) for r in g.runs)
+    assert {r.params["der.enabled"] for r in g.runs} == {True, False}
