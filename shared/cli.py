@@ -574,6 +574,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     from shared.certs_cli import add_certs_commands
     from shared.demo_cli import add_demo_commands
+    from shared.eval_cli import add_eval_command
     from shared.experiment_cli import add_experiment_command
     from shared.plot_cli import add_plot_command
     from shared.render_cli import add_render_command
@@ -583,6 +584,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_render_command(sub)
     add_experiment_command(sub)
     add_plot_command(sub)
+    add_eval_command(sub)
     return p
 
 

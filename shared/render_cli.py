@@ -13,36 +13,14 @@ RENDERABLE = ("peg-in-hole", "lap-joint")
 
 
 def _policy_from_checkpoint(path: str, env: Any):
-    """A greedy policy (obs -> action) from a learner checkpoint, plus the env kwargs it trained on."""
-    import torch
-
-    from shared.nets import make_policy
-    from shared.normalize import RunningMeanStd
+    """A greedy policy (obs -> action) from a learner checkpoint, checked against the env's spaces."""
+    from shared.checkpoint_policy import load_checkpoint_policy
 
     try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-        learner, norm_state = state.get("learner", state.get("ddpg")), state["normalizer"]
-        obs_dim, act_dim = int(learner["obs_dim"]), int(learner["act_dim"])
-    except Exception as e:  # torch.load raises pickle, zip, OS and runtime errors alike
-        raise SystemExit(f"der render: {path}: not a der learner checkpoint ({e})") from None
-    if env.observation_space.shape != (obs_dim,) or env.action_space.shape != (act_dim,):
-        raise SystemExit(
-            f"der render: {path} was trained with obs/act dims {obs_dim}/{act_dim}, the env has "
-            f"{env.observation_space.shape}/{env.action_space.shape}"
-        )
-    try:
-        hidden = tuple(learner["config"]["hidden"])
-        actor = make_policy(learner.get("algorithm", "ddpg"), obs_dim, act_dim, hidden)
-        actor.load_state_dict(learner["actor"])
-    except (KeyError, ValueError, RuntimeError) as e:
-        raise SystemExit(f"der render: {path}: its policy does not load ({e})") from None
-    actor.eval()
-    norm = RunningMeanStd.from_dict(norm_state)
-
-    def policy(obs: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
-            return actor(torch.from_numpy(norm.normalize(obs)[None]))[0].numpy()
-
+        policy = load_checkpoint_policy(path)
+        policy.check_spaces(env)
+    except ValueError as e:
+        raise SystemExit(f"der render: {e}") from None
     return policy
 
 
