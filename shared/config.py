@@ -248,6 +248,11 @@ class LearnerConfig(Section):
     )
     obs_clip: float = Field(5.0, gt=0.0, description="normalised observations are clipped to +-this")
     torch_threads: int = Field(1, ge=1, description="torch threads of the learner")
+    tensorboard: bool = Field(
+        True,
+        description="TensorBoard scalars of every iteration under RUN_DIR/tensorboard "
+        "(watch with: tensorboard --logdir runs/)",
+    )
 
 
 class StopConfig(Section):

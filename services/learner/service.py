@@ -28,6 +28,7 @@ from services.learner.metrics_gate import MetricsGate, worker_id
 from services.learner.obs_stats import ObsStats
 from services.learner.offpolicy import make_learner
 from services.learner.progress import EpisodeLog, IterationLog
+from services.learner.tensorboard_log import ScalarLog
 from shared.bus import LiveSet, blocking_publisher, new_incarnation
 from shared.config import RunConfig, config_to_yaml
 from shared.members import KnownMembers, watch_members
@@ -81,6 +82,7 @@ class LearnerService(Service):
         self.run_dir = cfg.run_dir
         self.iterations = IterationLog(cfg, self.run_dir / "progress.csv")
         self.episode_log = EpisodeLog(self.run_dir / "episodes.csv")
+        self.scalars = ScalarLog(self.run_dir / "tensorboard", enabled=lc.tensorboard)
         self.versions = VersionLease(self.run_dir / "checkpoints" / "weights_version")
         self.resumed: dict[str, Any] | None = None
         self._elapsed0 = 0.0  # training time of earlier lives (resume)
@@ -152,6 +154,7 @@ class LearnerService(Service):
         self.done_pub.put(Done(reason=reason, run_dir=str(self.run_dir)).encode())
         self.iterations.close_file()
         self.episode_log.close_file()
+        self.scalars.close()
 
     def should_stop(self) -> bool:
         return self.finished is not None
@@ -376,6 +379,7 @@ class LearnerService(Service):
         }  # fmt: skip
         row = self.iterations.close(state, self.cluster.shards, self.cluster.pool)
         self.episode_log.flush()
+        self.scalars.write(row, self.cluster.shards)
         self.progress_pub.put(Progress(row=row).encode())
         self.iter_start = now
         self._iter_updates0, self._iter_samples0 = self.algo.updates, self.algo.samples_trained

@@ -88,3 +88,12 @@ def test_inprocess_training_reaches_success_with_der(tmp_path, algorithm):
     assert all(s.counters["priorities_applied"] > 0 for s in shards)
     assert (cfg.run_dir / "checkpoints" / "final.pt").is_file()
     assert summary["algorithm"] == algorithm
+    # TensorBoard: every iteration's success rate at its env steps, and the shards' pool inserts.
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(cfg.run_dir / "tensorboard"))
+    acc.Reload()
+    events = acc.Scalars("progress/success_rate")
+    assert [e.step for e in events] == [int(r["env_steps"]) for r in rows]
+    assert [round(e.value, 4) for e in events] == [float(r["success_rate"]) for r in rows]
+    assert acc.Scalars("shard0/inserted_pool_demo")[-1].value > 0
