@@ -353,8 +353,8 @@ class LearnerService(Service):
             self.cluster.poll(self.session, self.inbox, self.shards.members())
         if not self.training and self.agent_steps() >= self.cfg.learner.learning_starts:
             self.training = True
-            self.log.info("learning starts: %d agent transitions in replay (%d with the demos)",
-                          self.agent_steps(), self.replay_size())  # fmt: skip
+            self.log.info("learning starts: %d agent env steps (the shards last reported %d transitions, "
+                          "demos included)", self.agent_steps(), self.replay_size())  # fmt: skip
         if self._feeder_failure:
             raise FeederDied(self._feeder_failure)
         if len(self.metrics_gate):
