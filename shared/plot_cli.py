@@ -1,4 +1,5 @@
-"""`der plot RESULTS_DIR`: the paper's Fig. 3/4 and a table of an experiment's runs (shared/results.py)."""
+"""`der plot RESULTS_DIR`: the paper's Fig. 3/4, or any grid's figure, and a table of an experiment's runs
+(shared/results.py)."""
 
 from __future__ import annotations
 
@@ -6,39 +7,47 @@ import argparse
 import json
 import shlex
 import sys
+import textwrap
 from pathlib import Path
 from typing import Any
 
 from shared.results import (
+    DEFAULT_LINES,
+    DEFAULT_ROWS,
     X_AXES,
     ResultsError,
     curves,
     load_results,
-    markdown_table,
-    plot_figure,
-    results_document,
-    summary_table,
 )
+from shared.results_plot import plot_figure
+from shared.results_table import markdown_table, results_document, summary_table
 
 
 def plot_command(args: argparse.Namespace) -> str:
-    """The command line that makes these outputs again, every option spelt out."""
+    """The command line that makes these outputs again, every option spelt out (--rows and --lines only
+    where not the paper's keys, so the paper's command reads as it always did)."""
     words = ["der", "plot", args.results_dir]
     if args.out:
         words += ["--out", args.out]
-    return shlex.join([*words, "--x", args.x, "--points", str(args.points)])
+    words += ["--x", args.x, "--points", str(args.points)]
+    if args.rows != DEFAULT_ROWS:
+        words += ["--rows", args.rows]
+    if args.lines != DEFAULT_LINES:
+        words += ["--lines", args.lines]
+    return shlex.join(words)
 
 
-def write_plots(results_dir: Path, out: Path, x_axes: list[str], points: int,
-                command: str) -> tuple[list[Path], str]:  # fmt: skip
-    """Figures, results.md and results.json of a results directory under `out`; the paths and the table."""
-    results = load_results(results_dir)
+def write_plots(results_dir: Path, out: Path, x_axes: list[str], points: int, command: str,
+                rows: str = DEFAULT_ROWS, lines: str = DEFAULT_LINES) -> tuple[list[Path], str]:  # fmt: skip
+    """Figures, results.md and results.json of a results directory under `out`, a figure row per value of
+    config key `rows` and a line per value of `lines`; the paths and the table."""
+    results = load_results(results_dir, rows, lines)
     curves_by_x = {x: curves(results, x, points) for x in x_axes}
     table = summary_table(results)
     paths: list[Path] = []
     for x, arm_curves in curves_by_x.items():
         paths += plot_figure(results, arm_curves, x, out / f"results_{x}")
-    text = markdown_table(table)
+    text = markdown_table(table, rows, lines)
     figures = "\n".join(f"![{p.stem}]({p.name})" for p in paths if p.suffix == ".png")
     skipped = "".join(f"\nSkipped {name}: {why}." for name, why in results.skipped)
     md = (f"# Results: {results.env_id}\n\n{text}\n{skipped}\n\n{figures}\n\n"
@@ -55,10 +64,14 @@ def cmd_plot(args: argparse.Namespace) -> int:
     if args.points < 2:
         print(f"error: --points must be >= 2, got {args.points}", file=sys.stderr)
         return 2
+    if args.rows == args.lines:
+        print(f"error: --rows and --lines are both {args.rows}: give two different keys", file=sys.stderr)
+        return 2
     out = Path(args.out or args.results_dir)
     x_axes = list(X_AXES) if args.x == "both" else [args.x]
     try:
-        paths, table = write_plots(Path(args.results_dir), out, x_axes, args.points, plot_command(args))
+        paths, table = write_plots(Path(args.results_dir), out, x_axes, args.points, plot_command(args),
+                                   args.rows, args.lines)  # fmt: skip
     except ResultsError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -72,18 +85,31 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+DESCRIPTION = (
+    "Read a results directory (der experiment's index.json, or else every sub-directory with progress.csv "
+    "and config.yaml; one env id), group its runs into arms by two keys of their config.yaml (--rows and "
+    "--lines; by default replay.structure and der.enabled, the paper's Fig. 3/4) whose runs are the seeds, "
+    "and write results_<x>.png/.svg (success rate left, mean episode reward right, one row per value of "
+    "--rows, one line per value of --lines; seeds' mean with a 95% Student-t band), results.md (final "
+    "success rate, env steps to 50% and 80% success, and their ratio with a bootstrap interval: DER / no "
+    "DER, or each line value's against the first's; the command) and results.json (every plotted array). "
+    "Partial runs count as far as they got."
+)
+EPILOG = """\
+--rows and --lines take any dotted config key whose values are strings, bools or numbers (numbers are
+ordered ascending, replay structures in the paper's order, DER first); every run's config.yaml must
+have both. A study grid of refresh intervals (lines) by shard counts (rows):
+  der plot runs/experiments/peg-in-hole-study --rows replay.num_shards --lines der.refresh_interval"""
+
+
 def add_plot_command(sub: Any) -> None:
     p = sub.add_parser(
         "plot",
-        help="success-rate and reward curves (DER vs no DER, per replay structure) and a table of a "
-        "results directory",
-        description="Read a results directory (der experiment's index.json, or else every sub-directory "
-        "with progress.csv and config.yaml; one env id), group its runs into arms (replay.structure, "
-        "der.enabled) whose runs are the seeds, and write results_<x>.png/.svg (success rate left, mean "
-        "episode reward right, one row per structure; seeds' mean with a 95% Student-t band), "
-        "results.md (final success rate, env steps to 50% and 80% success, DER / no DER ratio with a "
-        "bootstrap interval, the command) and results.json (every plotted array). Partial runs count as "
-        "far as they got.",
+        help="success-rate and reward curves (DER vs no DER per replay structure, or any two config keys) "
+        "and a table of a results directory",
+        description=textwrap.fill(DESCRIPTION, 104),
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("results_dir", metavar="RESULTS_DIR", help="directory of run directories (der experiment)")
     p.add_argument("--out", metavar="DIR", help="where to write the outputs (default: RESULTS_DIR)")
@@ -91,4 +117,8 @@ def add_plot_command(sub: Any) -> None:
                    help="x axis: env steps, iteration, or a figure of each (default both)")  # fmt: skip
     p.add_argument("--points", type=int, default=50,
                    help="points of the env-steps grid, 0 to each arm's median final env steps")  # fmt: skip
+    p.add_argument("--rows", metavar="KEY", default=DEFAULT_ROWS,
+                   help=f"config key with a figure row per value (default {DEFAULT_ROWS})")  # fmt: skip
+    p.add_argument("--lines", metavar="KEY", default=DEFAULT_LINES,
+                   help=f"config key with a line per value (default {DEFAULT_LINES})")  # fmt: skip
     p.set_defaults(func=cmd_plot)

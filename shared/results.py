@@ -1,13 +1,17 @@
-"""Results of an experiment (`der plot`): run directories read, seeds averaged per arm, the table and the
-figures of the paper's Fig. 3/4 (success rate left, mean episode reward right, one row per replay
-structure, DER vs no DER, mean of the seeds with a 95% Student-t band).
+"""Results of an experiment (`der plot`): run directories read and seeds averaged per arm, for the table
+(shared/results_table.py) and the figures (shared/results_plot.py: success rate left, mean episode
+reward right, one row per value of one config key, one line per value of another, mean of the seeds
+with a 95% Student-t band). By default the keys are the paper's
+Fig. 3/4: a row per replay structure, DER vs no DER; a study grid picks its own (replay.num_shards rows,
+der.refresh_interval lines).
 
-Pure: numpy, csv, json and yaml; matplotlib only inside `plot_figure`, imported there (Agg canvas).
+Pure: numpy, csv, json and yaml.
 
-An arm is (replay.structure, der.enabled); its seeds are its runs. A seed's value at x is the value of
-its last iteration with x-column <= x (a step function, no interpolation), NaN before its first row and
-past its last one, so each point averages only the seeds that reached it; rows whose value is empty
-(an iteration without episodes) are skipped, so the seed keeps its previous value there.
+An arm is (row value, line value), read from each run's config.yaml; its seeds are its runs. A seed's
+value at x is the value of its last iteration with x-column <= x (a step function, no interpolation),
+NaN before its first row and past its last one, so each point averages only the seeds that reached it;
+rows whose value is empty (an iteration without episodes) are skipped, so the seed keeps its previous
+value there.
 """
 
 from __future__ import annotations
@@ -48,7 +52,15 @@ T_975 = (
 )  # fmt: skip
 Z_975 = 1.959963984540054
 
-ArmKey = tuple[str, bool]  # (replay.structure, der.enabled)
+STRUCTURE_KEY, DER_KEY = "replay.structure", "der.enabled"
+DEFAULT_ROWS, DEFAULT_LINES = STRUCTURE_KEY, DER_KEY
+# results.json's names of the paper's keys (in arms and table rows); any other key goes by itself.
+FIELDS = {STRUCTURE_KEY: "structure", DER_KEY: "der"}
+LINE_COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink",
+               "tab:gray", "tab:olive", "tab:cyan")  # fmt: skip
+
+Value = str | bool | int | float  # a row or line value: a config key's scalar
+ArmKey = tuple[Value, Value]  # (row value, line value); by default (replay.structure, der.enabled)
 
 
 class ResultsError(ValueError):
@@ -57,34 +69,45 @@ class ResultsError(ValueError):
 
 @dataclass(frozen=True)
 class Run:
-    """One seed of one arm: its config's keys and its progress.csv columns (rows in iteration order)."""
+    """One seed of one arm: its config's row and line values, seed and env id, and its progress.csv columns
+    (rows in iteration order)."""
 
     name: str
     run_dir: Path
-    structure: str
-    der: bool
+    row: Value
+    line: Value
     seed: int
     env_id: str
     columns: dict[str, np.ndarray]  # COLUMNS -> float arrays of equal length; NaN where empty
 
     @property
     def arm(self) -> ArmKey:
-        return (self.structure, self.der)
+        return (self.row, self.line)
 
 
 @dataclass(frozen=True)
 class Results:
-    """A results directory's runs grouped into arms (one env id), and the runs skipped with the reason."""
+    """A results directory's runs grouped into arms (one env id) by the config keys of the rows and of the
+    lines, and the runs skipped with the reason."""
 
     results_dir: Path
     env_id: str
     arms: dict[ArmKey, list[Run]]
     skipped: list[tuple[str, str]] = field(default_factory=list)
+    rows_key: str = DEFAULT_ROWS
+    lines_key: str = DEFAULT_LINES
 
-    def structures(self) -> list[str]:
-        present = {s for s, _ in self.arms}
-        known = [s for s in STRUCTURE_NAMES if s in present]
-        return known + sorted(present - set(known))
+    @property
+    def paired(self) -> bool:
+        """Lines are DER vs no DER (the paper's): both drawn and tabled even without runs, and compared."""
+        return self.lines_key == DER_KEY
+
+    def rows(self) -> list[Value]:
+        return ordered(self.rows_key, {row for row, _ in self.arms})
+
+    def lines(self) -> list[Value]:
+        present = {line for _, line in self.arms}
+        return ordered(self.lines_key, (present | {True, False}) if self.paired else present)
 
 
 @dataclass(frozen=True)
@@ -95,6 +118,56 @@ class Curve:
     mean: np.ndarray
     half_width: np.ndarray
     n: np.ndarray
+
+
+# ---- keys: order and labels ------------------------------------------------------------------------
+def ordered(key: str, values: set[Value]) -> list[Value]:
+    """A key's values in plotting order: replay structures in the paper's order (unknown ones after, by
+    name), DER before no DER, numbers ascending, anything else by its text."""
+    if key == STRUCTURE_KEY:
+        known = [s for s in STRUCTURE_NAMES if s in values]
+        return known + sorted(values - set(known), key=value_text)
+    if key == DER_KEY:
+        return sorted(values, key=lambda v: not v)
+    if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+        return sorted(values)
+    return sorted(values, key=value_text)
+
+
+def value_text(value: Value) -> str:
+    """A value as config.yaml spells it (true/false for a bool)."""
+    return str(value).lower() if isinstance(value, bool) else str(value)
+
+
+def label(key: str, value: Value) -> str:
+    """A value's name in the figures and the table: the paper's structure names, DER / no DER, else
+    key=value (e.g. der.refresh_interval=1000)."""
+    if key == STRUCTURE_KEY:
+        return STRUCTURE_NAMES.get(str(value), str(value))
+    if key == DER_KEY:
+        return "DER" if value else "no DER"
+    return f"{key}={value_text(value)}"
+
+
+def heading(key: str, value: Value, quote: str = "") -> str:
+    """A row's title: its label, and a paper structure name followed by the structure's config name."""
+    if key == STRUCTURE_KEY:
+        return f"{label(key, value)} ({quote}{value}{quote})"
+    return label(key, value)
+
+
+def arm_name(key: ArmKey, rows_key: str = DEFAULT_ROWS, lines_key: str = DEFAULT_LINES) -> str:
+    """The arm's key in results.json: `structure/der` or `structure/no_der` for the paper's keys, else
+    `row_key=value/line_key=value` (e.g. `replay.num_shards=2/der.refresh_interval=1000`)."""
+
+    def part(k: str, value: Value) -> str:
+        if k == STRUCTURE_KEY:
+            return str(value)
+        if k == DER_KEY:
+            return "der" if value else "no_der"
+        return f"{k}={value_text(value)}"
+
+    return f"{part(rows_key, key[0])}/{part(lines_key, key[1])}"
 
 
 # ---- statistics ------------------------------------------------------------------------------------
@@ -172,17 +245,28 @@ def _cell(path: Path, line: int, row: dict[str, Any], column: str) -> float:
         raise ResultsError(f"{path}: line {line}: {column} {text!r} is not a number") from None
 
 
-def _config_value(path: Path, config: dict[str, Any], key: str) -> Any:
+def _config_value(path: Path, config: dict[str, Any], key: str, why: str = "") -> Any:
     node: Any = config
     for part in key.split("."):
         if not isinstance(node, dict) or part not in node:
-            raise ResultsError(f"{path}: no {key}")
+            raise ResultsError(f"{path}: no {key}{why}")
         node = node[part]
     return node
 
 
-def read_run(run_dir: Path, name: str | None = None) -> Run:
-    """One run directory: its config.yaml's arm, seed and env id, and its progress.csv."""
+def _group_value(path: Path, config: dict[str, Any], key: str) -> Value:
+    """The value of a key that runs are grouped by: a string, bool or number (der.enabled a bool)."""
+    value = _config_value(path, config, key, " (runs are grouped by it, so every run's config needs it)")
+    if key == DER_KEY and not isinstance(value, bool):
+        raise ResultsError(f"{path}: {key} {value!r} must be a bool")
+    if not isinstance(value, (str, bool, int, float)):
+        raise ResultsError(f"{path}: {key} {value!r} is not a string, bool or number to group runs by")
+    return value
+
+
+def read_run(run_dir: Path, name: str | None = None, rows_key: str = DEFAULT_ROWS,
+             lines_key: str = DEFAULT_LINES) -> Run:  # fmt: skip
+    """One run directory: its config.yaml's row and line values, seed and env id, and its progress.csv."""
     path = run_dir / "config.yaml"
     try:
         config = yaml.safe_load(path.read_text())
@@ -190,15 +274,15 @@ def read_run(run_dir: Path, name: str | None = None) -> Run:
         raise ResultsError(f"{path}: not a readable YAML file ({e})") from None
     if not isinstance(config, dict):
         raise ResultsError(f"{path}: expected a mapping, got {type(config).__name__}")
-    der = _config_value(path, config, "der.enabled")
+    row, line = _group_value(path, config, rows_key), _group_value(path, config, lines_key)
     seed = _config_value(path, config, "seed")
-    if not isinstance(der, bool) or not isinstance(seed, int):
-        raise ResultsError(f"{path}: der.enabled {der!r} must be a bool and seed {seed!r} an integer")
+    if not isinstance(seed, int) or isinstance(seed, bool):
+        raise ResultsError(f"{path}: seed {seed!r} must be an integer")
     return Run(
         name=name or str(config.get("run_id") or run_dir.name),
         run_dir=run_dir,
-        structure=str(_config_value(path, config, "replay.structure")),
-        der=der,
+        row=row,
+        line=line,
         seed=seed,
         env_id=str(_config_value(path, config, "env.id")),
         columns=read_progress(run_dir / "progress.csv"),
@@ -231,12 +315,15 @@ def run_dirs(results_dir: Path) -> list[tuple[str, Path]]:
     return found
 
 
-def load_results(results_dir: Path) -> Results:
-    """Every run of a results directory, grouped into arms; ResultsError for mixed env ids, a seed twice
-    in one arm, or no run with a single iteration."""
+def load_results(results_dir: Path, rows_key: str = DEFAULT_ROWS, lines_key: str = DEFAULT_LINES) -> Results:
+    """Every run of a results directory, grouped into arms by its values of `rows_key` and `lines_key`;
+    ResultsError for a run without either key, mixed env ids, a seed twice in one arm, or no run with a
+    single iteration."""
+    if rows_key == lines_key:
+        raise ValueError(f"rows and lines must be two different keys, got {rows_key!r} twice")
     arms: dict[ArmKey, list[Run]] = {}
     skipped: list[tuple[str, str]] = []
-    runs = [read_run(d, name) for name, d in run_dirs(results_dir)]
+    runs = [read_run(d, name, rows_key, lines_key) for name, d in run_dirs(results_dir)]
     for run in runs:
         if len(run.columns["iteration"]) == 0:
             skipped.append((run.name, "no iterations yet"))
@@ -250,20 +337,14 @@ def load_results(results_dir: Path) -> Results:
         counts = ", ".join(f"{e} ({len(rs)} runs)" for e, rs in zip(env_ids, per_env, strict=True))
         raise ResultsError(f"{results_dir}: runs of more than one env id: {counts}; plot one env at a time")
     for key, seeds in arms.items():
-        _one_run_per_seed(results_dir, key, seeds)
+        _one_run_per_seed(results_dir, arm_name(key, rows_key, lines_key), seeds)
         seeds.sort(key=lambda r: r.seed)
-    return Results(
-        results_dir, env_ids[0], dict(sorted(arms.items(), key=lambda kv: _arm_order(kv[0]))), skipped
-    )
+    rows, lines = ordered(rows_key, {k[0] for k in arms}), ordered(lines_key, {k[1] for k in arms})
+    in_order = sorted(arms.items(), key=lambda kv: (rows.index(kv[0][0]), lines.index(kv[0][1])))
+    return Results(results_dir, env_ids[0], dict(in_order), skipped, rows_key, lines_key)
 
 
-def _arm_order(key: ArmKey) -> tuple[int, str, bool]:
-    """The paper's structure order, then unknown structures by name; DER before no DER."""
-    known = list(STRUCTURE_NAMES)
-    return (known.index(key[0]) if key[0] in known else len(known), key[0], not key[1])
-
-
-def _one_run_per_seed(results_dir: Path, key: ArmKey, seeds: list[Run]) -> None:
+def _one_run_per_seed(results_dir: Path, arm: str, seeds: list[Run]) -> None:
     # Two runs of one seed in one arm differ in something else (algorithm, task settings): never average.
     by_seed: dict[int, list[str]] = {}
     for r in seeds:
@@ -271,17 +352,12 @@ def _one_run_per_seed(results_dir: Path, key: ArmKey, seeds: list[Run]) -> None:
     for seed, names in by_seed.items():
         if len(names) > 1:
             raise ResultsError(
-                f"{results_dir}: arm {arm_name(key)} has seed {seed} in more than one run "
+                f"{results_dir}: arm {arm} has seed {seed} in more than one run "
                 f"({', '.join(names)}); keep runs that differ otherwise in separate directories"
             )
 
 
 # ---- aggregation -----------------------------------------------------------------------------------
-def arm_name(key: ArmKey) -> str:
-    """`structure/der` or `structure/no_der`: the arm's key in results.json."""
-    return f"{key[0]}/{'der' if key[1] else 'no_der'}"
-
-
 def step_values(xs: np.ndarray, ys: np.ndarray, grid: np.ndarray) -> np.ndarray:
     """A seed's value at each grid x: ys of its last row with xs <= x and a value; NaN before its first
     such row and beyond its last row's x (the seed had not got there)."""
@@ -314,198 +390,3 @@ def curves(results: Results, x_key: str, points: int) -> dict[ArmKey, dict[str, 
     if points < 2:
         raise ValueError(f"points must be >= 2, got {points}")
     return {k: {m: arm_curve(s, x_key, m, points) for m in METRICS} for k, s in results.arms.items()}
-
-
-# ---- the table -------------------------------------------------------------------------------------
-def final_success(run: Run) -> float:
-    """The success rate of the seed's last iteration that has one."""
-    values = run.columns["success_rate"][~np.isnan(run.columns["success_rate"])]
-    return float(values[-1]) if len(values) else math.nan
-
-
-def steps_to(run: Run, threshold: float) -> float:
-    """env_steps of the seed's first iteration with success_rate >= threshold; NaN if it never got there."""
-    hit = np.flatnonzero(run.columns["success_rate"] >= threshold)
-    return float(run.columns["env_steps"][hit[0]]) if len(hit) else math.nan
-
-
-def _stat(values: np.ndarray) -> dict[str, float | int]:
-    mean, half, n = mean_ci(values[:, None])
-    return {"mean": float(mean[0]), "half_width": float(half[0]), "n": int(n[0])}
-
-
-def arm_summary(seeds: list[Run]) -> dict[str, Any]:
-    """Final success rate over the seeds, and env steps to each threshold over the seeds that reached it."""
-    finals = np.array([final_success(r) for r in seeds])
-    out: dict[str, Any] = {"seeds": len(seeds), "final_success": _stat(finals)}
-    for thr in THRESHOLDS:
-        steps = np.array([steps_to(r, thr) for r in seeds])
-        reached = steps[~np.isnan(steps)]
-        out[f"steps_to_{thr:g}"] = {**_stat(reached), "reached": len(reached), "values": reached.tolist()}
-    return out
-
-
-def summary_table(results: Results) -> list[dict[str, Any]]:
-    """One row per structure: each arm's summary (None where the arm is absent) and the DER / no-DER ratio
-    of mean env steps to each threshold with its bootstrap interval."""
-    rows = []
-    for structure in results.structures():
-        der, no_der = (results.arms.get((structure, flag)) for flag in (True, False))
-        row: dict[str, Any] = {
-            "structure": structure,
-            "der": arm_summary(der) if der else None,
-            "no_der": arm_summary(no_der) if no_der else None,
-        }
-        for thr in THRESHOLDS:
-            key = f"steps_to_{thr:g}"
-            num = row["der"][key]["values"] if der else []
-            den = row["no_der"][key]["values"] if no_der else []
-            ratio, low, high = bootstrap_ratio(np.array(num), np.array(den))
-            row[f"ratio_{thr:g}"] = {"ratio": ratio, "low": low, "high": high}
-        rows.append(row)
-    return rows
-
-
-def _pm(stat: dict[str, Any], fmt: str) -> str:
-    if stat["n"] == 0:
-        return "—"
-    mean = format(stat["mean"], fmt)
-    return mean if math.isnan(stat["half_width"]) else f"{mean} ± {format(stat['half_width'], fmt)}"
-
-
-def _arm_cells(arm: dict[str, Any] | None) -> list[str]:
-    if arm is None:
-        return ["no runs"] * (1 + len(THRESHOLDS))
-    cells = [f"{_pm(arm['final_success'], '.2f')} (n={arm['seeds']})"]
-    for thr in THRESHOLDS:
-        st = arm[f"steps_to_{thr:g}"]
-        cells.append(f"{_pm(st, ',.0f')} ({st['reached']}/{arm['seeds']} reached)")
-    return cells
-
-
-def markdown_table(rows: list[dict[str, Any]]) -> str:
-    """The table of `summary_table` in markdown, with a line on what each column means."""
-    head = ["structure", "final success, DER", "final success, no DER"]
-    for thr in THRESHOLDS:
-        pct = f"{thr:.0%}"
-        head += [f"env steps to {pct}, DER", f"env steps to {pct}, no DER", f"DER / no DER to {pct}"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for row in rows:
-        der, no_der = _arm_cells(row["der"]), _arm_cells(row["no_der"])
-        cells = [STRUCTURE_NAMES.get(row["structure"], row["structure"]) + f" (`{row['structure']}`)",
-                 der[0], no_der[0]]  # fmt: skip
-        for i, thr in enumerate(THRESHOLDS, 1):
-            r = row[f"ratio_{thr:g}"]
-            ratio = "—" if math.isnan(r["ratio"]) else f"{r['ratio']:.2f} [{r['low']:.2f}, {r['high']:.2f}]"
-            cells += [der[i], no_der[i], ratio]
-        lines.append("| " + " | ".join(cells) + " |")
-    lines += [
-        "",
-        "Mean ± 95% Student-t half-width over seeds. Final success: each seed's last iteration. Env steps "
-        "to X%: the env steps of a seed's first iteration with success rate >= X, over the seeds that "
-        "reached it (k/n reached). DER / no DER: the ratio of those mean env steps with a 95% percentile "
-        f"bootstrap interval ({BOOTSTRAP_RESAMPLES} resamples of each arm's reaching seeds, seed "
-        f"{BOOTSTRAP_SEED}); below 1: DER reached it in fewer env steps; — where either arm has fewer than "
-        "2 seeds that reached it.",
-    ]
-    return "\n".join(lines)
-
-
-# ---- results.json ----------------------------------------------------------------------------------
-def _json_floats(values: Any) -> Any:
-    """NaN as null, so results.json is standard JSON."""
-    if isinstance(values, dict):
-        return {k: _json_floats(v) for k, v in values.items()}
-    if isinstance(values, (list, tuple, np.ndarray)):
-        return [_json_floats(v) for v in values]
-    if isinstance(values, (float, np.floating)):
-        return None if math.isnan(values) else float(values)
-    if isinstance(values, np.integer):
-        return int(values)
-    return values
-
-
-def _run_entry(run: Run) -> dict[str, Any]:
-    return {"name": run.name, "seed": run.seed, "run_dir": str(run.run_dir)}
-
-
-def _curve_entry(c: Curve) -> dict[str, Any]:
-    return {"x": c.x, "mean": c.mean, "half_width": c.half_width, "n": c.n}
-
-
-def results_document(results: Results, curves_by_x: dict[str, dict[ArmKey, dict[str, Curve]]],
-                     table: list[dict[str, Any]], command: str) -> dict[str, Any]:  # fmt: skip
-    """What results.json holds: the arms and their seeds, every plotted array, the table, the command."""
-    arms = {
-        arm_name(k): {"structure": k[0], "der": k[1], "runs": [_run_entry(r) for r in seeds]}
-        for k, seeds in results.arms.items()
-    }
-    plotted = {
-        x: {
-            arm_name(k): {m: _curve_entry(c) for m, c in by_metric.items()} for k, by_metric in by_arm.items()
-        }
-        for x, by_arm in curves_by_x.items()
-    }
-    doc = {
-        "command": command,
-        "env_id": results.env_id,
-        "arms": arms,
-        "skipped": [{"name": n, "reason": why} for n, why in results.skipped],
-        "curves": plotted,
-        "table": table,
-    }
-    return _json_floats(doc)
-
-
-# ---- the figure ------------------------------------------------------------------------------------
-ARM_STYLES = ((True, "DER", "tab:blue"), (False, "no DER", "tab:orange"))
-
-
-def _panel(ax: Any, structure: str, metric: str, arm_curves: dict[ArmKey, dict[str, Curve]],
-           x_key: str) -> tuple[list[Any], list[str]]:  # fmt: skip
-    """One panel: each arm's mean line over its shaded 95% band."""
-    handles, labels = [], []
-    for flag, label, color in ARM_STYLES:
-        if (structure, flag) not in arm_curves:
-            continue
-        c = arm_curves[(structure, flag)][metric]
-        (line,) = ax.plot(c.x, c.mean, color=color, lw=1.6)
-        band = ax.fill_between(c.x, c.mean - c.half_width, c.mean + c.half_width, color=color, alpha=0.22,
-                               lw=0)  # fmt: skip
-        handles.append((line, band))
-        labels.append(f"{label}: mean, 95% CI")
-    ax.set_xlabel(X_LABELS[x_key])
-    ax.set_ylabel(METRIC_LABELS[metric])
-    ax.grid(alpha=0.3)
-    if metric == "success_rate":
-        ax.set_ylim(-0.03, 1.03)
-    return handles, labels
-
-
-def plot_figure(results: Results, arm_curves: dict[ArmKey, dict[str, Curve]], x_key: str,
-                out_base: Path) -> list[Path]:  # fmt: skip
-    """`out_base`.png and .svg: one row per structure, success rate left and mean episode reward right,
-    DER and no DER each as the seeds' mean with a shaded 95% band (none where one seed contributes)."""
-    from matplotlib import rc_context
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    structures = results.structures()
-    fig = Figure(figsize=(11, 3.2 * len(structures) + 0.6), layout="constrained")
-    FigureCanvasAgg(fig)
-    fig.suptitle(f"{results.env_id}: mean over seeds with a 95% band (Student t)")
-    rows = fig.subfigures(len(structures), 1, squeeze=False)[:, 0]
-    for subfig, structure in zip(rows, structures, strict=True):
-        counts = ", ".join(f"{label} {len(results.arms.get((structure, flag), []))} seeds"
-                           for flag, label, _ in ARM_STYLES)  # fmt: skip
-        subfig.suptitle(f"{STRUCTURE_NAMES.get(structure, structure)} ({structure}): {counts}")
-        axes = subfig.subplots(1, len(METRICS))
-        for ax, metric in zip(axes, METRICS, strict=True):
-            handles, labels = _panel(ax, structure, metric, arm_curves, x_key)
-        axes[0].legend(handles, labels, loc="best", fontsize="small")
-    out_base.parent.mkdir(parents=True, exist_ok=True)
-    paths = [out_base.with_suffix(".png"), out_base.with_suffix(".svg")]
-    with rc_context({"svg.hashsalt": "der-plot"}):  # the same SVG for the same data
-        fig.savefig(paths[0], dpi=120)
-        fig.savefig(paths[1], metadata={"Date": None})
-    return paths

@@ -6,6 +6,8 @@ import argparse
 import csv
 import json
 import math
+import re
+import shlex
 import statistics
 from pathlib import Path
 
@@ -17,11 +19,13 @@ from shared.plot_cli import add_plot_command
 from shared.results import (
     ResultsError,
     bootstrap_ratio,
+    label,
     load_results,
     mean_ci,
-    summary_table,
+    ordered,
     t_quantile,
 )
+from shared.results_table import markdown_table, summary_table
 
 pytestmark = pytest.mark.unit
 
@@ -55,10 +59,18 @@ RUNS = {
 
 
 def write_run(run_dir: Path, structure: str, der: bool, seed: int, steps: list[int],
-              success: list[float | None], env_id: str = ENV) -> Path:  # fmt: skip
+              success: list[float | None], env_id: str = ENV,
+              settings: dict | None = None) -> Path:  # fmt: skip
+    """A run directory; `settings`: more config keys, dotted (replay.num_shards: 2)."""
     run_dir.mkdir(parents=True)
     config = {"run_id": run_dir.name, "seed": seed, "env": {"id": env_id},
               "replay": {"structure": structure}, "der": {"enabled": der}}  # fmt: skip
+    for key, value in (settings or {}).items():
+        *parents, leaf = key.split(".")
+        node = config
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
     (run_dir / "config.yaml").write_text(yaml.safe_dump(config))
     with open(run_dir / "progress.csv", "w", newline="") as f:
         w = csv.writer(f)
@@ -289,3 +301,192 @@ def test_t_quantiles_and_mean_ci():
     assert mean[:2].tolist() == [2.0, 5.0] and math.isnan(mean[2])
     assert half[0] == pytest.approx(12.706204736 * math.sqrt(2) / math.sqrt(2)) and math.isnan(half[1])
     assert n.tolist() == [2, 1, 0]
+
+
+# ---- any grid: --rows replay.num_shards --lines der.refresh_interval ------------------------------
+SHARDS, INTERVAL = "replay.num_shards", "der.refresh_interval"
+GRID_ARGS = ["--rows", SHARDS, "--lines", INTERVAL]
+# (num_shards, refresh_interval) -> per seed: (env_steps, success_rate); 10 shards and 250 env steps come
+# after 2 and 1000 by name (the directories' order), before them by number. (2, 1000) has two seeds.
+GRID = {
+    (2, 250): [
+        ([100, 200, 300, 400], [0.1, 0.5, 0.7, 0.9]),
+        ([100, 200, 300], [0.2, 0.4, 0.6]),
+        ([150, 300, 450, 600], [0.0, None, 0.55, 0.85]),
+    ],
+    (2, 1000): [
+        ([100, 200, 300, 400, 500], [0.0, 0.2, 0.4, 0.6, 0.8]),
+        ([120, 240, 360, 480], [0.1, 0.3, 0.5, 0.7]),
+    ],
+    (10, 250): [
+        ([100, 200, 300], [0.3, 0.6, 0.9]),
+        ([110, 220, 330, 440], [0.2, 0.5, 0.8, 0.95]),
+        ([90, 180], [0.4, 0.7]),
+    ],
+    (10, 1000): [
+        ([100, 200, 300, 400], [0.1, 0.2, 0.5, 0.9]),
+        ([100, 200, 300, 400, 500, 600], [0.0, 0.1, 0.3, 0.6, 0.8, 0.9]),
+        ([130, 260, 390], [0.2, 0.45, 0.7]),
+    ],
+}
+
+
+def write_grid(root: Path) -> Path:
+    for (shards, interval), seeds in GRID.items():
+        for seed, (steps, success) in enumerate(seeds):
+            write_run(root / f"shards{shards}-every{interval}-s{seed}", "none", True, seed, steps, success,
+                      settings={SHARDS: shards, INTERVAL: interval})  # fmt: skip
+    return root
+
+
+def grid_arm(shards: int, interval: int) -> str:
+    return f"{SHARDS}={shards}/{INTERVAL}={interval}"
+
+
+@pytest.fixture(scope="module")
+def grid_plotted(tmp_path_factory):
+    """One `der plot --rows replay.num_shards --lines der.refresh_interval` of the synthetic grid."""
+    root = write_grid(tmp_path_factory.mktemp("grid"))
+    out = root / "plots"
+    assert plot([str(root), "--out", str(out), "--points", str(POINTS), *GRID_ARGS]) == 0
+    return root, out, json.loads((out / "results.json").read_text()), (out / "results.md").read_text()
+
+
+@pytest.mark.parametrize("x_col", ["env_steps", "iteration"])
+@pytest.mark.parametrize("metric", ["success_rate", "episode_reward_mean"])
+def test_a_grid_of_other_keys_plots_means_and_cis_equal_a_loop_over_the_csv_rows(grid_plotted, x_col, metric):
+    root, _, doc, _ = grid_plotted
+    assert list(doc["curves"][x_col]) == [grid_arm(*k) for k in ((2, 250), (2, 1000), (10, 250), (10, 1000))]
+    for (shards, interval), runs in GRID.items():
+        seeds = [csv_rows(d) for d in sorted(root.glob(f"shards{shards}-every{interval}-s*"))]
+        assert len(seeds) == len(runs)
+        finals = [float(rows[-1][x_col]) for rows in seeds]
+        if x_col == "env_steps":
+            grid = [statistics.median(finals) * k / (POINTS - 1) for k in range(POINTS)]
+        else:
+            grid = list(range(1, int(max(finals)) + 1))
+        curve = doc["curves"][x_col][grid_arm(shards, interval)][metric]
+        assert curve["x"] == pytest.approx(grid)
+        expected = [naive_point(seeds, x_col, metric, x) for x in grid]
+        assert curve["mean"] == [approx_or_none(m) for m, _, _ in expected]
+        assert curve["half_width"] == [approx_or_none(h) for _, h, _ in expected]
+        assert curve["n"] == [n for _, _, n in expected]
+
+
+def test_grid_rows_and_lines_go_by_number_and_are_labelled_key_equals_value(grid_plotted):
+    root, out, doc, _ = grid_plotted
+    assert sorted(d.name for d in root.iterdir())[0] == "plots"  # then shards10-every1000-s0: by name
+    results = load_results(root, SHARDS, INTERVAL)
+    assert list(results.arms) == [(2, 250), (2, 1000), (10, 250), (10, 1000)]
+    assert results.rows() == [2, 10] and results.lines() == [250, 1000]
+    arm = doc["arms"][grid_arm(10, 250)]
+    assert (arm[SHARDS], arm[INTERVAL], [r["seed"] for r in arm["runs"]]) == (10, 250, [0, 1, 2])
+    svg = (out / "results_env_steps.svg").read_text()
+    assert re.findall(r"<!-- (replay\.num_shards=.*?) -->", svg) == [
+        f"{SHARDS}=2: {INTERVAL}=250 3 seeds, {INTERVAL}=1000 2 seeds",
+        f"{SHARDS}=10: {INTERVAL}=250 3 seeds, {INTERVAL}=1000 3 seeds",
+    ]
+    assert f"<!-- {INTERVAL}=1000: mean, 95% CI -->" in svg
+    assert label(INTERVAL, 1000) == "der.refresh_interval=1000" and label("a.flag", True) == "a.flag=true"
+    assert label("der.enabled", False) == "no DER" and label("replay.structure", "none") == "No Human Demos"
+    assert ordered("a", {10, 2.5, 1}) == [1, 2.5, 10] and ordered("a", {"10", "9", "b"}) == ["10", "9", "b"]
+    assert ordered("a", {True, False}) == [False, True] and ordered("der.enabled", {False, True}) == [
+        True,
+        False,
+    ]
+    assert ordered("replay.structure", {"zeta", "one_shot_each", "none"}) == ["none", "one_shot_each", "zeta"]
+
+
+def test_grid_table_rows_columns_and_ratio_to_the_first_line_by_hand(grid_plotted):
+    _, _, doc, md = grid_plotted
+    two, ten = doc["table"]
+    assert (two[SHARDS], ten[SHARDS]) == (2, 10) and [e[INTERVAL] for e in two["lines"]] == [250, 1000]
+    first, second = two["lines"]
+    assert first["summary"]["steps_to_0.5"]["values"] == [200, 300, 450]
+    assert first["summary"]["steps_to_0.8"]["values"] == [400, 600]
+    assert second["summary"]["seeds"] == 2 and second["summary"]["steps_to_0.5"]["values"] == [400, 360]
+    assert second["summary"]["steps_to_0.8"]["values"] == [500]
+    assert second["summary"]["final_success"]["mean"] == pytest.approx(0.75)
+    assert first["ratio_0.5"] is None and first["ratio_0.8"] is None  # the first line is the reference
+    ratio = second["ratio_0.5"]
+    assert ratio["ratio"] == pytest.approx(380 / (950 / 3)) and ratio["low"] < ratio["ratio"] < ratio["high"]
+    assert bootstrap_ratio(np.array([400.0, 360]), np.array([200.0, 300, 450])) == (
+        ratio["ratio"], ratio["low"], ratio["high"])  # fmt: skip
+    assert second["ratio_0.8"] == {"ratio": None, "low": None, "high": None}  # one seed of 1000 got to 80%
+    assert ten["lines"][1]["ratio_0.5"]["ratio"] == pytest.approx((300 + 400 + 390) / 3 / 200)
+    assert ten["lines"][1]["ratio_0.8"]["ratio"] == pytest.approx(450 / 315)
+    names = [f"{INTERVAL}=250", f"{INTERVAL}=1000"]
+    head = [SHARDS, *(f"final success, {n}" for n in names)]
+    for pct in ("50%", "80%"):
+        head += [*(f"env steps to {pct}, {n}" for n in names), f"{names[1]} / {names[0]} to {pct}"]
+    lines = md.splitlines()
+    assert lines[2] == "| " + " | ".join(head) + " |" and lines[3] == "|" + "---|" * 9
+    cells = lines[4].strip("| ").split(" | ")
+    assert cells[0] == f"{SHARDS}=2" and lines[5].startswith(f"| {SHARDS}=10 | ")
+    assert cells[3].endswith("(3/3 reached)") and cells[4].endswith("(2/2 reached)")
+    assert cells[5] == f"{ratio['ratio']:.2f} [{ratio['low']:.2f}, {ratio['high']:.2f}]"
+    assert cells[7] == "500 (1/2 reached)" and cells[8] == "—"
+    assert f"X / {names[0]}: the ratio of line X's mean env steps to those of {names[0]}" in md
+
+
+def test_the_grid_command_is_recorded_and_makes_the_same_outputs_again(grid_plotted):
+    root, out, doc, md = grid_plotted
+    command = f"der plot {root} --out {out} --x both --points {POINTS} --rows {SHARDS} --lines {INTERVAL}"
+    assert doc["command"] == command and f"`{command}`" in md
+    svg = (out / "results_iteration.svg").read_bytes()
+    assert plot(shlex.split(command)[2:]) == 0
+    assert json.loads((out / "results.json").read_text()) == doc
+    assert (out / "results.md").read_text() == md and (out / "results_iteration.svg").read_bytes() == svg
+
+
+def test_the_default_keys_spelt_out_give_the_same_outputs(plotted, tmp_path):
+    root, out, doc, md = plotted
+    again = tmp_path / "again"
+    argv = [str(root), "--out", str(again), "--points", str(POINTS), "--rows", "replay.structure",
+            "--lines", "der.enabled"]  # fmt: skip
+    assert plot(argv) == 0
+    assert (again / "results.md").read_text() == md.replace(str(out), str(again))
+    assert json.loads((again / "results.json").read_text()) == {**doc, "command": doc["command"].replace(
+        str(out), str(again))}  # fmt: skip
+    for x in ("env_steps", "iteration"):
+        assert (again / f"results_{x}.svg").read_bytes() == (out / f"results_{x}.svg").read_bytes()
+
+
+def test_der_lines_under_other_rows_keep_the_der_no_der_ratio(tmp_path):
+    for shards in (10, 2):
+        for der in (True, False):
+            for seed in (0, 1):
+                write_run(tmp_path / f"{shards}-{der}-{seed}", "none", der, seed, [100, 200, 300],
+                          [0.1, 0.5 if der else 0.2, 0.6], settings={SHARDS: shards})  # fmt: skip
+    table = summary_table(load_results(tmp_path, SHARDS, "der.enabled"))
+    assert [row[SHARDS] for row in table] == [2, 10]
+    assert set(table[0]) == {SHARDS, "der", "no_der", "ratio_0.5", "ratio_0.8"}
+    assert table[0]["ratio_0.5"]["ratio"] == pytest.approx(200 / 300)
+    md = markdown_table(table, SHARDS, "der.enabled")
+    assert md.startswith(f"| {SHARDS} | final success, DER | final success, no DER | env steps to 50%, DER |")
+    assert f"| {SHARDS}=2 | " in md and "DER / no DER: the ratio" in md
+
+
+def test_the_same_seed_twice_in_one_grid_arm_is_refused(tmp_path):
+    root = write_grid(tmp_path / "grid")  # by shards and DER alone, both intervals' seed 0 fall in one arm
+    refused = (
+        r"arm replay\.num_shards=10/der has seed 0 in more than one run \(shards10-every1000-s0, shards10-"
+    )
+    with pytest.raises(ResultsError, match=refused):
+        load_results(root, SHARDS, "der.enabled")
+
+
+def test_a_run_without_a_grid_key_gives_exit_code_2_naming_the_file_and_the_key(tmp_path, capsys):
+    root = write_grid(tmp_path / "grid")
+    path = root / "shards2-every250-s1" / "config.yaml"
+    config = yaml.safe_load(path.read_text())
+    del config["der"]["refresh_interval"]
+    path.write_text(yaml.safe_dump(config))
+    assert plot([str(root), *GRID_ARGS]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {path}: no der.refresh_interval") and "Traceback" not in err
+    assert not (root / "results.json").exists()
+    assert plot([str(root), "--rows", "replay", "--lines", SHARDS]) == 2  # a mapping, not a value
+    assert "replay {" in (err := capsys.readouterr().err) and "is not a string, bool or number" in err
+    assert plot([str(root), "--rows", SHARDS, "--lines", SHARDS]) == 2
+    assert "--rows and --lines are both replay.num_shards" in capsys.readouterr().err

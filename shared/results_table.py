@@ -1,0 +1,205 @@
+"""The table and results.json of an experiment (`der plot`): per arm, the final success rate and the env
+steps to 50% and 80% success over its seeds, and the ratio of env steps between arms (DER / no DER, or
+each line value against the first) with a bootstrap interval. Pure: numpy and math.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from shared.results import (
+    BOOTSTRAP_RESAMPLES,
+    BOOTSTRAP_SEED,
+    DEFAULT_LINES,
+    DEFAULT_ROWS,
+    DER_KEY,
+    FIELDS,
+    THRESHOLDS,
+    ArmKey,
+    Curve,
+    Results,
+    Run,
+    arm_name,
+    bootstrap_ratio,
+    heading,
+    label,
+    mean_ci,
+)
+
+
+def final_success(run: Run) -> float:
+    """The success rate of the seed's last iteration that has one."""
+    values = run.columns["success_rate"][~np.isnan(run.columns["success_rate"])]
+    return float(values[-1]) if len(values) else math.nan
+
+
+def steps_to(run: Run, threshold: float) -> float:
+    """env_steps of the seed's first iteration with success_rate >= threshold; NaN if it never got there."""
+    hit = np.flatnonzero(run.columns["success_rate"] >= threshold)
+    return float(run.columns["env_steps"][hit[0]]) if len(hit) else math.nan
+
+
+def _stat(values: np.ndarray) -> dict[str, float | int]:
+    mean, half, n = mean_ci(values[:, None])
+    return {"mean": float(mean[0]), "half_width": float(half[0]), "n": int(n[0])}
+
+
+def arm_summary(seeds: list[Run]) -> dict[str, Any]:
+    """Final success rate over the seeds, and env steps to each threshold over the seeds that reached it."""
+    finals = np.array([final_success(r) for r in seeds])
+    out: dict[str, Any] = {"seeds": len(seeds), "final_success": _stat(finals)}
+    for thr in THRESHOLDS:
+        steps = np.array([steps_to(r, thr) for r in seeds])
+        reached = steps[~np.isnan(steps)]
+        out[f"steps_to_{thr:g}"] = {**_stat(reached), "reached": len(reached), "values": reached.tolist()}
+    return out
+
+
+def summary_table(results: Results) -> list[dict[str, Any]]:
+    """One row per row value. DER vs no DER lines (the paper's): each arm's summary (None where the arm is
+    absent) and the DER / no-DER ratio of mean env steps to each threshold with its bootstrap interval.
+    Other lines: an entry per line value with its summary and the ratio to the first line value's (None
+    for the first itself)."""
+    row_field, line_field = (FIELDS.get(k, k) for k in (results.rows_key, results.lines_key))
+    lines = results.lines()
+    table = []
+    for value in results.rows():
+        summaries = [arm_summary(s) if (s := results.arms.get((value, line))) else None for line in lines]
+        if results.paired:  # lines: [True, False]
+            row: dict[str, Any] = {row_field: value, "der": summaries[0], "no_der": summaries[1]}
+            row.update({f"ratio_{thr:g}": _ratio(summaries[0], summaries[1], thr) for thr in THRESHOLDS})
+        else:
+            entries = []
+            for i, (line, summary) in enumerate(zip(lines, summaries, strict=True)):
+                ratios = {f"ratio_{t:g}": _ratio(summary, summaries[0], t) if i else None for t in THRESHOLDS}
+                entries.append({line_field: line, "summary": summary, **ratios})
+            row = {row_field: value, "lines": entries}
+        table.append(row)
+    return table
+
+
+def _ratio(num: dict[str, Any] | None, den: dict[str, Any] | None, threshold: float) -> dict[str, float]:
+    """Arm `num`'s mean env steps to `threshold` over arm `den`'s (arm summaries), with its bootstrap
+    interval."""
+    key = f"steps_to_{threshold:g}"
+    ratio, low, high = bootstrap_ratio(*(np.array(arm[key]["values"] if arm else []) for arm in (num, den)))
+    return {"ratio": ratio, "low": low, "high": high}
+
+
+def _pm(stat: dict[str, Any], fmt: str) -> str:
+    if stat["n"] == 0:
+        return "—"
+    mean = format(stat["mean"], fmt)
+    return mean if math.isnan(stat["half_width"]) else f"{mean} ± {format(stat['half_width'], fmt)}"
+
+
+def _arm_cells(arm: dict[str, Any] | None) -> list[str]:
+    if arm is None:
+        return ["no runs"] * (1 + len(THRESHOLDS))
+    cells = [f"{_pm(arm['final_success'], '.2f')} (n={arm['seeds']})"]
+    for thr in THRESHOLDS:
+        st = arm[f"steps_to_{thr:g}"]
+        cells.append(f"{_pm(st, ',.0f')} ({st['reached']}/{arm['seeds']} reached)")
+    return cells
+
+
+def _ratio_cell(r: dict[str, float]) -> str:
+    return "—" if math.isnan(r["ratio"]) else f"{r['ratio']:.2f} [{r['low']:.2f}, {r['high']:.2f}]"
+
+
+def _table_columns(rows: list[dict[str, Any]], lines_key: str) -> tuple[list[str], list[str], list[Any]]:
+    """Either shape of `summary_table` as one: the line names, the ratio names, and per row its arms'
+    summaries and the dicts that hold its ratios (`ratio_<threshold>`), in column order."""
+    if lines_key == DER_KEY:
+        return ["DER", "no DER"], ["DER / no DER"], [([r["der"], r["no_der"]], [r]) for r in rows]
+    field = FIELDS.get(lines_key, lines_key)
+    names = [label(lines_key, e[field]) for e in rows[0]["lines"]] if rows else []
+    body = [([e["summary"] for e in r["lines"]], r["lines"][1:]) for r in rows]
+    return names, [f"{name} / {names[0]}" for name in names[1:]], body
+
+
+def markdown_table(rows: list[dict[str, Any]], rows_key: str = DEFAULT_ROWS,
+                   lines_key: str = DEFAULT_LINES) -> str:  # fmt: skip
+    """The table of `summary_table` in markdown, with a line on what each column means."""
+    row_field = FIELDS.get(rows_key, rows_key)
+    names, ratio_names, body = _table_columns(rows, lines_key)
+    head = [row_field, *(f"final success, {name}" for name in names)]
+    for thr in THRESHOLDS:
+        pct = f"{thr:.0%}"
+        head += [*(f"env steps to {pct}, {name}" for name in names), *(f"{r} to {pct}" for r in ratio_names)]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for row, (summaries, ratio_dicts) in zip(rows, body, strict=True):
+        arm_cells = [_arm_cells(arm) for arm in summaries]
+        cells = [heading(rows_key, row[row_field], "`"), *(c[0] for c in arm_cells)]
+        for i, thr in enumerate(THRESHOLDS, 1):
+            cells += [*(c[i] for c in arm_cells), *(_ratio_cell(r[f"ratio_{thr:g}"]) for r in ratio_dicts)]
+        lines.append("| " + " | ".join(cells) + " |")
+    if lines_key == DER_KEY:
+        versus = "DER / no DER: the ratio of those mean env steps"
+        faster = "DER reached it in fewer env steps"
+    else:
+        first = names[0] if names else "the first line"
+        versus = f"X / {first}: the ratio of line X's mean env steps to those of {first},"
+        faster = f"X reached it in fewer env steps than {first}"
+    lines += [
+        "",
+        "Mean ± 95% Student-t half-width over seeds. Final success: each seed's last iteration. Env steps "
+        "to X%: the env steps of a seed's first iteration with success rate >= X, over the seeds that "
+        f"reached it (k/n reached). {versus} with a 95% percentile bootstrap interval "
+        f"({BOOTSTRAP_RESAMPLES} resamples of each arm's reaching seeds, seed {BOOTSTRAP_SEED}); below 1: "
+        f"{faster}; — where either arm has fewer than 2 seeds that reached it.",
+    ]
+    return "\n".join(lines)
+
+
+# ---- results.json ----------------------------------------------------------------------------------
+def _json_floats(values: Any) -> Any:
+    """NaN as null, so results.json is standard JSON."""
+    if isinstance(values, dict):
+        return {k: _json_floats(v) for k, v in values.items()}
+    if isinstance(values, (list, tuple, np.ndarray)):
+        return [_json_floats(v) for v in values]
+    if isinstance(values, (float, np.floating)):
+        return None if math.isnan(values) else float(values)
+    if isinstance(values, np.integer):
+        return int(values)
+    return values
+
+
+def _run_entry(run: Run) -> dict[str, Any]:
+    return {"name": run.name, "seed": run.seed, "run_dir": str(run.run_dir)}
+
+
+def _curve_entry(c: Curve) -> dict[str, Any]:
+    return {"x": c.x, "mean": c.mean, "half_width": c.half_width, "n": c.n}
+
+
+def results_document(results: Results, curves_by_x: dict[str, dict[ArmKey, dict[str, Curve]]],
+                     table: list[dict[str, Any]], command: str) -> dict[str, Any]:  # fmt: skip
+    """What results.json holds: the arms (their row and line values) and their seeds, every plotted
+    array, the table, the command."""
+    keys = (results.rows_key, results.lines_key)
+    row_field, line_field = (FIELDS.get(k, k) for k in keys)
+    arms = {
+        arm_name(k, *keys): {row_field: k[0], line_field: k[1], "runs": [_run_entry(r) for r in seeds]}
+        for k, seeds in results.arms.items()
+    }
+    plotted = {
+        x: {
+            arm_name(k, *keys): {m: _curve_entry(c) for m, c in by_metric.items()}
+            for k, by_metric in by_arm.items()
+        }
+        for x, by_arm in curves_by_x.items()
+    }
+    doc = {
+        "command": command,
+        "env_id": results.env_id,
+        "arms": arms,
+        "skipped": [{"name": n, "reason": why} for n, why in results.skipped],
+        "curves": plotted,
+        "table": table,
+    }
+    return _json_floats(doc)
