@@ -26,7 +26,7 @@ lint: install
 
 # Every group but multihost (which needs root and network namespaces: `make test-multihost`).
 test: install lint
-	$(PY) -m pytest -m "unit or integration or system" -q $(PYTEST_ARGS)
+	$(PY) -m pytest -m "unit or integration or system" -q --durations=25 $(PYTEST_ARGS)
 
 test-unit: install
 	$(PY) -m pytest -m unit -q $(PYTEST_ARGS)

@@ -131,4 +131,8 @@ def test_a_second_invocation_skips_done_runs_and_needs_resume_for_unfinished(tmp
 def test_the_shipped_grids_resolve_every_run(path: Path) -> None:
     g = load_grid(path)  # every run's config resolves (check=True)
     assert g.runs and all("learner.replay_ratio" in " ".join(r.overrides) for r in g.runs)
-    assert {r.params["der.enabled"] for r in g.runs} == {True, False}
+    if "study" in path.name:  # DER on throughout: its refresh interval and the shard count vary
+        assert {r.params["der.refresh_interval"] for r in g.runs} == {250, 1000, 4000}
+        assert {r.params["replay.num_shards"] for r in g.runs} == {1, 2, 4}
+    else:  # the paper's question: DER on against off
+        assert {r.params["der.enabled"] for r in g.runs} == {True, False}
