@@ -14,22 +14,23 @@ from typing import Any
 from shared.results import (
     DEFAULT_LINES,
     DEFAULT_ROWS,
+    DEFAULT_SMOOTH,
     X_AXES,
     ResultsError,
     curves,
     load_results,
 )
 from shared.results_plot import plot_figure
-from shared.results_table import markdown_table, results_document, summary_table
+from shared.results_table import equal_weight_runs, markdown_table, results_document, summary_table
 
 
 def plot_command(args: argparse.Namespace) -> str:
-    """The command line that makes these outputs again, every option spelt out (--rows and --lines only
-    where not the paper's keys, so the paper's command reads as it always did)."""
+    """The command line that makes these outputs again, every option spelt out, --smooth included (--rows
+    and --lines only where not the paper's keys)."""
     words = ["der", "plot", args.results_dir]
     if args.out:
         words += ["--out", args.out]
-    words += ["--x", args.x, "--points", str(args.points)]
+    words += ["--x", args.x, "--points", str(args.points), "--smooth", str(args.smooth)]
     if args.rows != DEFAULT_ROWS:
         words += ["--rows", args.rows]
     if args.lines != DEFAULT_LINES:
@@ -38,24 +39,30 @@ def plot_command(args: argparse.Namespace) -> str:
 
 
 def write_plots(results_dir: Path, out: Path, x_axes: list[str], points: int, command: str,
-                rows: str = DEFAULT_ROWS, lines: str = DEFAULT_LINES) -> tuple[list[Path], str]:  # fmt: skip
+                rows: str = DEFAULT_ROWS, lines: str = DEFAULT_LINES,
+                smooth: int = DEFAULT_SMOOTH) -> tuple[list[Path], str]:  # fmt: skip
     """Figures, results.md and results.json of a results directory under `out`, a figure row per value of
-    config key `rows` and a line per value of `lines`; the paths and the table."""
+    config key `rows` and a line per value of `lines` (raw per-iteration curves), the table's success
+    over each seed's last `smooth` iterations' episodes; the paths and the table."""
     results = load_results(results_dir, rows, lines)
     curves_by_x = {x: curves(results, x, points) for x in x_axes}
-    table = summary_table(results)
+    table = summary_table(results, smooth)
     paths: list[Path] = []
     for x, arm_curves in curves_by_x.items():
         paths += plot_figure(results, arm_curves, x, out / f"results_{x}")
-    text = markdown_table(table, rows, lines)
+    text = markdown_table(table, rows, lines, smooth)
     figures = "\n".join(f"![{p.stem}]({p.name})" for p in paths if p.suffix == ".png")
     skipped = "".join(f"\nSkipped {name}: {why}." for name, why in results.skipped)
+    if smooth > 1 and (equal := equal_weight_runs(results)):
+        skipped += (f"\n{len(equal)} of the runs have no episodes_this_iter column (older runs): each of "
+                    "their iterations weighs the same in the success window (results.json: "
+                    "equal_weight_runs).")  # fmt: skip
     md = (f"# Results: {results.env_id}\n\n{text}\n{skipped}\n\n{figures}\n\n"
           f"Made with `{command}` (in {Path.cwd()}).\n")  # fmt: skip
     paths.append(out / "results.md")
     paths[-1].write_text(md)
     paths.append(out / "results.json")
-    doc = results_document(results, curves_by_x, table, command)
+    doc = results_document(results, curves_by_x, table, command, smooth)
     paths[-1].write_text(json.dumps(doc, indent=1) + "\n")
     return paths, text
 
@@ -67,11 +74,14 @@ def cmd_plot(args: argparse.Namespace) -> int:
     if args.rows == args.lines:
         print(f"error: --rows and --lines are both {args.rows}: give two different keys", file=sys.stderr)
         return 2
+    if args.smooth < 1:
+        print(f"error: --smooth must be an integer >= 1 (iterations), got {args.smooth}", file=sys.stderr)
+        return 2
     out = Path(args.out or args.results_dir)
     x_axes = list(X_AXES) if args.x == "both" else [args.x]
     try:
         paths, table = write_plots(Path(args.results_dir), out, x_axes, args.points, plot_command(args),
-                                   args.rows, args.lines)  # fmt: skip
+                                   args.rows, args.lines, args.smooth)  # fmt: skip
     except ResultsError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -90,15 +100,26 @@ DESCRIPTION = (
     "and config.yaml; one env id), group its runs into arms by two keys of their config.yaml (--rows and "
     "--lines; by default replay.structure and der.enabled, the paper's Fig. 3/4) whose runs are the seeds, "
     "and write results_<x>.png/.svg (success rate left, mean episode reward right, one row per value of "
-    "--rows, one line per value of --lines; seeds' mean with a 95% Student-t band), results.md (final "
-    "success rate, env steps to 50% and 80% success, and their ratio with a bootstrap interval: DER / no "
-    "DER, or each line value's against the first's; the command) and results.json (every plotted array). "
+    "--rows, one line per value of --lines; seeds' mean with a 95% Student-t band of the raw per-iteration "
+    "values), results.md (final success rate, env steps to 50% and 80% success, and their ratio with a "
+    "bootstrap interval: DER / no DER, or each line value's against the first's; a seed's success there is "
+    "over its last --smooth iterations' episodes; the command) and results.json (every plotted array). "
     "Partial runs count as far as they got."
 )
 EPILOG = """\
 --rows and --lines take any dotted config key whose values are strings, bools or numbers (numbers are
 ordered ascending, replay structures in the paper's order, DER first); every run's config.yaml must
-have both. A study grid of refresh intervals (lines) by shard counts (rows):
+have both.
+
+--smooth K: an iteration holds a few dozen episodes, so one iteration's success rate is noisy. The
+table's success of a seed at iteration i is over the episodes of its iterations i-K+1..i,
+episode-weighted (sum of success_rate * episodes_this_iter over sum of episodes_this_iter; iterations
+without episodes left out; the first K-1 iterations over those so far; runs without an
+episodes_this_iter column weigh iterations equally). Final success is that at a seed's last iteration,
+env steps to X% those of its first iteration at >= X. K=1: each iteration alone. The figures' curves
+are always the raw per-iteration values.
+
+A study grid of refresh intervals (lines) by shard counts (rows):
   der plot runs/experiments/peg-in-hole-study --rows replay.num_shards --lines der.refresh_interval"""
 
 
@@ -121,4 +142,8 @@ def add_plot_command(sub: Any) -> None:
                    help=f"config key with a figure row per value (default {DEFAULT_ROWS})")  # fmt: skip
     p.add_argument("--lines", metavar="KEY", default=DEFAULT_LINES,
                    help=f"config key with a line per value (default {DEFAULT_LINES})")  # fmt: skip
+    p.add_argument("--smooth", metavar="K", type=int, default=DEFAULT_SMOOTH,
+                   help="the table's success window: over each seed's last K iterations' episodes, "
+                   f"episode-weighted (default {DEFAULT_SMOOTH}; 1: each iteration's own rate); the "
+                   "figures' curves stay raw per iteration")  # fmt: skip
     p.set_defaults(func=cmd_plot)

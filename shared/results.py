@@ -11,7 +11,11 @@ An arm is (row value, line value), read from each run's config.yaml; its seeds a
 value at x is the value of its last iteration with x-column <= x (a step function, no interpolation),
 NaN before its first row and past its last one, so each point averages only the seeds that reached it;
 rows whose value is empty (an iteration without episodes) are skipped, so the seed keeps its previous
-value there.
+value there. The curves are these raw per-iteration values.
+
+The table's success (`smoothed_success`, `der plot --smooth K`, default 3) is a seed's success over
+a window of its last K iterations' episodes, episode-weighted: an iteration holds some 25-30 episodes,
+too few for one iteration's rate to say whether a seed has got to 50%.
 """
 
 from __future__ import annotations
@@ -30,7 +34,9 @@ INDEX = "index.json"
 X_AXES = ("env_steps", "iteration")
 METRICS = ("success_rate", "episode_reward_mean")
 COLUMNS = ("iteration", "env_steps", *METRICS)
+EPISODES = "episodes_this_iter"  # read where progress.csv has it (older runs' have not): the success weights
 THRESHOLDS = (0.5, 0.8)
+DEFAULT_SMOOTH = 3  # iterations in the window of the table's success (der plot --smooth)
 BOOTSTRAP_RESAMPLES = 2000
 BOOTSTRAP_SEED = 0
 # The paper's names of the replay structures (Sec. 4), in its order; unknown structures follow, sorted.
@@ -78,7 +84,7 @@ class Run:
     line: Value
     seed: int
     env_id: str
-    columns: dict[str, np.ndarray]  # COLUMNS -> float arrays of equal length; NaN where empty
+    columns: dict[str, np.ndarray]  # COLUMNS (and EPISODES where present) -> float arrays; NaN where empty
 
     @property
     def arm(self) -> ArmKey:
@@ -217,22 +223,24 @@ def bootstrap_ratio(num: np.ndarray, den: np.ndarray, resamples: int = BOOTSTRAP
 
 # ---- reading ---------------------------------------------------------------------------------------
 def read_progress(path: Path) -> dict[str, np.ndarray]:
-    """progress.csv's COLUMNS as float arrays sorted by iteration; empty metric cells become NaN."""
+    """progress.csv's COLUMNS, and EPISODES where it has that column, as float arrays sorted by
+    iteration; empty metric cells become NaN."""
     try:
         with open(path, newline="") as f:
             reader = csv.DictReader(f)
             missing = [c for c in COLUMNS if c not in (reader.fieldnames or COLUMNS)]
             if missing:
                 raise ResultsError(f"{path}: no column {', '.join(missing)} (columns: {reader.fieldnames})")
+            columns = [*COLUMNS, EPISODES] if EPISODES in (reader.fieldnames or ()) else list(COLUMNS)
             raw = list(reader)
     except (OSError, csv.Error, UnicodeDecodeError) as e:
         raise ResultsError(f"{path}: not a readable CSV ({e})") from None
     if raw and None in raw[-1].values():  # a running learner's row half written: read it next time
         raw.pop()
-    rows = [[_cell(path, line, row, c) for c in COLUMNS] for line, row in enumerate(raw, 2)]
-    data = np.array(rows, dtype=float).reshape(len(rows), len(COLUMNS))
+    rows = [[_cell(path, line, row, c) for c in columns] for line, row in enumerate(raw, 2)]
+    data = np.array(rows, dtype=float).reshape(len(rows), len(columns))
     data = data[np.argsort(data[:, 0], kind="stable")]
-    return {c: data[:, i] for i, c in enumerate(COLUMNS)}
+    return {c: data[:, i] for i, c in enumerate(columns)}
 
 
 def _cell(path: Path, line: int, row: dict[str, Any], column: str) -> float:
@@ -355,6 +363,51 @@ def _one_run_per_seed(results_dir: Path, arm: str, seeds: list[Run]) -> None:
                 f"{results_dir}: arm {arm} has seed {seed} in more than one run "
                 f"({', '.join(names)}); keep runs that differ otherwise in separate directories"
             )
+
+
+# ---- the table's success: a window of iterations -------------------------------------------------
+def check_smooth(window: Any) -> int:
+    """The window of `smoothed_success`: an int >= 1, else ValueError."""
+    if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 1:
+        raise ValueError(f"the success window (--smooth) must be an integer >= 1, got {window!r}")
+    return int(window)
+
+
+def episode_weights(run: Run) -> np.ndarray:
+    """Each iteration's weight in `smoothed_success`: its episodes_this_iter, 0 where it has no success
+    rate; 1 for every iteration with one where progress.csv has no episodes_this_iter (older runs)."""
+    has_rate = ~np.isnan(run.columns["success_rate"])
+    episodes = run.columns.get(EPISODES, np.ones(len(has_rate)))
+    return np.where(has_rate & (episodes > 0), episodes, 0.0)
+
+
+def smoothed_success(run: Run, window: int = DEFAULT_SMOOTH) -> np.ndarray:
+    """A seed's success at each of its iterations (progress.csv's rows in iteration order) over the
+    episodes of a window of iterations: at row i, sum(success_rate * episodes_this_iter) /
+    sum(episodes_this_iter) over rows i-window+1..i. Iterations without episodes (episodes_this_iter 0,
+    which the learner writes with a success rate of 0.0) or with an empty success_rate are left out.
+    The first window-1 rows take the rows there are so far (row 1 its own rate, row 2 rows 1-2, ...), so
+    a short run has values too. NaN where the window holds no episodes.
+
+    A progress.csv without episodes_this_iter (older runs) weighs every iteration with a success rate the
+    same: the window's plain mean of rates. window=1: each iteration's own success rate (NaN where it has
+    no episodes), the per-iteration numbers.
+    """
+    window = check_smooth(window)
+    rate, weight = run.columns["success_rate"], episode_weights(run)
+    if len(rate) == 0:
+        return np.array([])
+    if window == 1:  # each iteration alone: its rate as written, with no arithmetic on it
+        return np.where(weight > 0, rate, np.nan)
+    num = _window_sums(np.where(weight > 0, rate * weight, 0.0), window)
+    den = _window_sums(weight, window)
+    return np.divide(num, den, out=np.full(len(rate), np.nan), where=den > 0)
+
+
+def _window_sums(values: np.ndarray, window: int) -> np.ndarray:
+    """At each i, the sum of values[i-window+1..i] (those there are before index window-1)."""
+    padded = np.concatenate([np.zeros(window - 1), values])
+    return np.lib.stride_tricks.sliding_window_view(padded, window).sum(axis=1)
 
 
 # ---- aggregation -----------------------------------------------------------------------------------

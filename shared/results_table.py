@@ -1,6 +1,10 @@
 """The table and results.json of an experiment (`der plot`): per arm, the final success rate and the env
 steps to 50% and 80% success over its seeds, and the ratio of env steps between arms (DER / no DER, or
 each line value against the first) with a bootstrap interval. Pure: numpy and math.
+
+A seed's success here is `smoothed_success`: over its last `smooth` iterations' episodes,
+episode-weighted (default DEFAULT_SMOOTH = 3; smooth=1: each iteration's own rate). The curves in
+results.json stay raw per-iteration values.
 """
 
 from __future__ import annotations
@@ -15,7 +19,9 @@ from shared.results import (
     BOOTSTRAP_SEED,
     DEFAULT_LINES,
     DEFAULT_ROWS,
+    DEFAULT_SMOOTH,
     DER_KEY,
+    EPISODES,
     FIELDS,
     THRESHOLDS,
     ArmKey,
@@ -24,21 +30,26 @@ from shared.results import (
     Run,
     arm_name,
     bootstrap_ratio,
+    check_smooth,
     heading,
     label,
     mean_ci,
+    smoothed_success,
 )
 
 
-def final_success(run: Run) -> float:
-    """The success rate of the seed's last iteration that has one."""
-    values = run.columns["success_rate"][~np.isnan(run.columns["success_rate"])]
+def final_success(run: Run, smooth: int = DEFAULT_SMOOTH) -> float:
+    """The seed's smoothed success (over its last `smooth` iterations' episodes) at its last iteration,
+    or where that window has no episodes at the last iteration whose window has some; NaN if none has."""
+    values = smoothed_success(run, smooth)
+    values = values[~np.isnan(values)]
     return float(values[-1]) if len(values) else math.nan
 
 
-def steps_to(run: Run, threshold: float) -> float:
-    """env_steps of the seed's first iteration with success_rate >= threshold; NaN if it never got there."""
-    hit = np.flatnonzero(run.columns["success_rate"] >= threshold)
+def steps_to(run: Run, threshold: float, smooth: int = DEFAULT_SMOOTH) -> float:
+    """env_steps of the seed's first iteration whose smoothed success (over the last `smooth` iterations'
+    episodes) is >= threshold; NaN if it never got there."""
+    hit = np.flatnonzero(smoothed_success(run, smooth) >= threshold)
     return float(run.columns["env_steps"][hit[0]]) if len(hit) else math.nan
 
 
@@ -47,27 +58,30 @@ def _stat(values: np.ndarray) -> dict[str, float | int]:
     return {"mean": float(mean[0]), "half_width": float(half[0]), "n": int(n[0])}
 
 
-def arm_summary(seeds: list[Run]) -> dict[str, Any]:
-    """Final success rate over the seeds, and env steps to each threshold over the seeds that reached it."""
-    finals = np.array([final_success(r) for r in seeds])
+def arm_summary(seeds: list[Run], smooth: int = DEFAULT_SMOOTH) -> dict[str, Any]:
+    """Final success rate over the seeds, and env steps to each threshold over the seeds that reached it
+    (success over the last `smooth` iterations' episodes)."""
+    finals = np.array([final_success(r, smooth) for r in seeds])
     out: dict[str, Any] = {"seeds": len(seeds), "final_success": _stat(finals)}
     for thr in THRESHOLDS:
-        steps = np.array([steps_to(r, thr) for r in seeds])
+        steps = np.array([steps_to(r, thr, smooth) for r in seeds])
         reached = steps[~np.isnan(steps)]
         out[f"steps_to_{thr:g}"] = {**_stat(reached), "reached": len(reached), "values": reached.tolist()}
     return out
 
 
-def summary_table(results: Results) -> list[dict[str, Any]]:
+def summary_table(results: Results, smooth: int = DEFAULT_SMOOTH) -> list[dict[str, Any]]:
     """One row per row value. DER vs no DER lines (the paper's): each arm's summary (None where the arm is
     absent) and the DER / no-DER ratio of mean env steps to each threshold with its bootstrap interval.
     Other lines: an entry per line value with its summary and the ratio to the first line value's (None
-    for the first itself)."""
+    for the first itself). Success: over each seed's last `smooth` iterations' episodes."""
+    smooth = check_smooth(smooth)
     row_field, line_field = (FIELDS.get(k, k) for k in (results.rows_key, results.lines_key))
     lines = results.lines()
     table = []
     for value in results.rows():
-        summaries = [arm_summary(s) if (s := results.arms.get((value, line))) else None for line in lines]
+        summaries = [arm_summary(s, smooth) if (s := results.arms.get((value, line))) else None
+                     for line in lines]  # fmt: skip
         if results.paired:  # lines: [True, False]
             row: dict[str, Any] = {row_field: value, "der": summaries[0], "no_der": summaries[1]}
             row.update({f"ratio_{thr:g}": _ratio(summaries[0], summaries[1], thr) for thr in THRESHOLDS})
@@ -121,9 +135,18 @@ def _table_columns(rows: list[dict[str, Any]], lines_key: str) -> tuple[list[str
     return names, [f"{name} / {names[0]}" for name in names[1:]], body
 
 
-def markdown_table(rows: list[dict[str, Any]], rows_key: str = DEFAULT_ROWS,
-                   lines_key: str = DEFAULT_LINES) -> str:  # fmt: skip
-    """The table of `summary_table` in markdown, with a line on what each column means."""
+def success_window(smooth: int) -> str:
+    """The footnote's words for the table's success window."""
+    if smooth == 1:
+        return "success over the last 1 iteration's episodes (each iteration's own success rate, --smooth 1)"
+    return f"success over the last {smooth} iterations' episodes, episode-weighted (--smooth {smooth})"
+
+
+def markdown_table(rows: list[dict[str, Any]], rows_key: str = DEFAULT_ROWS, lines_key: str = DEFAULT_LINES,
+                   smooth: int = DEFAULT_SMOOTH) -> str:  # fmt: skip
+    """The table of `summary_table` (made with the same `smooth`) in markdown, with a line on what each
+    column means."""
+    smooth = check_smooth(smooth)
     row_field = FIELDS.get(rows_key, rows_key)
     names, ratio_names, body = _table_columns(rows, lines_key)
     head = [row_field, *(f"final success, {name}" for name in names)]
@@ -146,9 +169,12 @@ def markdown_table(rows: list[dict[str, Any]], rows_key: str = DEFAULT_ROWS,
         faster = f"X reached it in fewer env steps than {first}"
     lines += [
         "",
-        "Mean ± 95% Student-t half-width over seeds. Final success: each seed's last iteration. Env steps "
-        "to X%: the env steps of a seed's first iteration with success rate >= X, over the seeds that "
-        f"reached it (k/n reached). {versus} with a 95% percentile bootstrap interval "
+        "Mean ± 95% Student-t half-width over seeds. A seed's success at an iteration: "
+        f"{success_window(smooth)}; its first iterations take those there are so far. Final success: a "
+        "seed's success at its last iteration (with episodes in its window). Env steps to X%: the env "
+        "steps of a seed's first iteration with success >= X, over the seeds that reached it (k/n "
+        f"reached). The curves in the figures are raw per-iteration values. {versus} with a 95% "
+        "percentile bootstrap interval "
         f"({BOOTSTRAP_RESAMPLES} resamples of each arm's reaching seeds, seed {BOOTSTRAP_SEED}); below 1: "
         f"{faster}; — where either arm has fewer than 2 seeds that reached it.",
     ]
@@ -177,10 +203,18 @@ def _curve_entry(c: Curve) -> dict[str, Any]:
     return {"x": c.x, "mean": c.mean, "half_width": c.half_width, "n": c.n}
 
 
+def equal_weight_runs(results: Results) -> list[str]:
+    """The runs whose progress.csv has no episodes_this_iter (older runs): their iterations weigh the
+    same in the table's success window."""
+    return [r.name for seeds in results.arms.values() for r in seeds if EPISODES not in r.columns]
+
+
 def results_document(results: Results, curves_by_x: dict[str, dict[ArmKey, dict[str, Curve]]],
-                     table: list[dict[str, Any]], command: str) -> dict[str, Any]:  # fmt: skip
+                     table: list[dict[str, Any]], command: str,
+                     smooth: int = DEFAULT_SMOOTH) -> dict[str, Any]:  # fmt: skip
     """What results.json holds: the arms (their row and line values) and their seeds, every plotted
-    array, the table, the command."""
+    array (raw per-iteration values), the table and its success window (`smooth` iterations, and the runs
+    weighing their iterations equally in it), the command."""
     keys = (results.rows_key, results.lines_key)
     row_field, line_field = (FIELDS.get(k, k) for k in keys)
     arms = {
@@ -200,6 +234,8 @@ def results_document(results: Results, curves_by_x: dict[str, dict[ArmKey, dict[
         "arms": arms,
         "skipped": [{"name": n, "reason": why} for n, why in results.skipped],
         "curves": plotted,
+        "smooth": smooth,
+        "equal_weight_runs": equal_weight_runs(results),
         "table": table,
     }
     return _json_floats(doc)

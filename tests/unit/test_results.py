@@ -23,9 +23,10 @@ from shared.results import (
     load_results,
     mean_ci,
     ordered,
+    smoothed_success,
     t_quantile,
 )
-from shared.results_table import markdown_table, summary_table
+from shared.results_table import final_success, markdown_table, steps_to, summary_table
 
 pytestmark = pytest.mark.unit
 
@@ -59,9 +60,10 @@ RUNS = {
 
 
 def write_run(run_dir: Path, structure: str, der: bool, seed: int, steps: list[int],
-              success: list[float | None], env_id: str = ENV,
-              settings: dict | None = None) -> Path:  # fmt: skip
-    """A run directory; `settings`: more config keys, dotted (replay.num_shards: 2)."""
+              success: list[float | None], env_id: str = ENV, settings: dict | None = None,
+              episodes: list[int] | None = None) -> Path:  # fmt: skip
+    """A run directory; `settings`: more config keys, dotted (replay.num_shards: 2); `episodes`: an
+    episodes_this_iter column (without it, as older runs: no such column)."""
     run_dir.mkdir(parents=True)
     config = {"run_id": run_dir.name, "seed": seed, "env": {"id": env_id},
               "replay": {"structure": structure}, "der": {"enabled": der}}  # fmt: skip
@@ -74,10 +76,13 @@ def write_run(run_dir: Path, structure: str, der: bool, seed: int, steps: list[i
     (run_dir / "config.yaml").write_text(yaml.safe_dump(config))
     with open(run_dir / "progress.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["iteration", *EXTRA[:1], "env_steps", "success_rate", "episode_reward_mean", *EXTRA[1:]])
+        per_iter = ["episodes_this_iter"] if episodes is not None else []
+        w.writerow(["iteration", *EXTRA[:1], "env_steps", *per_iter, "success_rate", "episode_reward_mean",
+                    *EXTRA[1:]])  # fmt: skip
         for i, (s, p) in enumerate(zip(steps, success, strict=True), 1):
             reward = "" if p is None else round(100 * p - 20 + 3 * seed + 0.7 * i, 4)
-            w.writerow([i, 5.0 * i, s, "" if p is None else p, reward, i * 10, i * 50, i * 512, ""])
+            ep = [episodes[i - 1]] if episodes is not None else []
+            w.writerow([i, 5.0 * i, s, *ep, "" if p is None else p, reward, i * 10, i * 50, i * 512, ""])
     return run_dir
 
 
@@ -102,6 +107,17 @@ def plotted(tmp_path_factory):
     root = write_experiment(tmp_path_factory.mktemp("experiment"))
     out = root / "plots"
     assert plot([str(root), "--out", str(out), "--points", str(POINTS)]) == 0
+    return root, out, json.loads((out / "results.json").read_text()), (out / "results.md").read_text()
+
+
+@pytest.fixture(scope="module")
+def plotted_k1(plotted):
+    """The same experiment with `--smooth 1` (each iteration's own success rate: the per-iteration numbers)
+    and the iteration figure only."""
+    root = plotted[0]
+    out = root / "plots-k1"
+    argv = [str(root), "--out", str(out), "--points", str(POINTS), "--x", "iteration", "--smooth", "1"]
+    assert plot(argv) == 0
     return root, out, json.loads((out / "results.json").read_text()), (out / "results.md").read_text()
 
 
@@ -137,6 +153,50 @@ def approx_or_none(value):
     return None if value is None else pytest.approx(value, rel=1e-9, abs=1e-9)
 
 
+def naive_smoothed(rows: list[dict[str, str]], k: int) -> list[float | None]:
+    """Each row's success over the episodes of rows i-k+1..i (those there are), episode-weighted; rows
+    with an empty success_rate or 0 episodes_this_iter left out, and every row weighing 1 without that
+    column; None where the window has no episodes."""
+    out = []
+    for i in range(len(rows)):
+        num = den = 0.0
+        for row in rows[max(0, i - k + 1) : i + 1]:
+            weight = float(row["episodes_this_iter"]) if "episodes_this_iter" in row else 1.0
+            if row["success_rate"] == "" or weight == 0:
+                continue
+            num += float(row["success_rate"]) * weight
+            den += weight
+        out.append(num / den if den else None)
+    return out
+
+
+def naive_summary(seeds: list[list[dict[str, str]]], k: int) -> dict:
+    """Each seed's final success (its last iteration's smoothed success, or the last one there is) and
+    env steps to 50% and 80% (its first iteration with smoothed success >= X), by a loop."""
+    finals, steps = [], {0.5: [], 0.8: []}
+    for rows in seeds:
+        smoothed = naive_smoothed(rows, k)
+        finals.append([v for v in smoothed if v is not None][-1])
+        for thr, reached in steps.items():
+            hit = [r["env_steps"] for r, v in zip(rows, smoothed, strict=True) if v is not None and v >= thr]
+            reached += [float(x) for x in hit[:1]]
+    return {"finals": finals, "steps": steps}
+
+
+def assert_summary_is_naive(summary: dict, seeds: list[list[dict[str, str]]], k: int) -> None:
+    expected = naive_summary(seeds, k)
+    finals = expected["finals"]
+    assert summary["seeds"] == len(seeds) and summary["final_success"]["n"] == len(finals)
+    assert summary["final_success"]["mean"] == pytest.approx(statistics.mean(finals), rel=1e-9, abs=1e-12)
+    half = t_quantile(len(finals) - 1) * statistics.stdev(finals) / math.sqrt(len(finals))
+    assert summary["final_success"]["half_width"] == pytest.approx(half, rel=1e-9, abs=1e-12)
+    for thr, values in expected["steps"].items():
+        st = summary[f"steps_to_{thr:g}"]
+        assert st["values"] == values and st["reached"] == len(values)
+        if values:
+            assert st["mean"] == pytest.approx(statistics.mean(values))
+
+
 @pytest.mark.parametrize("x_col", ["env_steps", "iteration"])
 @pytest.mark.parametrize("metric", ["success_rate", "episode_reward_mean"])
 def test_plotted_means_and_cis_equal_a_loop_over_the_csv_rows(plotted, x_col, metric):
@@ -169,8 +229,9 @@ def test_the_env_steps_grid_ends_at_the_median_so_the_longest_seeds_go_alone_onl
     assert reward["n"][2] == 3  # at 233.3: seed 2's empty row (200) keeps its value of 90 env steps
 
 
-def test_steps_to_50_and_80_percent_by_hand(plotted):
-    _, _, doc, md = plotted
+def test_steps_to_50_and_80_percent_by_hand_with_smooth_1_the_per_iteration_numbers(plotted_k1):
+    _, _, doc, md = plotted_k1
+    assert doc["smooth"] == 1
     rows = {r["structure"]: r for r in doc["table"]}
     der, no_der = rows["none"]["der"], rows["none"]["no_der"]
     assert der["seeds"] == 3
@@ -187,15 +248,50 @@ def test_steps_to_50_and_80_percent_by_hand(plotted):
     assert rows["all_shots_all"]["der"]["steps_to_0.8"]["values"] == [300, 350, 380]
     assert "(2/3 reached)" in md and "555 ± 572 (2/3 reached)" in md
     assert "below 1: DER reached it in fewer env steps" in md
+    assert "success over the last 1 iteration's episodes (each iteration's own success rate, --smooth 1" in md
+    assert "no episodes_this_iter column" not in md  # weights do not matter to a window of one
 
 
-def test_the_bootstrap_ratio_is_deterministic_and_brackets_the_point_ratio(plotted):
-    root, _, doc, md = plotted
+def test_the_default_window_of_3_iterations_by_hand(plotted):
+    _, _, doc, md = plotted
+    assert doc["smooth"] == 3 and len(doc["equal_weight_runs"]) == 12  # no episodes_this_iter: weights 1
+    der = doc["table"][0]["der"]  # none/der, each seed's mean of its last 3 iterations' rates
+    # seed 0: 0, .15, .3, .5833, .7833; seed 1: .1, .3, .4333, .6733; seed 2 (iteration 2 empty): 0, 0, .2,
+    # .475, .55, .6667. A seed's first iterations take those so far.
+    assert der["steps_to_0.5"]["values"] == [600, 510, 620]
+    assert der["steps_to_0.8"]["values"] == [] and der["steps_to_0.8"]["reached"] == 0
+    finals = [(0.6 + 0.85 + 0.9) / 3, (0.5 + 0.7 + 0.82) / 3, (0.55 + 0.7 + 0.75) / 3]
+    assert der["final_success"]["mean"] == pytest.approx(statistics.mean(finals))
+    assert "success over the last 3 iterations' episodes, episode-weighted (--smooth 3)" in md
+    assert "12 of the runs have no episodes_this_iter column (older runs)" in md
+    assert "(0/3 reached)" in md and "The curves in the figures are raw per-iteration values." in md
+
+
+@pytest.mark.parametrize("k", [1, 2, 3, 5])
+def test_the_table_equals_a_loop_over_the_csv_rows_for_any_window(plotted, k):
+    root = plotted[0]
+    table = summary_table(load_results(root), smooth=k)
+    for row in table:
+        for der in (True, False):
+            seeds = [csv_rows(d) for d in arm_dirs(root, row["structure"], der)]
+            assert_summary_is_naive(row["der" if der else "no_der"], seeds, k)
+
+
+def test_the_curves_stay_raw_whatever_the_window(plotted, plotted_k1):
+    _, out, doc, _ = plotted
+    _, out_k1, doc_k1, _ = plotted_k1
+    assert doc_k1["curves"]["iteration"] == doc["curves"]["iteration"]
+    assert (out_k1 / "results_iteration.svg").read_bytes() == (out / "results_iteration.svg").read_bytes()
+    assert doc_k1["table"] != doc["table"]
+
+
+def test_the_bootstrap_ratio_is_deterministic_and_brackets_the_point_ratio(plotted_k1):
+    root, _, doc, md = plotted_k1
     ratio = doc["table"][0]["ratio_0.5"]  # none: DER 380 mean env steps, no DER 650
     assert doc["table"][0]["structure"] == "none"
     assert ratio["ratio"] == pytest.approx(380 / 650)
     assert ratio["low"] < ratio["ratio"] < ratio["high"]
-    again = summary_table(load_results(root))[0]["ratio_0.5"]
+    again = summary_table(load_results(root), smooth=1)[0]["ratio_0.5"]
     assert again == ratio
     assert bootstrap_ratio(np.array([400.0, 260, 480]), np.array([750.0, 560, 640])) == (
         ratio["ratio"], ratio["low"], ratio["high"])  # fmt: skip
@@ -209,7 +305,7 @@ def test_pngs_and_svgs_are_written_and_the_command_is_recorded(plotted, capsys):
         png = (out / f"results_{x}.png").read_bytes()
         assert png.startswith(b"\x89PNG") and len(png) > 10_000
         assert (out / f"results_{x}.svg").stat().st_size > 10_000
-    command = f"der plot {root} --out {out} --x both --points {POINTS}"
+    command = f"der plot {root} --out {out} --x both --points {POINTS} --smooth 3"
     assert doc["command"] == command and f"`{command}`" in md
 
 
@@ -345,10 +441,11 @@ def grid_arm(shards: int, interval: int) -> str:
 
 @pytest.fixture(scope="module")
 def grid_plotted(tmp_path_factory):
-    """One `der plot --rows replay.num_shards --lines der.refresh_interval` of the synthetic grid."""
+    """One `der plot --rows replay.num_shards --lines der.refresh_interval --smooth 1` of the synthetic
+    grid (its table by hand: each iteration's own success rate)."""
     root = write_grid(tmp_path_factory.mktemp("grid"))
     out = root / "plots"
-    assert plot([str(root), "--out", str(out), "--points", str(POINTS), *GRID_ARGS]) == 0
+    assert plot([str(root), "--out", str(out), "--points", str(POINTS), *GRID_ARGS, "--smooth", "1"]) == 0
     return root, out, json.loads((out / "results.json").read_text()), (out / "results.md").read_text()
 
 
@@ -431,7 +528,8 @@ def test_grid_table_rows_columns_and_ratio_to_the_first_line_by_hand(grid_plotte
 
 def test_the_grid_command_is_recorded_and_makes_the_same_outputs_again(grid_plotted):
     root, out, doc, md = grid_plotted
-    command = f"der plot {root} --out {out} --x both --points {POINTS} --rows {SHARDS} --lines {INTERVAL}"
+    command = (f"der plot {root} --out {out} --x both --points {POINTS} --smooth 1 --rows {SHARDS} "
+               f"--lines {INTERVAL}")  # fmt: skip
     assert doc["command"] == command and f"`{command}`" in md
     svg = (out / "results_iteration.svg").read_bytes()
     assert plot(shlex.split(command)[2:]) == 0
@@ -458,11 +556,14 @@ def test_der_lines_under_other_rows_keep_the_der_no_der_ratio(tmp_path):
             for seed in (0, 1):
                 write_run(tmp_path / f"{shards}-{der}-{seed}", "none", der, seed, [100, 200, 300],
                           [0.1, 0.5 if der else 0.2, 0.6], settings={SHARDS: shards})  # fmt: skip
-    table = summary_table(load_results(tmp_path, SHARDS, "der.enabled"))
+    table = summary_table(load_results(tmp_path, SHARDS, "der.enabled"), smooth=1)
     assert [row[SHARDS] for row in table] == [2, 10]
     assert set(table[0]) == {SHARDS, "der", "no_der", "ratio_0.5", "ratio_0.8"}
     assert table[0]["ratio_0.5"]["ratio"] == pytest.approx(200 / 300)
-    md = markdown_table(table, SHARDS, "der.enabled")
+    smoothed = summary_table(load_results(tmp_path, SHARDS, "der.enabled"))  # 0.1, 0.3, 0.4: never 50%
+    assert smoothed[0]["der"]["steps_to_0.5"]["reached"] == 0
+    assert math.isnan(smoothed[0]["ratio_0.5"]["ratio"])
+    md = markdown_table(table, SHARDS, "der.enabled", smooth=1)
     assert md.startswith(f"| {SHARDS} | final success, DER | final success, no DER | env steps to 50%, DER |")
     assert f"| {SHARDS}=2 | " in md and "DER / no DER: the ratio" in md
 
@@ -490,3 +591,115 @@ def test_a_run_without_a_grid_key_gives_exit_code_2_naming_the_file_and_the_key(
     assert "replay {" in (err := capsys.readouterr().err) and "is not a string, bool or number" in err
     assert plot([str(root), "--rows", SHARDS, "--lines", SHARDS]) == 2
     assert "--rows and --lines are both replay.num_shards" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_a_grid_table_equals_a_loop_over_the_csv_rows(grid_plotted, k):
+    root = grid_plotted[0]
+    table = summary_table(load_results(root, SHARDS, INTERVAL), smooth=k)
+    for row in table:
+        for entry in row["lines"]:
+            dirs = sorted(root.glob(f"shards{row[SHARDS]}-every{entry[INTERVAL]}-s*"))
+            assert_summary_is_naive(entry["summary"], [csv_rows(d) for d in dirs], k)
+
+
+# ---- the success window over episodes: episodes_this_iter of unequal sizes ----------------------------
+# (structure, der) -> per seed: (env_steps, success_rate, episodes_this_iter). None: an iteration without
+# episodes and an empty success_rate; (0.0, 0): the learner's row of an iteration without episodes. A few
+# iterations hold few episodes (5, 3, 6), so weighting by episodes differs from the mean of the rates.
+EPISODE_RUNS = {
+    ("none", True): [
+        ([100, 200, 300, 400, 500, 600], [0.0, 0.6, 0.2, 0.7, 0.9, 0.8], [30, 5, 25, 28, 12, 27]),
+        ([100, 200, 300, 400, 500], [0.1, None, 0.5, 0.75, 0.85], [20, 0, 30, 24, 26]),
+        (list(range(110, 771, 110)), [0.0, 0.3, 0.0, 0.65, 0.8, 0.0, 0.9], [28, 27, 0, 30, 25, 0, 3]),
+    ],
+    ("none", False): [
+        ([120, 240, 360, 480, 600], [0.0, 0.2, 0.45, 0.6, 0.7], [30, 29, 26, 28, 30]),
+        ([100, 200, 300, 400, 500, 600], [0.0, 0.1, None, 0.5, 0.55, 0.9], [25, 31, 0, 27, 22, 6]),
+        ([130, 260, 390, 520, 650], [0.05, 0.35, 0.6, 0.85, None], [26, 26, 25, 25, 0]),
+    ],
+}
+
+
+@pytest.fixture(scope="module")
+def episodes_plotted(tmp_path_factory):
+    """`der plot --x iteration` (the default window, 3) of runs with an episodes_this_iter column."""
+    root = tmp_path_factory.mktemp("episodes")
+    for (structure, der), seeds in EPISODE_RUNS.items():
+        for seed, (steps, success, episodes) in enumerate(seeds):
+            write_run(root / f"{structure}-{'der' if der else 'noder'}-s{seed}", structure, der, seed, steps,
+                      success, episodes=episodes)  # fmt: skip
+    out = root / "plots"
+    assert plot([str(root), "--out", str(out), "--x", "iteration"]) == 0
+    return root, out, json.loads((out / "results.json").read_text()), (out / "results.md").read_text()
+
+
+@pytest.mark.parametrize("k", [1, 2, 3, 4])
+def test_the_episode_weighted_table_equals_a_loop_over_the_csv_rows(episodes_plotted, k):
+    root, _, doc, _ = episodes_plotted
+    table = doc["table"] if k == 3 else summary_table(load_results(root), smooth=k)
+    assert doc["smooth"] == 3 and doc["equal_weight_runs"] == []
+    for der in (True, False):
+        seeds = [csv_rows(d) for d in arm_dirs(root, "none", der)]
+        assert_summary_is_naive(table[0]["der" if der else "no_der"], seeds, k)
+
+
+def test_the_episode_weighted_window_by_hand(episodes_plotted):
+    root, out, doc, md = episodes_plotted
+    der = doc["table"][0]["der"]
+    # seed 0, iteration 2: (0*30 + .6*5) / 35 = .086 (the mean of the rates would be .3); iteration 6:
+    # (.7*28 + .9*12 + .8*27) / 67; seed 2's 0-episode rows (0.0) are left out: iteration 7 is
+    # (.8*25 + .9*3) / 28, iteration 5 (.65*30 + .8*25) / 55 = .718.
+    seeds = {r.seed: r for r in load_results(root).arms[("none", True)]}
+    assert smoothed_success(seeds[0])[1] == pytest.approx(3 / 35)
+    assert final_success(seeds[0]) == pytest.approx((0.7 * 28 + 0.9 * 12 + 0.8 * 27) / 67)
+    assert final_success(seeds[2]) == pytest.approx((0.8 * 25 + 0.9 * 3) / 28)
+    assert steps_to(seeds[2], 0.5) == 550  # iteration 4: (.3*27 + .65*30) / 57 = .484
+    assert steps_to(seeds[2], 0.8) == 770  # iteration 7: .811 (iteration 5: .718)
+    assert steps_to(seeds[2], 0.8, smooth=1) == 550  # its own 0.8 at iteration 5
+    assert der["final_success"]["mean"] == pytest.approx(
+        statistics.mean([(0.7 * 28 + 0.9 * 12 + 0.8 * 27) / 67, (0.5 * 30 + 0.75 * 24 + 0.85 * 26) / 80,
+                         (0.8 * 25 + 0.9 * 3) / 28]))  # fmt: skip
+    # no DER seed 2 ends on an iteration without episodes: with --smooth 1 its final is iteration 4's.
+    no_der = {r.seed: r for r in load_results(root).arms[("none", False)]}
+    assert final_success(no_der[2], smooth=1) == 0.85
+    assert "success over the last 3 iterations' episodes, episode-weighted (--smooth 3)" in md
+    assert "no episodes_this_iter column" not in md
+    command = f"der plot {root} --out {out} --x iteration --points 50 --smooth 3"
+    assert doc["command"] == command and f"`{command}`" in md
+    assert plot(shlex.split(command)[2:]) == 0  # the recorded command makes the same outputs again
+    assert json.loads((out / "results.json").read_text()) == doc and (out / "results.md").read_text() == md
+
+
+def test_a_single_lucky_iteration_does_not_reach_50_percent_with_a_window_of_3(tmp_path):
+    # One iteration at 0.55 between iterations at 0.0 (and one of 5 episodes at 0.6); then a lucky last one.
+    success = [0.0, 0.0, 0.55, 0.0, 0.05, 0.6, 0.0, 0.1, 0.0, 0.0, 0.55]
+    episodes = [28, 27, 29, 26, 30, 5, 27, 28, 26, 29, 27]
+    write_run(tmp_path / "lucky", "none", True, 0, [100 * (i + 1) for i in range(11)], success,
+              episodes=episodes)  # fmt: skip
+    (run,) = load_results(tmp_path).arms[("none", True)]
+    assert steps_to(run, 0.5, smooth=1) == 300 and final_success(run, smooth=1) == 0.55
+    assert math.isnan(steps_to(run, 0.5, smooth=3)) and max(smoothed_success(run, 3)) < 0.25
+    assert final_success(run, smooth=3) == pytest.approx(0.55 * 27 / (26 + 29 + 27))
+    assert smoothed_success(run, 3)[5] == pytest.approx((0.05 * 30 + 0.6 * 5) / 61)  # not (0 + .05 + .6) / 3
+    summary = summary_table(load_results(tmp_path))[0]["der"]
+    assert summary["steps_to_0.5"]["reached"] == 0 and summary["final_success"]["mean"] < 0.2
+
+
+def test_a_window_below_1_or_not_an_integer_gives_exit_code_2_naming_smooth(tmp_path, capsys):
+    root = write_experiment(tmp_path / "exp")
+    for bad in ("0", "-2"):
+        assert plot([str(root), "--smooth", bad]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: --smooth must be an integer >= 1") and f"got {bad}" in err
+    assert not (root / "results.json").exists()
+    with pytest.raises(SystemExit) as e:
+        plot([str(root), "--smooth", "1.5"])
+    assert e.value.code == 2 and "argument --smooth: invalid int value: '1.5'" in capsys.readouterr().err
+    (run, *_) = load_results(root).arms[("none", True)]
+    for bad in (0, 2.0, True):
+        with pytest.raises(ValueError, match=r"--smooth\) must be an integer >= 1"):
+            smoothed_success(run, bad)
+    with pytest.raises(SystemExit):
+        plot(["--help"])
+    assert "figures' curves stay raw per iteration" in " ".join(capsys.readouterr().out.split())
