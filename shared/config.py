@@ -256,9 +256,17 @@ class LearnerConfig(Section):
 
 
 class StopConfig(Section):
-    success_rate: float | None = Field(0.9, ge=0.0, le=1.0, description="stop when an iteration reaches this")
+    success_rate: float | None = Field(
+        0.9, ge=0.0, le=1.0, description="stop when an iteration (or success_window of them) reaches this"
+    )
     min_episodes: int = Field(
         10, ge=1, description="episodes an iteration needs before its success rate counts"
+    )
+    success_window: int = Field(
+        1,
+        ge=1,
+        description="iterations the success_rate rule pools, episode-weighted as `der plot --smooth K` "
+        "does (1: each iteration alone; the window needs min_episodes episodes in all)",
     )
     iterations: int | None = Field(None, ge=1, description="stop after this many iterations")
     time_s: float | None = Field(None, gt=0.0, description="stop after this many seconds of training")

@@ -6,13 +6,14 @@
 #   der experiment configs/experiments/peg-in-hole-study.yaml
 #   der plot runs/experiments/peg-in-hole-study --rows replay.num_shards --lines der.refresh_interval
 # As in the other grids: the same trained samples per env step (learner.replay_ratio) in every run, a fixed
-# env-step budget, and a run stops at 0.9 success.
+# env-step budget, and a run stops at 0.9 success over its last 3 iterations' episodes.
 base: ../peg-in-hole-fast.yaml
 set:
   - replay.structure=none
   - der.enabled=true
   - learner.replay_ratio=128
   - stop.env_steps=300000
+  - stop.success_window=3
 grid:
   der.refresh_interval: [250, 1000, 4000]
   replay.num_shards: [1, 2, 4]

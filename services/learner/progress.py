@@ -45,6 +45,8 @@ class IterationLog:
         self.window: list[tuple[float, int, bool]] = []
         self.best_success = 0.0
         self.last_success = 0.0
+        # (successes, episodes) of the last stop.success_window closed iterations, for the stop rule.
+        self.recent: list[tuple[int, int]] = []
         self._file: Any = None
         self._csv: Any = None
 
@@ -88,12 +90,15 @@ class IterationLog:
             "iteration": self.iteration,
             "best_success": self.best_success,
             "last_success": self.last_success,
+            "recent": [list(r) for r in self.recent],
         }
 
     def load_state(self, state: dict[str, Any]) -> None:
         self.iteration = int(state["iteration"])
         self.best_success = float(state["best_success"])
         self.last_success = float(state["last_success"])
+        recent = state.get("recent", [])  # absent in checkpoints of older runs: the window starts empty
+        self.recent = [(int(wins), int(n)) for wins, n in recent][-self.cfg.stop.success_window :]
 
     def add_episode(self, episode_return: float, length: int, success: bool) -> None:
         self.window.append((episode_return, length, success))
@@ -166,15 +171,19 @@ class IterationLog:
         self.last_success = success_rate
         if len(self.window) >= self.cfg.stop.min_episodes:
             self.best_success = max(self.best_success, success_rate)
+        wins = sum(1 for w in self.window if w[2])
+        self.recent = [*self.recent, (wins, len(self.window))][-self.cfg.stop.success_window :]
         self.window = []
         return row
 
     def stop_reason(self, row: dict[str, Any], elapsed_s: float) -> str | None:
         """The stop rule this row meets (success rate, iterations, time budget), or None."""
         st = self.cfg.stop
-        enough = row["episodes_this_iter"] >= st.min_episodes
-        if st.success_rate is not None and enough and row["success_rate"] >= st.success_rate:
-            return f"success_rate {row['success_rate']:.3f} >= {st.success_rate}"
+        if st.success_rate is not None:
+            rate, episodes = self.window_success()
+            if episodes >= st.min_episodes and rate >= st.success_rate:
+                over = f" over the last {len(self.recent)} iterations" if st.success_window > 1 else ""
+                return f"success_rate {rate:.3f}{over} >= {st.success_rate}"
         if st.iterations is not None and self.iteration >= st.iterations:
             return f"reached {st.iterations} iterations"
         if st.time_s is not None and elapsed_s >= st.time_s:
@@ -182,6 +191,14 @@ class IterationLog:
         if st.env_steps is not None and int(row["env_steps"]) >= st.env_steps:
             return f"env step budget {st.env_steps} reached"
         return None
+
+    def window_success(self) -> tuple[float, int]:
+        """The success rate over the episodes of the last stop.success_window closed iterations
+        (episode-weighted, as `der plot --smooth` computes it) and how many episodes that is."""
+        episodes = sum(n for _, n in self.recent)
+        if episodes == 0:
+            return 0.0, 0
+        return sum(wins for wins, _ in self.recent) / episodes, episodes
 
     def close_file(self) -> None:
         if self._file is not None:

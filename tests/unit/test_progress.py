@@ -58,6 +58,38 @@ def test_stop_rules(tmp_path, sets, episodes, elapsed, expect) -> None:
     assert log.stop_reason(row, elapsed) == expect
 
 
+def test_the_success_rule_can_pool_a_window_of_iterations_episode_weighted(tmp_path) -> None:
+    sets = ["stop.success_rate=0.8", "stop.min_episodes=4", "stop.success_window=3"]
+    log = IterationLog(load_config(None, sets), tmp_path / "p.csv")
+    reasons = []
+    # iterations of (successes, episodes): one lucky iteration alone does not stop the run
+    for wins, n in ((0, 4), (4, 4), (0, 0), (3, 4), (8, 8), (10, 10)):
+        for i in range(n):
+            log.add_episode(0.0, 10, i < wins)
+        reasons.append(log.stop_reason(log.close(_state(), {}, {}), 1.0))
+    # windows: 0/4; 4/8; 4/8 (an empty iteration takes a slot, as in der plot); 7/8; 15/16
+    assert reasons[:3] == [None, None, None]
+    assert reasons[3] == "success_rate 0.875 over the last 3 iterations >= 0.8"
+    assert log.window_success() == (21 / 22, 22)
+    # the window survives a checkpoint; older checkpoints without it start empty
+    resumed = IterationLog(load_config(None, sets), tmp_path / "q.csv")
+    resumed.load_state(log.state())
+    assert resumed.recent == [(3, 4), (8, 8), (10, 10)] and resumed.window_success() == log.window_success()
+    old = {k: v for k, v in log.state().items() if k != "recent"}
+    resumed.load_state(old)
+    assert resumed.recent == [] and resumed.window_success() == (0.0, 0)
+
+
+def test_a_one_iteration_window_is_the_per_iteration_rule(tmp_path) -> None:
+    cfg = load_config(None, ["stop.success_rate=0.9", "stop.min_episodes=2"])
+    log = IterationLog(cfg, tmp_path / "p.csv")
+    cases = ((2, 2, "success_rate 1.000 >= 0.9"), (0, 2, None), (9, 10, "success_rate 0.900 >= 0.9"))
+    for wins, n, expect in cases:
+        for i in range(n):
+            log.add_episode(0.0, 10, i < wins)
+        assert log.stop_reason(log.close(_state(), {}, {}), 1.0) == expect
+
+
 def test_samples_per_insert_is_the_ratio_the_shards_hold_when_rate_control_is_on(tmp_path) -> None:
     log = IterationLog(load_config(None, ["replay.num_shards=2"]), tmp_path / "p.csv")
     rate = {"inserted": 1500, "min_size": 500, "sampled": 400}
