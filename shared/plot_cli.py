@@ -21,6 +21,7 @@ from shared.results import (
     load_results,
 )
 from shared.results_plot import plot_figure
+from shared.results_runs import runs_markdown, runs_table
 from shared.results_table import equal_weight_runs, markdown_table, results_document, summary_table
 
 
@@ -57,12 +58,14 @@ def write_plots(results_dir: Path, out: Path, x_axes: list[str], points: int, co
         skipped += (f"\n{len(equal)} of the runs have no episodes_this_iter column (older runs): each of "
                     "their iterations weighs the same in the success window (results.json: "
                     "equal_weight_runs).")  # fmt: skip
+    per_run = runs_table(results, smooth)
     md = (f"# Results: {results.env_id}\n\n{text}\n{skipped}\n\n{figures}\n\n"
+          f"## Runs\n\n{runs_markdown(per_run, smooth)}\n\n"
           f"Made with `{command}` (in {Path.cwd()}).\n")  # fmt: skip
     paths.append(out / "results.md")
     paths[-1].write_text(md)
     paths.append(out / "results.json")
-    doc = results_document(results, curves_by_x, table, command, smooth)
+    doc = results_document(results, curves_by_x, table, command, smooth, per_run)
     paths[-1].write_text(json.dumps(doc, indent=1) + "\n")
     return paths, text
 

@@ -35,6 +35,8 @@ X_AXES = ("env_steps", "iteration")
 METRICS = ("success_rate", "episode_reward_mean")
 COLUMNS = ("iteration", "env_steps", *METRICS)
 EPISODES = "episodes_this_iter"  # read where progress.csv has it (older runs' have not): the success weights
+# Read where progress.csv has them, for the per-run table (shared/results_runs.py): what DER had to work with.
+DIAGNOSTICS = ("pool_episodes", "zone_pool_total", "zone_human_total")
 THRESHOLDS = (0.5, 0.8)
 DEFAULT_SMOOTH = 3  # iterations in the window of the table's success (der plot --smooth)
 BOOTSTRAP_RESAMPLES = 2000
@@ -84,7 +86,8 @@ class Run:
     line: Value
     seed: int
     env_id: str
-    columns: dict[str, np.ndarray]  # COLUMNS (and EPISODES where present) -> float arrays; NaN where empty
+    columns: dict[str, np.ndarray]  # COLUMNS (EPISODES, DIAGNOSTICS where present) -> floats; NaN where empty
+    stop: str | None = None  # summary.json's stop reason; None while the run has no summary.json
 
     @property
     def arm(self) -> ArmKey:
@@ -223,15 +226,16 @@ def bootstrap_ratio(num: np.ndarray, den: np.ndarray, resamples: int = BOOTSTRAP
 
 # ---- reading ---------------------------------------------------------------------------------------
 def read_progress(path: Path) -> dict[str, np.ndarray]:
-    """progress.csv's COLUMNS, and EPISODES where it has that column, as float arrays sorted by
-    iteration; empty metric cells become NaN."""
+    """progress.csv's COLUMNS, and EPISODES and DIAGNOSTICS where it has those columns, as float arrays
+    sorted by iteration; empty metric and diagnostic cells become NaN."""
     try:
         with open(path, newline="") as f:
             reader = csv.DictReader(f)
             missing = [c for c in COLUMNS if c not in (reader.fieldnames or COLUMNS)]
             if missing:
                 raise ResultsError(f"{path}: no column {', '.join(missing)} (columns: {reader.fieldnames})")
-            columns = [*COLUMNS, EPISODES] if EPISODES in (reader.fieldnames or ()) else list(COLUMNS)
+            optional = [c for c in (EPISODES, *DIAGNOSTICS) if c in (reader.fieldnames or ())]
+            columns = [*COLUMNS, *optional]
             raw = list(reader)
     except (OSError, csv.Error, UnicodeDecodeError) as e:
         raise ResultsError(f"{path}: not a readable CSV ({e})") from None
@@ -245,7 +249,7 @@ def read_progress(path: Path) -> dict[str, np.ndarray]:
 
 def _cell(path: Path, line: int, row: dict[str, Any], column: str) -> float:
     text = (row.get(column) or "").strip()
-    if not text and column in METRICS:
+    if not text and (column in METRICS or column in DIAGNOSTICS):
         return math.nan
     try:
         return float(text)
@@ -294,7 +298,26 @@ def read_run(run_dir: Path, name: str | None = None, rows_key: str = DEFAULT_ROW
         seed=seed,
         env_id=str(_config_value(path, config, "env.id")),
         columns=read_progress(run_dir / "progress.csv"),
+        stop=read_stop_reason(run_dir / "summary.json"),
     )
+
+
+STOP_TEXT_MAX = 120
+
+
+def read_stop_reason(path: Path) -> str | None:
+    """summary.json's `reason` (why the learner stopped), cut to STOP_TEXT_MAX characters; None without a
+    summary.json (a run not finished); a note saying so for one that cannot be read or has no reason."""
+    if not path.exists():
+        return None
+    try:
+        reason = json.loads(path.read_text()).get("reason")
+    except (OSError, ValueError, UnicodeDecodeError, AttributeError):
+        return f"({path.name} not readable)"
+    if not isinstance(reason, str) or not reason.strip():
+        return f"({path.name} has no reason)"
+    text = " ".join(reason.split())
+    return text if len(text) <= STOP_TEXT_MAX else text[: STOP_TEXT_MAX - 1] + "…"
 
 
 def run_dirs(results_dir: Path) -> list[tuple[str, Path]]:

@@ -703,3 +703,72 @@ def test_a_window_below_1_or_not_an_integer_gives_exit_code_2_naming_smooth(tmp_
     with pytest.raises(SystemExit):
         plot(["--help"])
     assert "figures' curves stay raw per iteration" in " ".join(capsys.readouterr().out.split())
+
+
+# ---- the per-run table ------------------------------------------------------------------------------
+def write_diagnostic_run(run_dir: Path, der: bool, seed: int, rows: list[tuple], reason: str | None) -> None:
+    """A run whose progress.csv has the pool and zone columns: rows of (env_steps, episodes_this_iter,
+    success_rate or None, pool_episodes, zone_pool_total, zone_human_total)."""
+    run_dir.mkdir(parents=True)
+    config = {"run_id": run_dir.name, "seed": seed, "env": {"id": ENV}, "replay": {"structure": "none"},
+              "der": {"enabled": der}}  # fmt: skip
+    (run_dir / "config.yaml").write_text(yaml.safe_dump(config))
+    with open(run_dir / "progress.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["iteration", "env_steps", "episodes_this_iter", "success_rate", "episode_reward_mean",
+                    "pool_episodes", "zone_pool_total", "zone_human_total"])  # fmt: skip
+        for i, (steps, n, rate, pool, zpool, zhuman) in enumerate(rows, 1):
+            cell = "" if rate is None else rate
+            w.writerow([i, steps, n, cell, "" if rate is None else -1.0, pool, zpool, zhuman])
+    if reason is not None:
+        (run_dir / "summary.json").write_text(json.dumps({"reason": reason, "env_steps": rows[-1][0]}))
+
+
+def test_the_runs_table_gives_each_seeds_first_success_pool_and_zones_by_hand(tmp_path):
+    root = tmp_path / "exp"
+    runs = {
+        (True, 0): [
+            (100, 10, 0.0, 0, 0, 0),
+            (200, 0, None, 0, 0, 0),
+            (300, 10, 0.2, 2, 0, 0),
+            (400, 10, 0.5, 7, 350, 0),
+            (500, 10, 0.9, 16, 800, 0),
+        ],
+        (True, 1): [(100, 10, 0.0, 0, 0, 0), (200, 10, 0.0, 0, 0, 0)],  # never succeeded: pool empty
+        (False, 0): [(100, 10, 0.1, 1, 0, 0), (250, 20, 0.4, 9, 0, 0)],  # no DER: pool fills, zones do not
+    }
+    reasons = {(True, 0): "success_rate 0.900 over the last 3 iterations >= 0.9", (True, 1): None,
+               (False, 0): "env step budget 250 reached"}  # fmt: skip
+    for (der, seed), rows in runs.items():
+        write_diagnostic_run(
+            root / f"{'der' if der else 'noder'}-s{seed}", der, seed, rows, reasons[der, seed]
+        )
+    # an older run: no pool or zone columns, no episodes_this_iter (its window weighs iterations the same:
+    # (0.0 + 0.3) / 2), and a summary.json that cannot be read
+    write_run(root / "noder-s1-old", "none", False, 1, [100, 200], [0.0, 0.3])
+    (root / "noder-s1-old" / "summary.json").write_text("{not json")
+    out = root / "plots"
+    assert plot([str(root), "--out", str(out), "--points", "5", "--smooth", "2", "--x", "iteration"]) == 0
+    doc = json.loads((out / "results.json").read_text())
+    got = {(r["arm"], r["seed"]): r for r in doc["runs"]}
+    assert list(got) == [("none/der", 0), ("none/der", 1), ("none/no_der", 0), ("none/no_der", 1)]
+
+    for (der, seed), rows in runs.items():
+        r = got["none/der" if der else "none/no_der", seed]
+        first = next((steps for steps, n, rate, *_ in rows if rate is not None and rate > 0), None)
+        scored = [(n, rate) for _, n, rate, *_ in rows]
+        last2 = [(n, rate) for n, rate in scored[-2:] if rate is not None and n > 0]
+        final = sum(n * rate for n, rate in last2) / sum(n for n, _ in last2)
+        assert r["first_success_env_steps"] == first
+        assert r["final_success"] == pytest.approx(final)
+        assert (r["env_steps"], r["iterations"]) == (rows[-1][0], len(rows))
+        assert (r["pool_episodes"], r["zone_pool_transitions"], r["zone_human_transitions"]) == rows[-1][3:]
+        assert r["stop"] == reasons[der, seed]
+    old = got["none/no_der", 1]
+    assert old["stop"] == "(summary.json not readable)"
+    assert old["pool_episodes"] is None and old["first_success_env_steps"] == 200  # older columns: null
+    md = (out / "results.md").read_text()
+    runs_md = md[md.index("## Runs") :]
+    assert "| none/der | 1 | (running: no summary.json) | 200 | — | 0.00 | 0 | 0 | 0 |" in runs_md
+    assert "| none/der | 0 | success_rate 0.900 over the last 3 iterations >= 0.9 | 500 | 300 |" in runs_md
+    assert "| none/no_der | 1 | (summary.json not readable) | 200 | 200 | 0.15 | — | — | — |" in runs_md
