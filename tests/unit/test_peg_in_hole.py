@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 import pytest
@@ -311,17 +313,30 @@ def test_random_policy_rarely_succeeds():
     assert succ / n <= 0.02
 
 
-@pytest.mark.parametrize("preset", ["fast", "paper"])
-def test_scripted_demonstrator_succeeds_in_95_percent(preset):
+def scripted_episodes(preset: str, seeds: list[int]) -> list[tuple[bool, bool]]:
+    """(is_success, safety_stop) of the noisy scripted demonstrator's episode for each seed, in one env."""
     env = PegInHoleEnv(preset=preset)
-    n = 100
     try:
-        infos = []
-        for s in range(n):
+        out = []
+        for s in seeds:
             policy = HumanLike(ScriptedPegInHole(env), noise_std=0.1, pause_prob=0.05, seed=s)
-            infos.append(episode(env, 1000 + s, policy))
+            info = episode(env, 1000 + s, policy)
+            out.append((bool(info["is_success"]), bool(info["safety_stop"])))
+        return out
     finally:
         env.close()
-    rate = sum(i["is_success"] for i in infos) / n
+
+
+@pytest.mark.parametrize("preset", ["fast", "paper"])
+def test_scripted_demonstrator_succeeds_in_95_percent(preset):
+    # 100 episodes in two spawned processes (every other seed each), so both cores of a CI machine work.
+    n = 100
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        chunks = list(
+            pool.map(scripted_episodes, [preset, preset], [list(range(0, n, 2)), list(range(1, n, 2))])
+        )
+    results = [r for chunk in chunks for r in chunk]
+    assert len(results) == n
+    rate = sum(ok for ok, _ in results) / n
     assert rate >= 0.95, rate
-    assert not any(i["safety_stop"] for i in infos)
+    assert not any(stop for _, stop in results)
