@@ -1,8 +1,8 @@
 # Beyond the paper (its future work, issue 10): how DER's refresh rate and the number of replay buffers
 # change learning on peg-in-hole (fast preset), structure none (no human demos, so the demo zones hold
 # only the pool's successful episodes and the refresh is all DER does). 3 refresh intervals x 3 shard
-# counts x 3 seeds: 27 runs of at most 30 min each (about 13 h here, one at a time; --parallel 2 on
-# 4+ cores). The replay capacity is the same in every run (200,000 transitions over all shards).
+# counts x 3 seeds: 27 runs of at most 300,000 env steps (up to about 40 min each here, one at a time;
+# --parallel 2 on 4+ cores). The replay capacity is the same in every run (200,000 transitions over all shards).
 #   der experiment configs/experiments/peg-in-hole-study.yaml
 #   der plot runs/experiments/peg-in-hole-study --rows replay.num_shards --lines der.refresh_interval
 # As in the other grids: the same trained samples per env step (learner.replay_ratio) in every run, a fixed
@@ -14,6 +14,7 @@ set:
   - learner.replay_ratio=128
   - stop.env_steps=300000
   - stop.success_window=3
+  - stop.time_s=3600  # a guard only: the env-step budget is what binds
 grid:
   der.refresh_interval: [250, 1000, 4000]
   replay.num_shards: [1, 2, 4]
