@@ -36,7 +36,8 @@ METRICS = ("success_rate", "episode_reward_mean")
 COLUMNS = ("iteration", "env_steps", *METRICS)
 EPISODES = "episodes_this_iter"  # read where progress.csv has it (older runs' have not): the success weights
 # Read where progress.csv has them, for the per-run table (shared/results_runs.py): what DER had to work with.
-DIAGNOSTICS = ("pool_episodes", "zone_pool_total", "zone_human_total")
+DIAGNOSTICS = ("pool_episodes", "zone_pool_total", "zone_human_total", "sampled_human_share",
+               "sampled_pool_share")  # fmt: skip
 THRESHOLDS = (0.5, 0.8)
 DEFAULT_SMOOTH = 3  # iterations in the window of the table's success (der plot --smooth)
 BOOTSTRAP_RESAMPLES = 2000

@@ -2,7 +2,8 @@
 seed did, to read why two arms differ where their means do not say. DER can only act once a run has had
 a successful episode (the pool is empty before), so the table gives the env steps of each seed's first
 success, the pool's episodes at the end and the demo zones' transitions from the pool and from human
-demos, next to how the run stopped and its final success. Pure: numpy and math.
+demos, and how much of training the demos made up (their share of the transitions the shards sampled),
+next to how the run stopped and its final success. Pure: numpy and math.
 """
 
 from __future__ import annotations
@@ -32,6 +33,19 @@ def last_value(run: Run, column: str) -> float:
     return float(values[-1]) if len(values) else math.nan
 
 
+def mean_share(run: Run, column: str, where: str | None = None) -> float:
+    """The mean over iterations of a per-iteration share column (iterations with a value; with `where`,
+    only those whose `where` column is > 0); NaN where progress.csv has no such column or no value."""
+    values = run.columns.get(column)
+    if values is None:
+        return math.nan
+    keep = ~np.isnan(values)
+    if where is not None:
+        cond = run.columns.get(where)
+        keep &= (cond > 0) if cond is not None else False
+    return float(values[keep].mean()) if keep.any() else math.nan
+
+
 def run_row(run: Run, smooth: int = DEFAULT_SMOOTH) -> dict[str, Any]:
     return {
         "name": run.name,
@@ -44,6 +58,8 @@ def run_row(run: Run, smooth: int = DEFAULT_SMOOTH) -> dict[str, Any]:
         "pool_episodes": last_value(run, "pool_episodes"),
         "zone_pool_transitions": last_value(run, "zone_pool_total"),
         "zone_human_transitions": last_value(run, "zone_human_total"),
+        "sampled_human_share": mean_share(run, "sampled_human_share"),
+        "sampled_pool_share": mean_share(run, "sampled_pool_share", where="zone_pool_total"),
     }
 
 
@@ -62,6 +78,10 @@ def _count(value: float) -> str:
     return "—" if math.isnan(value) else f"{value:,.0f}"
 
 
+def _share(value: float) -> str:
+    return "—" if math.isnan(value) else f"{value:.1%}"
+
+
 def _cell(text: str) -> str:
     return text.replace("|", "\\|")
 
@@ -69,20 +89,25 @@ def _cell(text: str) -> str:
 def runs_markdown(rows: list[dict[str, Any]], smooth: int = DEFAULT_SMOOTH) -> str:
     """`runs_table` as a markdown table, with a line on what each column means."""
     head = ["arm", "seed", "stopped by", "env steps", "first success at", "final success", "pool episodes",
-            "zone transitions from the pool", "from human demos"]  # fmt: skip
+            "zone transitions from the pool", "from human demos", "samples from human demos",
+            "samples from pool demos"]  # fmt: skip
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         final = "—" if math.isnan(r["final_success"]) else f"{r['final_success']:.2f}"
         stop = _cell(r["stop"]) if r["stop"] is not None else "(running: no summary.json)"
         cells = [_cell(r["arm"]), str(r["seed"]), stop, _count(r["env_steps"]),
                  _count(r["first_success_env_steps"]), final, _count(r["pool_episodes"]),
-                 _count(r["zone_pool_transitions"]), _count(r["zone_human_transitions"])]  # fmt: skip
+                 _count(r["zone_pool_transitions"]), _count(r["zone_human_transitions"]),
+                 _share(r["sampled_human_share"]), _share(r["sampled_pool_share"])]  # fmt: skip
         lines.append("| " + " | ".join(cells) + " |")
     lines += [
         "",
         "Env steps: at the run's last iteration. First success at: the env steps of its first iteration "
         f"with a successful episode (before it the pool is empty and DER has nothing to add). Final "
         f"success: {success_window(smooth)}, at the last iteration. Pool episodes and the demo zones' "
-        "transitions (all shards): at the last iteration; — where progress.csv has no such column.",
+        "transitions (all shards): at the last iteration. Samples from human / pool demos: their share of "
+        "the transitions the shards handed out in samples, the mean of the iterations' shares (for pool "
+        "demos, over the iterations whose zones held pool transitions); — where progress.csv has no such "
+        "column (runs of older builds) or no iteration qualifies.",
     ]
     return "\n".join(lines)

@@ -50,6 +50,7 @@ class ShardView(_View):
     inserted: PerSourceView = PerSourceView()
     inserted_total: Count = 0
     refreshes: Count = 0
+    sampled_by_source: PerSourceView = PerSourceView()
     max_priority: Annotated[float, Field(ge=0.0, allow_inf_nan=False)] = 0.0
 
 

@@ -22,7 +22,7 @@ def progress_columns(num_shards: int) -> list[str]:
         "updates_per_s", "critic_loss", "actor_loss", "mean_q", "td_abs_mean", "alpha", "entropy",
         "weights_version", "pool_episodes",
         "pool_transitions", "zone_human_total", "zone_pool_total", "samples_per_insert", "inserts_deferred",
-        "samples_refused", "replay_ratio",
+        "samples_refused", "replay_ratio", "sampled_human_share", "sampled_pool_share",
     ]  # fmt: skip
     for k in range(num_shards):
         cols += [f"shard{k}_size", f"shard{k}_zone_human", f"shard{k}_zone_pool", f"shard{k}_zone_agent"]
@@ -47,6 +47,8 @@ class IterationLog:
         self.last_success = 0.0
         # (successes, episodes) of the last stop.success_window closed iterations, for the stop rule.
         self.recent: list[tuple[int, int]] = []
+        # The shards' sampled transitions by source at the last close (summed), for each iteration's shares.
+        self.sampled: dict[str, int] = {}
         self._file: Any = None
         self._csv: Any = None
 
@@ -91,6 +93,7 @@ class IterationLog:
             "best_success": self.best_success,
             "last_success": self.last_success,
             "recent": [list(r) for r in self.recent],
+            "sampled": dict(self.sampled),
         }
 
     def load_state(self, state: dict[str, Any]) -> None:
@@ -99,6 +102,7 @@ class IterationLog:
         self.last_success = float(state["last_success"])
         recent = state.get("recent", [])  # absent in checkpoints of older runs: the window starts empty
         self.recent = [(int(wins), int(n)) for wins, n in recent][-self.cfg.stop.success_window :]
+        self.sampled = {str(k): int(v) for k, v in state.get("sampled", {}).items()}
 
     def add_episode(self, episode_return: float, length: int, success: bool) -> None:
         self.window.append((episode_return, length, success))
@@ -165,6 +169,7 @@ class IterationLog:
         # Trained samples per env step over the run, from the learner's own counts (env steps of finished
         # episodes): what learner.replay_ratio sets, whether or not rate control is on.
         row["replay_ratio"] = round(state["samples"] / state["env_steps"], 4) if state["env_steps"] else ""
+        row.update(self._sampled_shares(shard_stats))
         if self._csv is not None:
             self._csv.writerow(row)
             self._file.flush()
@@ -175,6 +180,28 @@ class IterationLog:
         self.recent = [*self.recent, (wins, len(self.window))][-self.cfg.stop.success_window :]
         self.window = []
         return row
+
+    def _sampled_shares(self, shard_stats: dict[int, dict[str, Any]]) -> dict[str, float | str]:
+        """The shares of human and pool demos among the transitions the shards handed out in samples
+        since the last close: how much of this iteration's training came from the demo zones. Empty when
+        none was sampled. A shard whose count went down (restarted without its state) counts from 0."""
+        now: dict[str, int] = {}
+        for source in ("agent", "human_demo", "pool_demo"):
+            now[source] = sum(
+                int(v.get("shard", {}).get("sampled_by_source", {}).get(source, 0))
+                for v in shard_stats.values()
+            )
+        delta = {k: n - self.sampled.get(k, 0) for k, n in now.items()}
+        if min(delta.values()) < 0:
+            delta = now
+        self.sampled = now
+        total = sum(delta.values())
+        if total == 0:
+            return {"sampled_human_share": "", "sampled_pool_share": ""}
+        return {
+            "sampled_human_share": round(delta["human_demo"] / total, 4),
+            "sampled_pool_share": round(delta["pool_demo"] / total, 4),
+        }
 
     def stop_reason(self, row: dict[str, Any], elapsed_s: float) -> str | None:
         """The stop rule this row meets (success rate, iterations, time budget), or None."""

@@ -174,6 +174,8 @@ class ReplayShard:
         self._demos_loaded = False
         self.refreshes = 0
         self.inserted = {name: 0 for name in SOURCE_NAMES.values()}
+        # Transitions handed out in samples, by source: how much of training the demo zone makes up.
+        self._sampled = np.zeros(len(SOURCE_NAMES), dtype=np.int64)
 
     # ----------------------------------------------------------------------------------------- writing
     @classmethod
@@ -392,6 +394,7 @@ class ReplayShard:
             "indices": idx, "uids": self.uid.take(idx), "weights": weights, "source": self.source.take(idx),
             "probabilities": probabilities,
         }  # fmt: skip
+        self._sampled += np.bincount(extra["source"], minlength=len(SOURCE_NAMES))[: len(SOURCE_NAMES)]
         return columns, extra
 
     def update_priorities(self, indices: np.ndarray, uids: np.ndarray, priorities: np.ndarray) -> int:
@@ -477,7 +480,12 @@ class ReplayShard:
             "inserted_total": sum(self.inserted.values()),
             "refreshes": self.refreshes,
             "max_priority": self.max_priority,
+            "sampled_by_source": self.sampled_by_source(),
         }
+
+    def sampled_by_source(self) -> dict[str, int]:
+        """Transitions handed out in samples so far (a transition drawn twice counts twice), by source."""
+        return {SOURCE_NAMES[s]: int(self._sampled[s]) for s in SOURCES}
 
     # ------------------------------------------------------------------------------------ checkpoints
     STATE_FORMAT = 1
@@ -505,6 +513,7 @@ class ReplayShard:
             "demos_loaded": self._demos_loaded,
             "refreshes": self.refreshes,
             "inserted": dict(self.inserted),
+            "sampled": self.sampled_by_source(),
             # PCG64's state holds 128-bit integers, which msgpack cannot: keep it as JSON text.
             "rng": json.dumps(self.rng.bit_generator.state),
         }
@@ -552,6 +561,10 @@ class ReplayShard:
                 f"shard state: zone_capacity {zone} / ring_base {base} / zone_pinned {meta['zone_pinned']} "
                 f"out of range"
             )
+        sampled = meta.get("sampled", {})  # absent in states of older builds: counted from 0 again
+        counts = [int(sampled.get(SOURCE_NAMES[s], 0)) if isinstance(sampled, dict) else 0 for s in SOURCES]
+        if min(counts) < 0:
+            raise ValueError(f"shard state: sampled counts {counts} must be >= 0")
         for k in COLUMNS:
             self._data[k][slots] = arrays[f"col.{k}"]
         self.uid[slots] = arrays["uid"]
@@ -568,6 +581,7 @@ class ReplayShard:
         self._demos_loaded = bool(meta["demos_loaded"])
         self.refreshes = int(meta["refreshes"])
         self.inserted = {name: int(meta["inserted"].get(name, 0)) for name in SOURCE_NAMES.values()}
+        self._sampled = np.array(counts, dtype=np.int64)
         self.rng.bit_generator.state = json.loads(meta["rng"])
 
     def priority_sum(self) -> float:

@@ -82,6 +82,11 @@ def test_inprocess_training_reaches_success_with_der(tmp_path, algorithm):
         assert shard.counters["refreshes"] > 0, f"shard {shard.shard_id} never refreshed from the pool"
         assert shard.shard.inserted["pool_demo"] > 0
     assert max(int(r["zone_pool_total"]) for r in rows) > 0
+    # ... and were trained on: the shards handed pool demos out in samples, and at least every trained
+    # sample (prefetched batches that were never sent count too).
+    sampled = [s.shard.sampled_by_source() for s in shards]
+    assert sum(c["pool_demo"] for c in sampled) > 0, sampled
+    assert sum(sum(c.values()) for c in sampled) >= summary["samples_trained"]
     # replay.prefetch (on by default): some of the learner's queries were answered with a batch sampled
     # while the shard was idle, and the updates it queued were applied.
     assert sum(s.counters["batches_prefetched"] for s in shards) > 0

@@ -520,3 +520,28 @@ def test_demo_priority_settings_are_checked() -> None:
         _shard(demo_priority="max")
     with pytest.raises(ValueError, match="demo_bonus"):
         _shard(demo_bonus=-1.0)
+
+
+def test_sampled_by_source_counts_every_transition_handed_out_and_survives_a_checkpoint() -> None:
+    shard = _shard(demo_capacity=10)
+    shard.load_human_demos([_cols(6, tag=-10)])
+    shard.add(_cols(30))
+    shard.add_demo_episode(_cols(4, tag=100))
+    naive = {"agent": 0, "human_demo": 0, "pool_demo": 0}
+    names = {SOURCE_AGENT: "agent", SOURCE_HUMAN: "human_demo", SOURCE_POOL: "pool_demo"}
+    for batch in (16, 1, 40):
+        for s in shard.sample(batch)["source"]:
+            naive[names[int(s)]] += 1
+    assert shard.sampled_by_source() == naive and sum(naive.values()) == 57
+    assert shard.stats()["sampled_by_source"] == naive
+    assert naive["human_demo"] > 0 and naive["pool_demo"] > 0  # max priority: drawn with the agent rows
+    meta, arrays = shard.state_dict()
+    again = _shard(demo_capacity=10)
+    again.load_state_dict(meta, arrays)
+    assert again.sampled_by_source() == naive
+    older = {k: v for k, v in meta.items() if k != "sampled"}  # a state of a build before the counts
+    fresh = _shard(demo_capacity=10)
+    fresh.load_state_dict(older, arrays)
+    assert fresh.sampled_by_source() == {"agent": 0, "human_demo": 0, "pool_demo": 0}
+    with pytest.raises(ValueError, match="sampled counts"):
+        _shard(demo_capacity=10).load_state_dict({**meta, "sampled": {"agent": -1}}, arrays)

@@ -90,6 +90,30 @@ def test_a_one_iteration_window_is_the_per_iteration_rule(tmp_path) -> None:
         assert log.stop_reason(log.close(_state(), {}, {}), 1.0) == expect
 
 
+def test_each_iteration_gives_the_demo_shares_of_the_transitions_sampled_since_the_last(tmp_path) -> None:
+    log = IterationLog(load_config(None, ["replay.num_shards=2"]), tmp_path / "p.csv")
+
+    def shards(*per_shard: tuple[int, int, int]) -> dict:
+        keys = ("agent", "human_demo", "pool_demo")
+        return {
+            k: {"shard": {"sampled_by_source": dict(zip(keys, c, strict=True))}}
+            for k, c in enumerate(per_shard)
+        }
+
+    row = log.close(_state(), shards((0, 0, 0), (0, 0, 0)), {})
+    assert (row["sampled_human_share"], row["sampled_pool_share"]) == ("", "")  # nothing sampled yet
+    row = log.close(_state(), shards((80, 10, 10), (90, 10, 0)), {})
+    assert (row["sampled_human_share"], row["sampled_pool_share"]) == (0.1, 0.05)  # 20 and 10 of 200
+    row = log.close(_state(), shards((150, 10, 40), (120, 10, 30)), {})  # since: 100 agent, 0 human, 60 pool
+    assert (row["sampled_human_share"], row["sampled_pool_share"]) == (0.0, 0.375)
+    resumed = IterationLog(load_config(None, ["replay.num_shards=2"]), tmp_path / "q.csv")
+    resumed.load_state(log.state())
+    row = resumed.close(_state(), shards((200, 10, 90), (120, 10, 30)), {})  # 50 agent, 50 pool since
+    assert row["sampled_pool_share"] == 0.5
+    row = resumed.close(_state(), shards((3, 0, 1), (0, 0, 0)), {})  # the shards restarted from nothing
+    assert row["sampled_pool_share"] == 0.25
+
+
 def test_samples_per_insert_is_the_ratio_the_shards_hold_when_rate_control_is_on(tmp_path) -> None:
     log = IterationLog(load_config(None, ["replay.num_shards=2"]), tmp_path / "p.csv")
     rate = {"inserted": 1500, "min_size": 500, "sampled": 400}

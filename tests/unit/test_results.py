@@ -708,7 +708,9 @@ def test_a_window_below_1_or_not_an_integer_gives_exit_code_2_naming_smooth(tmp_
 # ---- the per-run table ------------------------------------------------------------------------------
 def write_diagnostic_run(run_dir: Path, der: bool, seed: int, rows: list[tuple], reason: str | None) -> None:
     """A run whose progress.csv has the pool and zone columns: rows of (env_steps, episodes_this_iter,
-    success_rate or None, pool_episodes, zone_pool_total, zone_human_total)."""
+    success_rate or None, pool_episodes, zone_pool_total, zone_human_total); the sampled shares made up
+    from them: human demos none in the first iteration (nothing sampled yet), then 0.01 per iteration
+    number; pool demos zone_pool_total / 1000."""
     run_dir.mkdir(parents=True)
     config = {"run_id": run_dir.name, "seed": seed, "env": {"id": ENV}, "replay": {"structure": "none"},
               "der": {"enabled": der}}  # fmt: skip
@@ -716,10 +718,14 @@ def write_diagnostic_run(run_dir: Path, der: bool, seed: int, rows: list[tuple],
     with open(run_dir / "progress.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["iteration", "env_steps", "episodes_this_iter", "success_rate", "episode_reward_mean",
-                    "pool_episodes", "zone_pool_total", "zone_human_total"])  # fmt: skip
+                    "pool_episodes", "zone_pool_total", "zone_human_total", "sampled_human_share",
+                    "sampled_pool_share"])  # fmt: skip
         for i, (steps, n, rate, pool, zpool, zhuman) in enumerate(rows, 1):
             cell = "" if rate is None else rate
-            w.writerow([i, steps, n, cell, "" if rate is None else -1.0, pool, zpool, zhuman])
+            human, pool_share = ("", "") if i == 1 else (0.01 * i, zpool / 1000)
+            w.writerow(
+                [i, steps, n, cell, "" if rate is None else -1.0, pool, zpool, zhuman, human, pool_share]
+            )
     if reason is not None:
         (run_dir / "summary.json").write_text(json.dumps({"reason": reason, "env_steps": rows[-1][0]}))
 
@@ -764,11 +770,18 @@ def test_the_runs_table_gives_each_seeds_first_success_pool_and_zones_by_hand(tm
         assert (r["env_steps"], r["iterations"]) == (rows[-1][0], len(rows))
         assert (r["pool_episodes"], r["zone_pool_transitions"], r["zone_human_transitions"]) == rows[-1][3:]
         assert r["stop"] == reasons[der, seed]
+        humans = [0.01 * i for i in range(2, len(rows) + 1)]
+        assert r["sampled_human_share"] == pytest.approx(sum(humans) / len(humans))
+        pools = [zpool / 1000 for _, _, _, _, zpool, _ in rows[1:] if zpool > 0]
+        assert r["sampled_pool_share"] == (pytest.approx(sum(pools) / len(pools)) if pools else None)
     old = got["none/no_der", 1]
     assert old["stop"] == "(summary.json not readable)"
     assert old["pool_episodes"] is None and old["first_success_env_steps"] == 200  # older columns: null
     md = (out / "results.md").read_text()
     runs_md = md[md.index("## Runs") :]
-    assert "| none/der | 1 | (running: no summary.json) | 200 | — | 0.00 | 0 | 0 | 0 |" in runs_md
+    assert "| none/der | 1 | (running: no summary.json) | 200 | — | 0.00 | 0 | 0 | 0 | 2.0% | — |" in runs_md
+    assert "| 500 | 300 | 0.70 | 16 | 800 | 0 | 3.5% | 57.5% |" in runs_md  # DER seed 0: (0.35 + 0.8) / 2
     assert "| none/der | 0 | success_rate 0.900 over the last 3 iterations >= 0.9 | 500 | 300 |" in runs_md
-    assert "| none/no_der | 1 | (summary.json not readable) | 200 | 200 | 0.15 | — | — | — |" in runs_md
+    assert (
+        "| none/no_der | 1 | (summary.json not readable) | 200 | 200 | 0.15 | — | — | — | — | — |" in runs_md
+    )

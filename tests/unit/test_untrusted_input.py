@@ -69,6 +69,7 @@ def _shard_data(**over) -> dict:
     shard = {"size": 120, "capacity": 1000, "agent_size": 100, "zone_size": 20,
              "zone_by_source": {"human_demo": 15, "pool_demo": 5, "agent": 0},
              "inserted": {"agent": 100, "human_demo": 15, "pool_demo": 5}, "max_priority": 1.5,
+             "sampled_by_source": {"agent": 900, "human_demo": 70, "pool_demo": 30},
              "something_new": [1, 2]}  # fmt: skip
     shard.update(over)
     return {"shard": shard, "inserts_deferred": 0, "samples_refused": 3, "uptime_s": 1.0}
@@ -85,6 +86,7 @@ def test_good_stats_replies_are_kept_as_the_fields_the_learner_reads() -> None:
     assert c.replay_size() == 120
     assert c.shards[1]["shard"]["zone_by_source"] == {"human_demo": 15, "pool_demo": 5, "agent": 0}
     assert c.shards[1]["samples_refused"] == 3 and "something_new" not in c.shards[1]["shard"]
+    assert c.shards[1]["shard"]["sampled_by_source"] == {"agent": 900, "human_demo": 70, "pool_demo": 30}
     assert c.pool["episodes"] == 4 and "x" not in c.pool
 
 
@@ -104,6 +106,13 @@ def test_good_stats_replies_are_kept_as_the_fields_the_learner_reads() -> None:
             "0",
             _shard_data(zone_by_source={"human_demo": -3}),
             "stats.data.shard.zone_by_source",
+        ),
+        (
+            "0",
+            "replay",
+            "0",
+            _shard_data(sampled_by_source={"pool_demo": "many"}),
+            "stats.data.shard.sampled_by_source",
         ),
         ("0", "replay", "0", {**_shard_data(), "rate": {"inserted": 5}}, "stats.data.rate.min_size"),
         ("0", "replay", "0", {**_shard_data(), "samples_refused": -2}, "stats.data.samples_refused"),
