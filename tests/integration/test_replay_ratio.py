@@ -38,7 +38,7 @@ def test_the_replay_ratio_is_held_by_slowing_the_faster_side(make_cfg, ratio, st
     shard = ReplayService(cfg, spec, 0)
     services = [PoolService(cfg, spec), shard, learner, ActorService(cfg, spec, "0", use_threads=True)]
     with client_session(cfg) as session, running(session, cfg, services):
-        wait_for(lambda: learner.env_steps >= 2400, timeout=150, what="2,400 env steps")
+        wait_for(lambda: learner.env_steps >= 2400, timeout=300, what="2,400 env steps")  # slow on a busy CI
         rate = shard.rate.stats()
         env_steps, trained = learner.env_steps, learner.algo.samples_trained
     assert rate["samples_per_insert_target"] == ratio

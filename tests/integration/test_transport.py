@@ -9,6 +9,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import msgpack
@@ -580,6 +581,14 @@ def test_a_burst_of_inserts_is_logged_once_and_acked_once_per_sender(
     assert logged == sum(len(p) + 9 for p in burst[:3] + burst[4:6] + burst[7:])
 
 
+def _catches_sigterm(pid: int) -> bool:
+    """Whether process `pid` has a handler for SIGTERM (its SigCgt mask in /proc has bit 15 set)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("SigCgt:"):
+            return bool(int(line.split()[1], 16) >> (signal.SIGTERM - 1) & 1)
+    return False
+
+
 def test_a_worker_process_stops_on_sigterm_while_it_waits_on_its_stop_event(
     make_cfg: Callable[..., RunConfig],
 ) -> None:
@@ -599,7 +608,11 @@ def test_a_worker_process_stops_on_sigterm_while_it_waits_on_its_stop_event(
     )
     proc.start()
     try:
-        time.sleep(8.0)  # started, its session open, waiting for a shard (there is none)
+        # Its SIGTERM handler installed (Linux: bit 15 of SigCgt in /proc/PID/status; on a loaded machine
+        # the spawned interpreter's imports alone can take over 8 s), then a few seconds more: its
+        # session open, waiting for a shard (there is none).
+        wait_for(lambda: _catches_sigterm(proc.pid), timeout=90, what="the worker's SIGTERM handler")
+        time.sleep(4.0)
         assert proc.is_alive()
         os.kill(proc.pid, signal.SIGTERM)
         proc.join(10.0)
