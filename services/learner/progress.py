@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from shared.config import RunConfig
+from shared.transitions import SOURCE_NAMES
 
 
 def progress_columns(num_shards: int) -> list[str]:
@@ -185,12 +186,11 @@ class IterationLog:
         """The shares of human and pool demos among the transitions the shards handed out in samples
         since the last close: how much of this iteration's training came from the demo zones. Empty when
         none was sampled. A shard whose count went down (restarted without its state) counts from 0."""
-        now: dict[str, int] = {}
-        for source in ("agent", "human_demo", "pool_demo"):
-            now[source] = sum(
-                int(v.get("shard", {}).get("sampled_by_source", {}).get(source, 0))
-                for v in shard_stats.values()
-            )
+        now = {
+            source: sum(int(v.get("shard", {}).get("sampled_by_source", {}).get(source, 0))
+                        for v in shard_stats.values())
+            for source in SOURCE_NAMES.values()
+        }  # fmt: skip
         delta = {k: n - self.sampled.get(k, 0) for k, n in now.items()}
         if min(delta.values()) < 0:
             delta = now
