@@ -7,6 +7,16 @@ shard, inserts are never held back and samples are left to the learner's own `le
 
 Never deadlocked: with tolerance >= batch + spi * fragment (checked at construction for the run's sizes),
 whenever an insert of a fragment is refused a sample of a batch is allowed, and the other way round.
+
+Nor across shards at the start. `min_size` is the shard's part of learning_starts (learning_starts /
+shards), but the actors pick shards at random and the learner starts on the sum over shards: a shard
+that got more than its part could otherwise defer inserts at min_size + tolerance / spi while the sum
+was still short of learning_starts, and with every actor's few unacknowledged fragments waiting on it,
+no shard grew, the learner never started and nothing moved again (seen in a peg-in-hole run: 1,100 and
+700 transitions against learning_starts 2,000). So until the shard's first counted sample, inserts are
+held back only once the shard alone holds `start_at` (the run's learning_starts), when the learner has
+started whatever the other shards hold. What it took past its part is owed as samples (the ratio is
+still counted from min_size), so it then defers until the learner has caught up.
 """
 
 from __future__ import annotations
@@ -15,7 +25,8 @@ import numpy as np
 
 
 class RateLimiter:
-    def __init__(self, samples_per_insert: float, tolerance: float, min_size: int, batch: int, fragment: int):
+    def __init__(self, samples_per_insert: float, tolerance: float, min_size: int, batch: int, fragment: int,
+                 start_at: int | None = None):  # fmt: skip
         if not (np.isfinite(samples_per_insert) and samples_per_insert > 0):
             raise ValueError(f"samples_per_insert must be finite and > 0, got {samples_per_insert!r}")
         need = batch + samples_per_insert * fragment
@@ -26,9 +37,13 @@ class RateLimiter:
             )
         if min_size < 0:
             raise ValueError(f"min_size must be >= 0, got {min_size}")
+        start_at = min_size if start_at is None else start_at
+        if start_at < min_size:
+            raise ValueError(f"start_at (learning_starts) {start_at} must be >= min_size {min_size}")
         self.spi = float(samples_per_insert)
         self.tolerance = float(tolerance)
         self.min_size = int(min_size)
+        self.start_at = int(start_at)
         self.inserted = 0
         self.sampled = 0
         self.deferred_inserts = 0
@@ -40,6 +55,8 @@ class RateLimiter:
     def can_insert(self, n: int) -> bool:
         if self.inserted + n <= self.min_size:
             return True
+        if self.sampled == 0 and self.inserted < self.start_at:
+            return True  # the learner may not have started: see the module's docstring
         return self._diff(self.inserted + n, self.sampled) <= self.tolerance
 
     def can_sample(self, n: int) -> bool:
@@ -71,6 +88,7 @@ class RateLimiter:
             "samples_per_insert_target": self.spi,
             "samples_per_insert": round(self.sampled / max(self.inserted - self.min_size, 1), 4),
             "min_size": self.min_size,
+            "start_at": self.start_at,
             "inserted": self.inserted,
             "sampled": self.sampled,
             "deferred_inserts": self.deferred_inserts,

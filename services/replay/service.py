@@ -45,7 +45,8 @@ def rate_limiter(cfg: RunConfig) -> RateLimiter | None:
         return None
     batch, frag = cfg.learner.train_batch_size, cfg.actor.sample_batch_size
     tolerance = r.rate_tolerance if r.rate_tolerance is not None else 2 * (batch + spi * frag)
-    return RateLimiter(spi, tolerance, cfg.learner.learning_starts // r.num_shards, batch, frag)
+    starts = cfg.learner.learning_starts
+    return RateLimiter(spi, tolerance, starts // r.num_shards, batch, frag, start_at=starts)
 
 
 class ReplayService(DurableService):
