@@ -42,14 +42,23 @@ def run_command(grid: Grid, name: str, overrides: list[str], resume: bool) -> li
     return cmd
 
 
-def plan(grid: Grid, resume: bool) -> tuple[list[tuple[str, bool]], dict[str, dict[str, Any]], list[str]]:
+def plan(
+    grid: Grid, resume: bool, index: dict[str, Any] | None = None
+) -> tuple[list[tuple[str, bool]], dict[str, dict[str, Any]], list[str]]:
     """(runs to start as (name, resume?), the index entries of runs already done, runs that block the grid:
-    unfinished ones when --resume is not given)."""
+    unfinished ones when --resume is not given). A done run keeps the exit code the previous `index`
+    (read_index) recorded for it."""
+    codes = {
+        e.get("name"): e["exit_code"]
+        for e in (index or {}).get("runs", [])
+        if isinstance(e, dict) and type(e.get("exit_code")) is int
+    }
     todo, status, blocked = [], {}, []
     for run in grid.runs:
         state = run_state(grid.out / run.name)
         if state == "done":
-            status[run.name] = {"status": "done", **run_result(grid.out / run.name)}
+            code = {"exit_code": codes[run.name]} if run.name in codes else {}
+            status[run.name] = {"status": "done", **code, **run_result(grid.out / run.name)}
         elif state == "absent":
             todo.append((run.name, False))
         elif not resume:
@@ -156,11 +165,11 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         return 2
     try:
         grid = load_grid(args.grid, out=args.out)
-        read_index(grid.out)  # an unreadable index stops here, before anything is started
+        index = read_index(grid.out)  # an unreadable index stops here, before anything is started
     except GridError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    todo, status, blocked = plan(grid, args.resume)
+    todo, status, blocked = plan(grid, args.resume, index)
     total = len(grid.runs)
     print(f"grid {grid.path}: {total} runs of {grid.base} ({' x '.join(grid.keys)}) in {grid.out}; "
           f"{len(status)} done, {len(todo)} to run", flush=True)  # fmt: skip

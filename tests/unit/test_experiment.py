@@ -120,6 +120,12 @@ def test_a_second_invocation_skips_done_runs_and_needs_resume_for_unfinished(tmp
     assert index.name == "index.json" and [r["name"] for r in data["runs"]] == names
     assert data["runs"][0]["status"] == "done" and data["runs"][3]["status"] == "pending"
     assert data["runs"][1]["params"] == {"seed": 1} and data["keys"] == ["seed"]
+    # A later invocation keeps the exit code the runner recorded for a done run (and only an int one).
+    data["runs"][0]["exit_code"] = 0
+    _, status, _ = plan(g, resume=True, index=data)
+    assert status[names[0]]["exit_code"] == 0
+    data["runs"][0]["exit_code"] = "0"
+    assert "exit_code" not in plan(g, resume=True, index=data)[1][names[0]]
     (g.out / "index.json").write_text("[")
     with pytest.raises(GridError, match="not a readable index"):
         read_index(g.out)
