@@ -264,6 +264,7 @@ def _train(cfg: RunConfig, args: argparse.Namespace, findings: list[str]) -> int
     from shared.bus import LiveSet, open_session, payload_bytes
     from shared.keys import Keys
     from shared.messages import Done, Progress, decode_message
+    from shared.stall import StallWatch
 
     keys = Keys(cfg.run_id)
     print(f"der run {cfg.run_id}: {cfg.replay.num_shards} shards, {cfg.actor.workers} workers, "
@@ -283,12 +284,18 @@ def _train(cfg: RunConfig, args: argparse.Namespace, findings: list[str]) -> int
     changed = threading.Event()
     started_wall = time.time()
 
+    bad_progress = [0]  # progress messages refused: undecodable, or a row the progress line cannot show
+
     def on_progress(sample: Any) -> None:
         try:
-            rows.append(decode_message(payload_bytes(sample), (Progress,)).row)
+            row = decode_message(payload_bytes(sample), (Progress,)).row
+            _progress_line(row)  # the fields it shows must be there and numbers
+        except (ValueError, TypeError, KeyError):
+            bad_progress[0] += 1
             changed.set()
-        except ValueError:
-            pass
+            return
+        rows.append(row)
+        changed.set()
 
     def on_done(sample: Any) -> None:
         try:
@@ -330,7 +337,8 @@ def _train(cfg: RunConfig, args: argparse.Namespace, findings: list[str]) -> int
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    shown = 0
+    shown = bad_shown = 0
+    stall = StallWatch()
     t0 = time.monotonic()
     hard_limit = (cfg.stop.time_s or float("inf")) + 120.0
     try:
@@ -347,7 +355,13 @@ def _train(cfg: RunConfig, args: argparse.Namespace, findings: list[str]) -> int
                 break
             while shown < len(rows):
                 print(_progress_line(rows[shown]), flush=True)
+                if (warning := stall.observe(rows[shown])) is not None:
+                    print(f"warning: {warning}", file=sys.stderr, flush=True)
                 shown += 1
+            if bad_progress[0] > bad_shown:
+                bad_shown = bad_progress[0]
+                print(f"warning: {bad_shown} progress message(s) refused (undecodable, or a row without the "
+                      "numbers of the progress line)", file=sys.stderr)  # fmt: skip
             for event in launcher.check({role: live.members() for role, live in roles.items()}):
                 print(f"warning: {event}", file=sys.stderr)
             if not up and launcher.all_started():

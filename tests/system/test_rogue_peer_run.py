@@ -21,7 +21,16 @@ import zenoh
 from shared.bus import blocking_publisher, open_session, payload_bytes
 from shared.config import load_config
 from shared.keys import Keys
-from shared.messages import Done, EpisodeMetrics, SampleBatch, Stats, StatsRequest, Weights, decode_message
+from shared.messages import (
+    Done,
+    EpisodeMetrics,
+    Progress,
+    SampleBatch,
+    Stats,
+    StatsRequest,
+    Weights,
+    decode_message,
+)
 from shared.nets import Actor, actor_state_to_bytes_dict
 from shared.transitions import PackedColumns
 from tests.factories import episode_record
@@ -157,6 +166,10 @@ def test_der_run_reaches_its_target_while_a_rogue_peer_attacks(tmp_path) -> None
     fake_done = [Done(reason=f"success_rate 1.0 >= {TARGET}", run_dir=str(cfg.run_dir)).encode(),
                  Done(reason="stopped", run_dir="/elsewhere").encode()]  # fmt: skip
     entities.append(done_pub)
+    # Progress rows `der run` cannot show (it must refuse them, say so, and go on printing the real ones).
+    progress_pub = blocking_publisher(session, keys.progress)
+    fake_progress = [Progress(row={"iteration": "evil", "time_s": 1.0}).encode(), b"\x93not-msgpack"]
+    entities.append(progress_pub)
     # Successful metrics and well-formed pool episodes in the name of a worker that never held a token.
     metrics_pub, episodes_pub = (
         blocking_publisher(session, keys.episode_metrics),
@@ -170,7 +183,8 @@ def test_der_run_reaches_its_target_while_a_rogue_peer_attacks(tmp_path) -> None
         code = _attack_until_it_ends(
             run, session, keys, seen,
             lambda k: k.startswith("rejected") or k in ("acked", "sent", "weights_version", "weights_taken"),
-            [(done_pub, d) for d in fake_done], (metrics_pub, episodes_pub), served,
+            [(done_pub, d) for d in fake_done] + [(progress_pub, p) for p in fake_progress],
+            (metrics_pub, episodes_pub), served,
         )  # fmt: skip
     finally:
         for e in entities:
@@ -195,3 +209,4 @@ def test_der_run_reaches_its_target_while_a_rogue_peer_attacks(tmp_path) -> None
     assert min(seen[w]["rejected_liveliness"] for w in ("0.w0", "0.w1")) >= 3, seen
     assert "Traceback" not in log, log[-4000:]
     assert served["done"] >= 3 and "the learner did not send" in log, log[-4000:]
+    assert "progress message(s) refused" in log and "iter    1 " in log, log[-4000:]
