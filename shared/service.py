@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
 import time
 from collections import Counter
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NoReturn
 
 import zenoh
 
@@ -382,11 +383,23 @@ def service_main(parser: argparse.ArgumentParser, argv: list[str] | None, role: 
         fail(prog, f"failed to start: {type(e).__name__}: {e}")
         return 1
     try:
-        return serve_until_signal(service)
+        code = serve_until_signal(service)
     except Exception as e:
         service.log.exception("failed")
         fail(prog, f"{'failed' if service.started else 'failed to start'}: {type(e).__name__}: {e}")
         return 1
+    exit_now(code)
+
+
+def exit_now(code: int) -> NoReturn:
+    """End a service that stopped cleanly without the interpreter's teardown. Everything it keeps is
+    written and closed by then (checkpoints, logs, acks, its Zenoh session, its workers joined); what
+    is left is the final garbage collection over torch's and numba's objects, which took 1.5-5.5 s per
+    service here, past der run's stop deadline on a loaded machine, where it was killed."""
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def cli_config_or_exit(args: argparse.Namespace) -> RunConfig:
