@@ -255,6 +255,11 @@ class LearnerConfig(Section):
     )
 
 
+# How a learner's stop reason (summary.json's `reason`) begins when the run stopped at its success target;
+# der plot holds such a seed's last value to the end of the axis (shared/results.py).
+SUCCESS_STOP = "success_rate"
+
+
 class StopConfig(Section):
     success_rate: float | None = Field(
         0.9, ge=0.0, le=1.0, description="stop when an iteration (or success_window of them) reaches this"

@@ -122,6 +122,10 @@ episodes_this_iter column weigh iterations equally). Final success is that at a 
 env steps to X% those of its first iteration at >= X. K=1: each iteration alone. The figures' curves
 are always the raw per-iteration values.
 
+A seed that stopped at its success target (summary.json's reason) keeps its last value to the end of
+the axis: it is done, not missing, and without it the mean past its end would be over the seeds still
+learning only. Seeds that stopped for any other reason end where they stopped.
+
 A study grid of refresh intervals (lines) by shard counts (rows):
   der plot runs/experiments/peg-in-hole-study --rows replay.num_shards --lines der.refresh_interval"""
 
@@ -140,7 +144,8 @@ def add_plot_command(sub: Any) -> None:
     p.add_argument("--x", choices=(*X_AXES, "both"), default="both",
                    help="x axis: env steps, iteration, or a figure of each (default both)")  # fmt: skip
     p.add_argument("--points", type=int, default=50,
-                   help="points of the env-steps grid, 0 to each arm's median final env steps")  # fmt: skip
+                   help="points of the env-steps grid, 0 to the median of each arm's final env steps (a "
+                   "seed at its success target counting as the arm's longest)")  # fmt: skip
     p.add_argument("--rows", metavar="KEY", default=DEFAULT_ROWS,
                    help=f"config key with a figure row per value (default {DEFAULT_ROWS})")  # fmt: skip
     p.add_argument("--lines", metavar="KEY", default=DEFAULT_LINES,

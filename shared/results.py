@@ -13,6 +13,11 @@ NaN before its first row and past its last one, so each point averages only the 
 rows whose value is empty (an iteration without episodes) are skipped, so the seed keeps its previous
 value there. The curves are these raw per-iteration values.
 
+Except past the end of a seed that stopped because it reached its success target (summary.json's reason
+says so): it is done, not missing, so it keeps its last value to the end of the axis. Leaving it out
+would leave the mean to the seeds still learning, and a curve would fall just as its best seeds
+finished. Its extent counts as the arm's longest seed's for where the env-steps axis ends.
+
 The table's success (`smoothed_success`, `der plot --smooth K`, default 3) is a seed's success over
 a window of its last K iterations' episodes, episode-weighted: an iteration holds some 25-30 episodes,
 too few for one iteration's rate to say whether a seed has got to 50%.
@@ -29,6 +34,8 @@ from typing import Any
 
 import numpy as np
 import yaml
+
+from shared.config import SUCCESS_STOP
 
 INDEX = "index.json"
 X_AXES = ("env_steps", "iteration")
@@ -93,6 +100,11 @@ class Run:
     @property
     def arm(self) -> ArmKey:
         return (self.row, self.line)
+
+    @property
+    def reached_target(self) -> bool:
+        """It stopped at its success target (the learner's reason begins with SUCCESS_STOP)."""
+        return self.stop is not None and self.stop.split(" ", 1)[0] == SUCCESS_STOP
 
 
 @dataclass(frozen=True)
@@ -435,28 +447,38 @@ def _window_sums(values: np.ndarray, window: int) -> np.ndarray:
 
 
 # ---- aggregation -----------------------------------------------------------------------------------
-def step_values(xs: np.ndarray, ys: np.ndarray, grid: np.ndarray) -> np.ndarray:
+def step_values(xs: np.ndarray, ys: np.ndarray, grid: np.ndarray, hold: bool = False) -> np.ndarray:
     """A seed's value at each grid x: ys of its last row with xs <= x and a value; NaN before its first
-    such row and beyond its last row's x (the seed had not got there)."""
+    such row and beyond its last row's x (the seed had not got there), unless `hold` (a seed that
+    reached its target: its last value goes on)."""
     valid = (xs[None, :] <= grid[:, None]) & ~np.isnan(ys)[None, :]
     last = valid.shape[1] - 1 - np.argmax(valid[:, ::-1], axis=1)
     out = np.where(valid.any(axis=1), ys[last], np.nan)
-    out[grid > xs.max()] = np.nan
+    if not hold:
+        out[grid > xs.max()] = np.nan
     return out
 
 
+def extents(seeds: list[Run], x_key: str) -> list[float]:
+    """How far along `x_key` each seed counts: its last row's x, or the arm's largest for a seed that
+    reached its target (it would have held its value that far)."""
+    finals = [float(r.columns[x_key][-1]) for r in seeds]
+    return [max(finals) if r.reached_target else f for r, f in zip(seeds, finals, strict=True)]
+
+
 def grid_for(seeds: list[Run], x_key: str, points: int) -> np.ndarray:
-    """env_steps: `points` values from 0 to the median of the seeds' final env steps; iteration: 1..max."""
-    finals = [r.columns[x_key][-1] for r in seeds]
+    """env_steps: `points` values from 0 to the median of the seeds' extents; iteration: 1..max."""
+    ends = extents(seeds, x_key)
     if x_key == "iteration":
-        return np.arange(1, int(max(finals)) + 1, dtype=float)
-    return np.linspace(0.0, float(np.median(finals)), points)
+        return np.arange(1, int(max(ends)) + 1, dtype=float)
+    return np.linspace(0.0, float(np.median(ends)), points)
 
 
 def arm_curve(seeds: list[Run], x_key: str, metric: str, points: int) -> Curve:
     """The arm's `metric` against `x_key`: mean and 95% half-width over the seeds at each grid point."""
     grid = grid_for(seeds, x_key, points)
-    values = np.array([step_values(r.columns[x_key], r.columns[metric], grid) for r in seeds])
+    values = np.array([step_values(r.columns[x_key], r.columns[metric], grid, r.reached_target)
+                       for r in seeds])  # fmt: skip
     return Curve(grid, *mean_ci(values))
 
 

@@ -173,7 +173,9 @@ def markdown_table(rows: list[dict[str, Any]], rows_key: str = DEFAULT_ROWS, lin
         f"{success_window(smooth)}; its first iterations take those there are so far. Final success: a "
         "seed's success at its last iteration (with episodes in its window). Env steps to X%: the env "
         "steps of a seed's first iteration with success >= X, over the seeds that reached it (k/n "
-        f"reached). The curves in the figures are raw per-iteration values. {versus} with a 95% "
+        "reached). The curves in the figures are raw per-iteration values; a seed that stopped at its "
+        "success target keeps its last value to the end of the axis (it is done, not missing). "
+        f"{versus} with a 95% "
         "percentile bootstrap interval "
         f"({BOOTSTRAP_RESAMPLES} resamples of each arm's reaching seeds, seed {BOOTSTRAP_SEED}); below 1: "
         f"{faster}; — where either arm has fewer than 2 seeds that reached it.",

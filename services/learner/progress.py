@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from shared.config import RunConfig
+from shared.config import SUCCESS_STOP, RunConfig
 from shared.transitions import SOURCE_NAMES
 
 
@@ -210,7 +210,7 @@ class IterationLog:
             rate, episodes = self.window_success()
             if episodes >= st.min_episodes and rate >= st.success_rate:
                 over = f" over the last {len(self.recent)} iterations" if st.success_window > 1 else ""
-                return f"success_rate {rate:.3f}{over} >= {st.success_rate}"
+                return f"{SUCCESS_STOP} {rate:.3f}{over} >= {st.success_rate}"
         if st.iterations is not None and self.iteration >= st.iterations:
             return f"reached {st.iterations} iterations"
         if st.time_s is not None and elapsed_s >= st.time_s:

@@ -264,7 +264,7 @@ def test_the_default_window_of_3_iterations_by_hand(plotted):
     assert der["final_success"]["mean"] == pytest.approx(statistics.mean(finals))
     assert "success over the last 3 iterations' episodes, episode-weighted (--smooth 3)" in md
     assert "12 of the runs have no episodes_this_iter column (older runs)" in md
-    assert "(0/3 reached)" in md and "The curves in the figures are raw per-iteration values." in md
+    assert "(0/3 reached)" in md and "The curves in the figures are raw per-iteration values;" in md
 
 
 @pytest.mark.parametrize("k", [1, 2, 3, 5])
@@ -785,3 +785,37 @@ def test_the_runs_table_gives_each_seeds_first_success_pool_and_zones_by_hand(tm
     assert (
         "| none/no_der | 1 | (summary.json not readable) | 200 | 200 | 0.15 | — | — | — | — | — |" in runs_md
     )
+
+
+def test_a_seed_that_stopped_at_its_target_holds_its_last_value_to_the_end_of_the_axis(tmp_path):
+    # none/der: seed 0 stopped at its success target at 300 env steps, seed 1 ran to its budget (900),
+    # seed 2 stopped at 500 with an unreadable summary.json (so it does not count as at its target).
+    root = tmp_path / "exp"
+    seeds = [
+        ([100, 200, 300], [0.2, 0.6, 0.95]),
+        ([150, 300, 450, 600, 750, 900], [0.0, 0.1, 0.2, 0.3, 0.4, 0.5]),
+        ([100, 300, 500], [0.1, 0.3, 0.4]),
+    ]
+    for seed, (steps, success) in enumerate(seeds):
+        write_run(root / f"none-der-s{seed}", "none", True, seed, steps, success)
+    (root / "none-der-s0" / "summary.json").write_text(
+        json.dumps({"reason": "success_rate 0.950 over the last 3 iterations >= 0.9"})
+    )
+    (root / "none-der-s1" / "summary.json").write_text(json.dumps({"reason": "env step budget 900 reached"}))
+    (root / "none-der-s2" / "summary.json").write_text("{not json")
+    out = root / "plots"
+    assert plot([str(root), "--out", str(out), "--points", "7"]) == 0
+    doc = json.loads((out / "results.json").read_text())
+    curve = doc["curves"]["env_steps"]["none/der"]["success_rate"]
+    # Extents: seed 0 counts as the arm's longest (900), seeds 1 and 2 as their own: median(900, 900, 500).
+    assert curve["x"] == pytest.approx([150.0 * k for k in range(7)])
+    # By hand: at 600 seed 0 holds 0.95, seed 1 is at 0.3, seed 2 has ended (500): two seeds.
+    assert curve["n"][4] == 2 and curve["mean"][4] == pytest.approx((0.95 + 0.3) / 2)
+    assert curve["n"][6] == 2 and curve["mean"][6] == pytest.approx((0.95 + 0.5) / 2)
+    assert curve["n"][3] == 3 and curve["mean"][3] == pytest.approx((0.95 + 0.2 + 0.3) / 3)  # at 450
+    # Iterations: seed 0's 3 hold to iteration 6 too; seed 2 ends at 3.
+    it = doc["curves"]["iteration"]["none/der"]["success_rate"]
+    assert it["x"] == [1, 2, 3, 4, 5, 6] and it["n"] == [3, 3, 3, 2, 2, 2]
+    assert it["mean"][5] == pytest.approx((0.95 + 0.5) / 2)
+    reward = doc["curves"]["iteration"]["none/der"]["episode_reward_mean"]
+    assert reward["n"][5] == 2  # the reward is held the same way
