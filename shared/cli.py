@@ -278,7 +278,7 @@ def _train(cfg: RunConfig, args: argparse.Namespace, findings: list[str]) -> int
     except Exception as e:  # zenoh.ZError: an endpoint in use, a bad locator; SecurityError
         print(f"error: bus: cannot open the Zenoh session: {e}", file=sys.stderr)
         return 1
-    rows: list[dict[str, Any]] = []
+    rows: list[tuple[dict[str, Any], str]] = []  # each progress row and its line
     done: list[Done] = []  # a Done the learner sent (genuine_done), the first one
     heard: list[Done] = []  # every Done heard, checked on the main thread
     changed = threading.Event()
@@ -289,12 +289,12 @@ def _train(cfg: RunConfig, args: argparse.Namespace, findings: list[str]) -> int
     def on_progress(sample: Any) -> None:
         try:
             row = decode_message(payload_bytes(sample), (Progress,)).row
-            _progress_line(row)  # the fields it shows must be there and numbers
+            line = _progress_line(row)  # the fields it shows must be there and numbers
         except (ValueError, TypeError, KeyError):
             bad_progress[0] += 1
             changed.set()
             return
-        rows.append(row)
+        rows.append((row, line))
         changed.set()
 
     def on_done(sample: Any) -> None:
@@ -354,8 +354,8 @@ def _train(cfg: RunConfig, args: argparse.Namespace, findings: list[str]) -> int
             if done:
                 break
             while shown < len(rows):
-                print(_progress_line(rows[shown]), flush=True)
-                if (warning := stall.observe(rows[shown])) is not None:
+                print(rows[shown][1], flush=True)
+                if (warning := stall.observe(rows[shown][0])) is not None:
                     print(f"warning: {warning}", file=sys.stderr, flush=True)
                 shown += 1
             if bad_progress[0] > bad_shown:
@@ -392,7 +392,7 @@ def _train(cfg: RunConfig, args: argparse.Namespace, findings: list[str]) -> int
             s.undeclare()
         session.close()
     while shown < len(rows):
-        print(_progress_line(rows[shown]))
+        print(rows[shown][1])
         shown += 1
     if rejected_done:
         print(
