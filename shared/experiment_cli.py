@@ -14,7 +14,18 @@ import time
 from pathlib import Path
 from typing import Any
 
-from shared.experiment import Grid, GridError, load_grid, read_index, run_result, run_state, write_index
+from shared.config import load_config
+from shared.experiment import (
+    Grid,
+    GridError,
+    load_grid,
+    read_index,
+    reusable_run,
+    reuse_run,
+    run_result,
+    run_state,
+    write_index,
+)
 
 POLL_S = 0.5
 
@@ -66,6 +77,31 @@ def plan(
         else:
             todo.append((run.name, state == "resumable"))
     return todo, status, blocked
+
+
+def take_reusable(grid: Grid, todo: list[tuple[str, bool]], sources: list[Path], dry_run: bool = False
+                  ) -> tuple[list[tuple[str, bool]], dict[str, dict[str, Any]]]:  # fmt: skip
+    """The runs of `todo` not yet started whose config a done run in `sources` already has are copied from
+    there (shared.experiment.reusable_run; only said with `dry_run`): (what is left to run, the index
+    entries of the copies)."""
+    by_name = {r.name: r for r in grid.runs}
+    left, status = [], {}
+    for name, resume in todo:
+        found = None
+        if sources and not resume and not (grid.out / name).exists():
+            overrides = by_name[name].overrides
+            cfg = load_config(str(grid.base), overrides, generate_run_id=False, warn=lambda _: None)
+            found = reusable_run(cfg.model_dump(mode="json"), sources)
+        if found is None:
+            left.append((name, resume))
+            continue
+        source, harmless = found
+        also = f" (differs only in {', '.join(harmless)}, a limit that bound neither run)" if harmless else ""
+        print(f"{'would reuse' if dry_run else 'reusing'} {source} as {name}{also}", flush=True)
+        if not dry_run:
+            reuse_run(source, grid.out / name, harmless)
+            status[name] = {"status": "done", **run_result(grid.out / name)}
+    return left, status
 
 
 def _restart_dir(path: Path) -> None:
@@ -170,6 +206,9 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     todo, status, blocked = plan(grid, args.resume, index)
+    if args.reuse and not blocked:
+        todo, copied = take_reusable(grid, todo, [Path(d) for d in args.reuse], args.dry_run)
+        status |= copied
     total = len(grid.runs)
     print(f"grid {grid.path}: {total} runs of {grid.base} ({' x '.join(grid.keys)}) in {grid.out}; "
           f"{len(status)} done, {len(todo)} to run", flush=True)  # fmt: skip
@@ -210,5 +249,8 @@ def add_experiment_command(sub: Any) -> None:
                    help="continue runs that started and did not finish (from their checkpoints; a run with "
                    "none starts again, its old directory kept as NAME.unfinished-K)")  # fmt: skip
     p.add_argument("--out", help="results directory (default: the grid's out, else runs/experiments/<name>)")
+    p.add_argument("--reuse", action="append", default=[], metavar="RESULTS_DIR",
+                   help="copy a done run of this other results directory instead of running one with the "
+                   "same config (repeatable; see below)")  # fmt: skip
     p.add_argument("--dry-run", action="store_true", help="print the der run commands and exit")
     p.set_defaults(func=cmd_experiment)

@@ -8,8 +8,18 @@ from pathlib import Path
 
 import pytest
 
-from shared.experiment import GridError, load_grid, read_index, run_names, run_state, write_index
-from shared.experiment_cli import plan, run_command
+from shared.config import SUCCESS_STOP, config_to_yaml, load_config
+from shared.experiment import (
+    GridError,
+    config_differences,
+    load_grid,
+    read_index,
+    reusable_run,
+    run_names,
+    run_state,
+    write_index,
+)
+from shared.experiment_cli import plan, run_command, take_reusable
 
 pytestmark = pytest.mark.unit
 
@@ -142,3 +152,99 @@ def test_the_shipped_grids_resolve_every_run(path: Path) -> None:
         assert {r.params["replay.num_shards"] for r in g.runs} == {1, 2, 4}
     else:  # the paper's question: DER on against off
         assert {r.params["der.enabled"] for r in g.runs} == {True, False}
+
+
+def test_a_grid_of_blocks_runs_the_union_of_their_combinations_once_each(tmp_path: Path) -> None:
+    g = load_grid(_grid(tmp_path, f"""
+base: {BASE}
+grid:
+  - {{replay.num_shards: [2], der.refresh_interval: [250, 1000], seed: [0, 1]}}
+  - {{replay.num_shards: [1, 2], der.refresh_interval: [1000], seed: [0, 1]}}
+"""))  # fmt: skip
+    assert g.keys == ["replay.num_shards", "der.refresh_interval", "seed"]
+    combos = [tuple(r.params.values()) for r in g.runs]
+    # (2, 1000, seed) is in both blocks and runs once, where the first block lists it.
+    assert combos == [(2, 250, 0), (2, 250, 1), (2, 1000, 0), (2, 1000, 1), (1, 1000, 0), (1, 1000, 1)]
+    assert g.runs[4].name == "replay.num-shards-1_der.refresh-interval-1000_seed-0"
+    assert g.runs[4].overrides == ["replay.num_shards=1", "der.refresh_interval=1000", "seed=0"]
+
+
+@pytest.mark.parametrize(
+    ("blocks", "match"),
+    [
+        ("[]", "grid: .*at least one block"),
+        ("[{seed: [0]}, {}]", "block 2: needs at least one key"),
+        ("[{seed: [0]}, {seed: [1], der.enabled: [true]}]", r"block 2: has keys \['seed', 'der.enabled'\]"),
+        ("[{seed: [0, 1]}, {seed: [2, 2]}]", "block 2: seed: a value is listed twice"),
+        ("[{seed: [0]}, {seed: []}]", "block 2: seed: needs at least one value"),
+    ],
+)
+def test_a_bad_block_is_refused_naming_it(tmp_path: Path, blocks: str, match: str) -> None:
+    with pytest.raises(GridError, match=match):
+        load_grid(_grid(tmp_path, f"base: {BASE}\ngrid: {blocks}"))
+
+
+def _config(**changes: object) -> dict:
+    cfg = load_config(BASE, [f"{k}={v}" for k, v in changes.items()], generate_run_id=False)
+    return cfg.model_dump(mode="json")
+
+
+def test_config_differences_pass_over_identity_and_limits_that_bound_neither_run() -> None:
+    at_target = {"reason": f"{SUCCESS_STOP} 0.920 >= 0.9", "time_s": 1800.4, "env_steps": 90_000}
+    budget = {"reason": "env step budget 90000 reached", "time_s": 900.0, "env_steps": 90_000}
+    new = _config(**{"stop.time_s": 3600, "stop.env_steps": 90_000})
+    same = _config(run_id="x", out_dir="/elsewhere", **{"bus.hub": "tcp/127.0.0.1:1", "stop.time_s": 3600,
+                                                         "stop.env_steps": 90_000})  # fmt: skip
+    assert config_differences(new, same, budget) == ([], [])
+    # stop.time_s 1800 then, 3600 now: the old run stopped at its target (at 1,800.4 s, also past its own
+    # limit, but the success rule is checked first) and under the new limit: the limit bound neither.
+    old = _config(**{"stop.time_s": 1800, "stop.env_steps": 90_000})
+    assert config_differences(new, old, at_target) == ([], ["stop.time_s"])
+    # The same old run stopped by a budget instead: at 900 s it was under both time limits, still harmless;
+    assert config_differences(new, old, budget) == ([], ["stop.time_s"])
+    # ... but a longer env-step budget would have let it go on: it is another run.
+    longer = _config(**{"stop.time_s": 3600, "stop.env_steps": 120_000})
+    assert config_differences(longer, old, budget) == (["stop.env_steps"], ["stop.time_s"])
+    # A new time limit under what the old run took could stop the new one earlier.
+    short = _config(**{"stop.time_s": 1000, "stop.env_steps": 90_000})
+    assert config_differences(short, old, at_target) == (["stop.time_s"], [])
+    # Any other key is a different run, and so is a key only one of the configs has.
+    assert config_differences(new, _config(**{"stop.time_s": 3600, "stop.env_steps": 90_000, "seed": 7}),
+                              budget)[0] == ["seed"]  # fmt: skip
+    assert config_differences(new, {k: v for k, v in new.items() if k != "der"}, budget)[0][0].startswith(
+        "der."
+    )
+
+
+def test_reuse_copies_a_done_run_with_the_same_config_and_runs_the_rest(tmp_path: Path) -> None:
+    other = load_grid(_grid(tmp_path, f"base: {BASE}\nout: {tmp_path / 'other'}\nset: [stop.time_s=100]\n"
+                                      "grid: {seed: [0, 1]}"))  # fmt: skip
+    for run in other.runs:  # what der run leaves: the resolved config, a summary naming a stop rule, a log
+        cfg = load_config(BASE, [*run.overrides, f"run_id={run.name}", f"out_dir={other.out}"])
+        (other.out / run.name).mkdir(parents=True)
+        (other.out / run.name / "config.yaml").write_text(config_to_yaml(cfg))
+        (other.out / run.name / "summary.json").write_text(
+            json.dumps({"reason": f"{SUCCESS_STOP} 0.95 >= 0.9", "time_s": 60.0, "env_steps": 5000})
+        )
+        (other.out / f"{run.name}.log").write_text(f"log of {run.name}\n")
+    (other.out / other.runs[1].name / "summary.json").write_text(
+        json.dumps({"reason": "stopped"})
+    )  # not done
+    g = load_grid(_grid(tmp_path, f"base: {BASE}\nout: {tmp_path / 'new'}\nset: [stop.time_s=200]\n"
+                                  "grid: {seed: [0, 1, 2]}"))  # fmt: skip
+    todo, status, _ = plan(g, resume=False)
+    left, copied = take_reusable(g, todo, [other.out], dry_run=True)
+    assert [n for n, _ in left] == ["seed-1", "seed-2"] and not copied and not g.out.exists()
+    left, copied = take_reusable(g, todo, [tmp_path / "missing", other.out])
+    assert [n for n, _ in left] == ["seed-1", "seed-2"]
+    assert copied["seed-0"]["status"] == "done" and copied["seed-0"]["env_steps"] == 5000
+    assert copied["seed-0"]["reused_from"] == str(other.out / "seed-0")
+    assert (g.out / "seed-0.log").read_text() == "log of seed-0\n"
+    assert json.loads((g.out / "seed-0" / "reused.json").read_text())["differs_harmlessly"] == ["stop.time_s"]
+    # A later invocation finds the copy done and keeps where it came from.
+    todo, status, _ = plan(g, resume=False)
+    assert status["seed-0"]["reused_from"] == str(other.out / "seed-0") and len(todo) == 2
+    # A run with an unreadable config is passed over, not fatal.
+    (other.out / "seed-0" / "config.yaml").write_text("[unclosed")
+    assert reusable_run(load_config(BASE, ["stop.time_s=200", "seed=0"]).model_dump(mode="json"),
+                        [other.out]) is None  # fmt: skip
