@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from shared.config import ConfigError, RunConfig, config_to_yaml, load_config
+from shared.provenance import record_code
 
 SERVICE_STOP_S = 6.0
 
@@ -119,6 +120,7 @@ class Launcher:
         (self.run_dir / "logs").mkdir(exist_ok=True)
         config_path = self.run_dir / "config.yaml"
         config_path.write_text(config_to_yaml(self.cfg))
+        record_code(self.run_dir, resumed=resume)
         self.commands = self.service_commands(config_path)
         for name in self.commands:
             self._spawn(name, restore=resume and (name == "learner" or name in self.restorable))

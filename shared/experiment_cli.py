@@ -26,6 +26,7 @@ from shared.experiment import (
     run_state,
     write_index,
 )
+from shared.provenance import code_provenance, read_code
 
 POLL_S = 0.5
 
@@ -79,6 +80,17 @@ def plan(
     return todo, status, blocked
 
 
+def _code_note(source: Path) -> str:
+    """What a reuse should know about the code that made `source`, when it is not this code."""
+    made = read_code(source)
+    if not made:
+        return "; note: it has no code.json, so the code that made it is not known"
+    then, now = made[0].get("commit"), code_provenance().get("commit")
+    if then and now and then != now:
+        return f"; note: made at commit {str(then)[:10]}, this checkout is {now[:10]}"
+    return ""
+
+
 def take_reusable(grid: Grid, todo: list[tuple[str, bool]], sources: list[Path], dry_run: bool = False
                   ) -> tuple[list[tuple[str, bool]], dict[str, dict[str, Any]]]:  # fmt: skip
     """The runs of `todo` not yet started whose config a done run in `sources` already has are copied from
@@ -97,7 +109,8 @@ def take_reusable(grid: Grid, todo: list[tuple[str, bool]], sources: list[Path],
             continue
         source, harmless = found
         also = f" (differs only in {', '.join(harmless)}, a limit that bound neither run)" if harmless else ""
-        print(f"{'would reuse' if dry_run else 'reusing'} {source} as {name}{also}", flush=True)
+        print(f"{'would reuse' if dry_run else 'reusing'} {source} as {name}{also}{_code_note(source)}",
+              flush=True)  # fmt: skip
         if not dry_run:
             reuse_run(source, grid.out / name, harmless)
             status[name] = {"status": "done", **run_result(grid.out / name)}

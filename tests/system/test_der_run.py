@@ -11,6 +11,7 @@ import subprocess
 import pytest
 import yaml
 
+from shared.provenance import code_provenance, read_code
 from tests.system.conftest import REPO, free_port, script, start, wait_for
 
 pytestmark = pytest.mark.system
@@ -45,6 +46,9 @@ def test_der_run_stops_on_iteration_count(tmp_path):
     assert summary["iterations"] == 2
     assert (run_dir / "checkpoints" / "final.pt").is_file()
     assert (run_dir / "config.yaml").is_file()
+    code = read_code(run_dir)  # the code that made the run: one entry, this start's
+    assert len(code) == 1 and code[0]["resumed"] is False and code[0]["der"]
+    assert code[0]["commit"] == code_provenance()["commit"] and code[0]["libraries"]["torch"]
 
 
 def test_der_run_ctrl_c_stops_cleanly_with_checkpoint(tmp_path):

@@ -20,6 +20,7 @@ from shared.experiment import (
     write_index,
 )
 from shared.experiment_cli import plan, run_command, take_reusable
+from shared.provenance import code_provenance
 
 pytestmark = pytest.mark.unit
 
@@ -216,7 +217,9 @@ def test_config_differences_pass_over_identity_and_limits_that_bound_neither_run
     )
 
 
-def test_reuse_copies_a_done_run_with_the_same_config_and_runs_the_rest(tmp_path: Path) -> None:
+def test_reuse_copies_a_done_run_with_the_same_config_and_runs_the_rest(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     other = load_grid(_grid(tmp_path, f"base: {BASE}\nout: {tmp_path / 'other'}\nset: [stop.time_s=100]\n"
                                       "grid: {seed: [0, 1]}"))  # fmt: skip
     for run in other.runs:  # what der run leaves: the resolved config, a summary naming a stop rule, a log
@@ -235,8 +238,12 @@ def test_reuse_copies_a_done_run_with_the_same_config_and_runs_the_rest(tmp_path
     todo, status, _ = plan(g, resume=False)
     left, copied = take_reusable(g, todo, [other.out], dry_run=True)
     assert [n for n, _ in left] == ["seed-1", "seed-2"] and not copied and not g.out.exists()
+    assert "no code.json, so the code that made it is not known" in capsys.readouterr().out
+    (other.out / "seed-0" / "code.json").write_text(json.dumps([{"commit": "0123456789abcdef"}]))
     left, copied = take_reusable(g, todo, [tmp_path / "missing", other.out])
     assert [n for n, _ in left] == ["seed-1", "seed-2"]
+    if code_provenance()["commit"]:  # this checkout's commit is named beside the one that made the run
+        assert "made at commit 0123456789" in capsys.readouterr().out
     assert copied["seed-0"]["status"] == "done" and copied["seed-0"]["env_steps"] == 5000
     assert copied["seed-0"]["reused_from"] == str(other.out / "seed-0")
     assert (g.out / "seed-0.log").read_text() == "log of seed-0\n"
