@@ -20,6 +20,7 @@ from shared.results import (
     curves,
     load_results,
 )
+from shared.results_factors import factor_markdown, factor_table, plot_factors
 from shared.results_plot import plot_figure
 from shared.results_runs import runs_markdown, runs_table
 from shared.results_table import equal_weight_runs, markdown_table, results_document, summary_table
@@ -36,22 +37,30 @@ def plot_command(args: argparse.Namespace) -> str:
         words += ["--rows", args.rows]
     if args.lines != DEFAULT_LINES:
         words += ["--lines", args.lines]
+    if args.one_factor:
+        words += ["--one-factor"]
     return shlex.join(words)
 
 
 def write_plots(results_dir: Path, out: Path, x_axes: list[str], points: int, command: str,
-                rows: str = DEFAULT_ROWS, lines: str = DEFAULT_LINES,
-                smooth: int = DEFAULT_SMOOTH) -> tuple[list[Path], str]:  # fmt: skip
+                rows: str = DEFAULT_ROWS, lines: str = DEFAULT_LINES, smooth: int = DEFAULT_SMOOTH,
+                one_factor: bool = False) -> tuple[list[Path], str]:  # fmt: skip
     """Figures, results.md and results.json of a results directory under `out`, a figure row per value of
     config key `rows` and a line per value of `lines` (raw per-iteration curves), the table's success
-    over each seed's last `smooth` iterations' episodes; the paths and the table."""
+    over each seed's last `smooth` iterations' episodes; with `one_factor`, also each key's effect at the
+    other's default (shared/results_factors.py); the paths and the table."""
     results = load_results(results_dir, rows, lines)
     curves_by_x = {x: curves(results, x, points) for x in x_axes}
     table = summary_table(results, smooth)
+    factors = factor_table(results, smooth) if one_factor else None
     paths: list[Path] = []
+    if factors is not None:
+        paths += plot_factors(results, factors, out / "results_factors")
     for x, arm_curves in curves_by_x.items():
         paths += plot_figure(results, arm_curves, x, out / f"results_{x}")
     text = markdown_table(table, rows, lines, smooth)
+    if factors is not None:
+        text = f"{factor_markdown(factors, smooth)}\n\nEvery setting:\n\n{text}"
     figures = "\n".join(f"![{p.stem}]({p.name})" for p in paths if p.suffix == ".png")
     skipped = "".join(f"\nSkipped {name}: {why}." for name, why in results.skipped)
     if smooth > 1 and (equal := equal_weight_runs(results)):
@@ -65,7 +74,7 @@ def write_plots(results_dir: Path, out: Path, x_axes: list[str], points: int, co
     paths.append(out / "results.md")
     paths[-1].write_text(md)
     paths.append(out / "results.json")
-    doc = results_document(results, curves_by_x, table, command, smooth, per_run)
+    doc = results_document(results, curves_by_x, table, command, smooth, per_run, factors)
     paths[-1].write_text(json.dumps(doc, indent=1) + "\n")
     return paths, text
 
@@ -84,7 +93,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     x_axes = list(X_AXES) if args.x == "both" else [args.x]
     try:
         paths, table = write_plots(Path(args.results_dir), out, x_axes, args.points, plot_command(args),
-                                   args.rows, args.lines, args.smooth)  # fmt: skip
+                                   args.rows, args.lines, args.smooth, args.one_factor)  # fmt: skip
     except ResultsError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -126,8 +135,9 @@ A seed that stopped at its success target (summary.json's reason) keeps its last
 the axis: it is done, not missing, and without it the mean past its end would be over the seeds still
 learning only. Seeds that stopped for any other reason end where they stopped.
 
-A study grid of refresh intervals (lines) by shard counts (rows):
-  der plot runs/experiments/peg-in-hole-study --rows replay.num_shards --lines der.refresh_interval"""
+A study grid of refresh intervals (lines) by shard counts (rows), one key varied at a time:
+  der plot runs/experiments/peg-in-hole-study --rows replay.num_shards --lines der.refresh_interval \
+      --one-factor"""
 
 
 def add_plot_command(sub: Any) -> None:
@@ -154,4 +164,8 @@ def add_plot_command(sub: Any) -> None:
                    help="the table's success window: over each seed's last K iterations' episodes, "
                    f"episode-weighted (default {DEFAULT_SMOOTH}; 1: each iteration's own rate); the "
                    "figures' curves stay raw per iteration")  # fmt: skip
+    p.add_argument("--one-factor", action="store_true",
+                   help="the grid varies --rows and --lines one at a time around a default setting (the "
+                   "value most runs have): also table and draw each key's effect at the other's default, "
+                   "against the default (results_factors.png/.svg)")  # fmt: skip
     p.set_defaults(func=cmd_plot)

@@ -213,10 +213,12 @@ def equal_weight_runs(results: Results) -> list[str]:
 
 def results_document(results: Results, curves_by_x: dict[str, dict[ArmKey, dict[str, Curve]]],
                      table: list[dict[str, Any]], command: str, smooth: int = DEFAULT_SMOOTH,
-                     runs: list[dict[str, Any]] | None = None) -> dict[str, Any]:  # fmt: skip
+                     runs: list[dict[str, Any]] | None = None,
+                     factors: list[dict[str, Any]] | None = None) -> dict[str, Any]:  # fmt: skip
     """What results.json holds: the arms (their row and line values) and their seeds, every plotted
     array (raw per-iteration values), the table and its success window (`smooth` iterations, and the runs
-    weighing their iterations equally in it), the per-run table (shared/results_runs.py), the command."""
+    weighing their iterations equally in it), the per-run table (shared/results_runs.py), the command;
+    `factors` (shared/results_factors.py, der plot --one-factor) where given."""
     keys = (results.rows_key, results.lines_key)
     row_field, line_field = (FIELDS.get(k, k) for k in keys)
     arms = {
@@ -241,4 +243,6 @@ def results_document(results: Results, curves_by_x: dict[str, dict[ArmKey, dict[
         "table": table,
         "runs": runs or [],
     }
+    if factors is not None:
+        doc["factors"] = factors
     return _json_floats(doc)

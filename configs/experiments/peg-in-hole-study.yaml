@@ -7,7 +7,8 @@
 # over all shards). The settings and stop rules are peg-in-hole-fast.yaml's, so its DER arm is this grid's
 # (2 shards, 1,000) setting: --reuse copies those 3 runs instead of running them again.
 #   der experiment configs/experiments/peg-in-hole-study.yaml --reuse docs/results/peg-in-hole-fast
-#   der plot runs/experiments/peg-in-hole-study --rows replay.num_shards --lines der.refresh_interval
+#   der plot runs/experiments/peg-in-hole-study --rows replay.num_shards --lines der.refresh_interval \
+#       --one-factor   # also results_factors.png: each key at the other's default, against the default
 # As in the other grids: the same trained samples per env step (learner.replay_ratio) in every run, a fixed
 # env-step budget, and a run stops at 0.9 success over its last 3 iterations' episodes.
 base: ../peg-in-hole-fast.yaml
