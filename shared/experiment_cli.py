@@ -4,10 +4,12 @@ process, N at a time; finished runs are never rerun, interrupted ones continue w
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import shlex
 import signal
 import socket
+import statistics
 import subprocess
 import sys
 import time
@@ -117,6 +119,24 @@ def take_reusable(grid: Grid, todo: list[tuple[str, bool]], sources: list[Path],
     return left, status
 
 
+def _duration(seconds: float) -> str:
+    minutes = round(seconds / 60)
+    return f"{minutes // 60} h {minutes % 60:02d} min" if minutes >= 60 else f"{max(minutes, 1)} min"
+
+
+def eta_text(status: dict[str, dict[str, Any]], total: int, parallel: int) -> str:
+    """How long the runs not done yet should take, at the median time of the done ones (their summaries'
+    time_s), `parallel` at a time; "" before any run is done or once all are."""
+    times = sorted(float(s["time_s"]) for s in status.values() if s.get("status") == "done"
+                   and type(s.get("time_s")) in (int, float) and math.isfinite(s["time_s"]))  # fmt: skip
+    left = total - sum(1 for s in status.values() if s.get("status") == "done")
+    if not times or left <= 0:
+        return ""
+    median = statistics.median(times)
+    return (f"; about {_duration(left * median / max(parallel, 1))} left: {left} run(s) at the median "
+            f"{_duration(median)} of the {len(times)} done")  # fmt: skip
+
+
 def _restart_dir(path: Path) -> None:
     """A run directory with no checkpoint to resume from is kept beside the new run, not deleted."""
     if path.exists():
@@ -173,7 +193,8 @@ class GridRunner:
         self.status[name] = {"status": "running"}
         write_index(g.out, g, self.status)
         verb = "resuming" if resume else "starting"
-        print(f"[{self.done()}/{len(g.runs)} done] {verb} {name} (log {self._log(name)})", flush=True)
+        eta = eta_text(self.status, len(g.runs), self.parallel)
+        print(f"[{self.done()}/{len(g.runs)} done] {verb} {name} (log {self._log(name)}){eta}", flush=True)
 
     def _ended(self, name: str) -> None:
         proc, t0, log = self.running.pop(name)

@@ -19,7 +19,7 @@ from shared.experiment import (
     run_state,
     write_index,
 )
-from shared.experiment_cli import plan, run_command, take_reusable
+from shared.experiment_cli import eta_text, plan, run_command, take_reusable
 from shared.provenance import code_provenance
 
 pytestmark = pytest.mark.unit
@@ -255,3 +255,19 @@ def test_reuse_copies_a_done_run_with_the_same_config_and_runs_the_rest(
     (other.out / "seed-0" / "config.yaml").write_text("[unclosed")
     assert reusable_run(load_config(BASE, ["stop.time_s=200", "seed=0"]).model_dump(mode="json"),
                         [other.out]) is None  # fmt: skip
+
+
+def test_the_time_left_is_the_median_done_run_times_the_runs_left() -> None:
+    assert eta_text({}, 4, 1) == "" and eta_text({"a": {"status": "running"}}, 4, 1) == ""
+    status = {
+        "a": {"status": "done", "time_s": 600.0},
+        "b": {"status": "done", "time_s": 1800.0},
+        "c": {"status": "done", "time_s": 1200},
+        "d": {"status": "done"},  # no time: counts as done, not in the median
+        "e": {"status": "running"},
+        "f": {"status": "failed", "time_s": 5.0},  # not done: left, and not in the median
+    }
+    assert eta_text(status, 8, 1) == "; about 1 h 20 min left: 4 run(s) at the median 20 min of the 3 done"
+    assert eta_text(status, 8, 2) == "; about 40 min left: 4 run(s) at the median 20 min of the 3 done"
+    assert eta_text({k: v for k, v in status.items() if v["status"] == "done"}, 4, 1) == ""
+    assert eta_text({"a": {"status": "done", "time_s": float("nan")}}, 2, 1) == ""
