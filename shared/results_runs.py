@@ -2,8 +2,9 @@
 seed did, to read why two arms differ where their means do not say. DER can only act once a run has had
 a successful episode (the pool is empty before), so the table gives the env steps of each seed's first
 success, the pool's episodes at the end and the demo zones' transitions from the pool and from human
-demos, and how much of training the demos made up (their share of the transitions the shards sampled),
-next to how the run stopped and its final success. Pure: numpy and math.
+demos, when the zones had lost the last of their human demos, and how much of training the demos made
+up (their share of the transitions the shards sampled), next to how the run stopped and its final
+success. Pure: numpy and math.
 """
 
 from __future__ import annotations
@@ -21,6 +22,18 @@ def first_success_steps(run: Run) -> float:
     """env_steps of the seed's first iteration with a successful episode (success rate > 0); NaN if none."""
     hit = np.flatnonzero(run.columns["success_rate"] > 0)  # NaN (no episodes) compares False
     return float(run.columns["env_steps"][hit[0]]) if len(hit) else math.nan
+
+
+def human_demos_gone_steps(run: Run) -> float:
+    """env_steps of the seed's first iteration whose demo zones held no human-demo transitions after an
+    iteration that held some (DER on: the pool's episodes took their place); NaN if that never happened
+    or progress.csv has no such column."""
+    human = run.columns.get("zone_human_total")
+    if human is None:
+        return math.nan
+    had = np.maximum.accumulate(np.nan_to_num(human, nan=0.0) > 0)  # some human demos held so far
+    gone = np.flatnonzero(had & (human == 0))
+    return float(run.columns["env_steps"][gone[0]]) if len(gone) else math.nan
 
 
 def last_value(run: Run, column: str) -> float:
@@ -58,6 +71,7 @@ def run_row(run: Run, smooth: int = DEFAULT_SMOOTH) -> dict[str, Any]:
         "pool_episodes": last_value(run, "pool_episodes"),
         "zone_pool_transitions": last_value(run, "zone_pool_total"),
         "zone_human_transitions": last_value(run, "zone_human_total"),
+        "human_demos_gone_env_steps": human_demos_gone_steps(run),
         "sampled_human_share": mean_share(run, "sampled_human_share"),
         "sampled_pool_share": mean_share(run, "sampled_pool_share", where="zone_pool_total"),
     }
@@ -89,8 +103,8 @@ def _cell(text: str) -> str:
 def runs_markdown(rows: list[dict[str, Any]], smooth: int = DEFAULT_SMOOTH) -> str:
     """`runs_table` as a markdown table, with a line on what each column means."""
     head = ["arm", "seed", "stopped by", "env steps", "first success at", "final success", "pool episodes",
-            "zone transitions from the pool", "from human demos", "samples from human demos",
-            "samples from pool demos"]  # fmt: skip
+            "zone transitions from the pool", "from human demos", "human demos gone at",
+            "samples from human demos", "samples from pool demos"]  # fmt: skip
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         final = "—" if math.isnan(r["final_success"]) else f"{r['final_success']:.2f}"
@@ -98,14 +112,17 @@ def runs_markdown(rows: list[dict[str, Any]], smooth: int = DEFAULT_SMOOTH) -> s
         cells = [_cell(r["arm"]), str(r["seed"]), stop, _count(r["env_steps"]),
                  _count(r["first_success_env_steps"]), final, _count(r["pool_episodes"]),
                  _count(r["zone_pool_transitions"]), _count(r["zone_human_transitions"]),
-                 _share(r["sampled_human_share"]), _share(r["sampled_pool_share"])]  # fmt: skip
+                 _count(r["human_demos_gone_env_steps"]), _share(r["sampled_human_share"]),
+                 _share(r["sampled_pool_share"])]  # fmt: skip
         lines.append("| " + " | ".join(cells) + " |")
     lines += [
         "",
         "Env steps: at the run's last iteration. First success at: the env steps of its first iteration "
         f"with a successful episode (before it the pool is empty and DER has nothing to add). Final "
         f"success: {success_window(smooth)}, at the last iteration. Pool episodes and the demo zones' "
-        "transitions (all shards): at the last iteration. Samples from human / pool demos: their share of "
+        "transitions (all shards): at the last iteration. Human demos gone at: the env steps of the first "
+        "iteration whose zones held none of the human demos they had held (DER on: pool episodes took "
+        "their place). Samples from human / pool demos: their share of "
         "the transitions the shards handed out in samples, the mean of the iterations' shares (for pool "
         "demos, over the iterations whose zones held pool transitions); — where progress.csv has no such "
         "column (runs of older builds) or no iteration qualifies.",

@@ -13,6 +13,7 @@ import pytest
 
 from shared.plot_cli import add_plot_command
 from shared.results import curves, load_results
+from shared.results_factors import factor_table
 from shared.results_runs import runs_table
 from shared.results_table import results_document, summary_table
 
@@ -40,8 +41,9 @@ def test_a_committed_table_equals_der_plot_of_the_committed_runs(grid: Path, mon
     x_axes = ["env_steps", "iteration"] if args.x == "both" else [args.x]
     curves_by_x = {x: curves(results, x, args.points) for x in x_axes}
     table = summary_table(results, args.smooth)
+    factors = factor_table(results, args.smooth) if args.one_factor else None
     now = results_document(results, curves_by_x, table, doc["command"], args.smooth,
-                           runs_table(results, args.smooth))  # fmt: skip
+                           runs_table(results, args.smooth), factors)  # fmt: skip
     # run_dir paths name the machine that drew it; the rest must be equal.
     for d in (now, doc):
         for arm in d["arms"].values():

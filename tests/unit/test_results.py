@@ -779,12 +779,32 @@ def test_the_runs_table_gives_each_seeds_first_success_pool_and_zones_by_hand(tm
     assert old["pool_episodes"] is None and old["first_success_env_steps"] == 200  # older columns: null
     md = (out / "results.md").read_text()
     runs_md = md[md.index("## Runs") :]
-    assert "| none/der | 1 | (running: no summary.json) | 200 | — | 0.00 | 0 | 0 | 0 | 2.0% | — |" in runs_md
-    assert "| 500 | 300 | 0.70 | 16 | 800 | 0 | 3.5% | 57.5% |" in runs_md  # DER seed 0: (0.35 + 0.8) / 2
+    assert (
+        "| none/der | 1 | (running: no summary.json) | 200 | — | 0.00 | 0 | 0 | 0 | — | 2.0% | — |" in runs_md
+    )
+    assert "| 500 | 300 | 0.70 | 16 | 800 | 0 | — | 3.5% | 57.5% |" in runs_md  # DER seed 0: (0.35 + 0.8) / 2
     assert "| none/der | 0 | success_rate 0.900 over the last 3 iterations >= 0.9 | 500 | 300 |" in runs_md
     assert (
-        "| none/no_der | 1 | (summary.json not readable) | 200 | 200 | 0.15 | — | — | — | — | — |" in runs_md
+        "| none/no_der | 1 | (summary.json not readable) | 200 | 200 | 0.15 | — | — | — | — | — | — |"
+        in runs_md
     )
+
+
+def test_the_runs_table_says_when_the_zones_lost_the_last_of_their_human_demos(tmp_path):
+    root = tmp_path / "exp"
+    rows = {  # (env_steps, episodes, success, pool_episodes, zone_pool_total, zone_human_total)
+        (True, 0): [(100, 10, 0.0, 0, 0, 600), (200, 10, 0.1, 1, 200, 400), (300, 10, 0.1, 2, 600, 0),
+                    (400, 10, 0.2, 3, 600, 0)],
+        (True, 1): [(100, 10, 0.0, 0, 0, 0), (200, 10, 0.0, 0, 0, 0)],  # never held any: never "gone"
+        (False, 0): [(100, 10, 0.0, 0, 0, 600), (200, 10, 0.3, 2, 0, 600)],  # DER off keeps them
+    }  # fmt: skip
+    for (der, seed), r in rows.items():
+        write_diagnostic_run(root / f"{'der' if der else 'noder'}-s{seed}", der, seed, r, None)
+    assert plot([str(root), "--out", str(root / "plots"), "--x", "iteration"]) == 0
+    doc = json.loads((root / "plots" / "results.json").read_text())
+    gone = {(r["arm"], r["seed"]): r["human_demos_gone_env_steps"] for r in doc["runs"]}
+    assert gone == {("none/der", 0): 300, ("none/der", 1): None, ("none/no_der", 0): None}
+    assert "| 600 | 0 | 300 |" in (root / "plots" / "results.md").read_text()
 
 
 def test_a_seed_that_stopped_at_its_target_holds_its_last_value_to_the_end_of_the_axis(tmp_path):
