@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from shared.results import THRESHOLDS, Results, ResultsError, Value, label, ordered, value_text
+from shared.results import THRESHOLDS, Results, ResultsError, Value, label, mean_ci, ordered, value_text
 from shared.results_table import _pm, _ratio, _ratio_cell, arm_summary, final_success, success_window
 
 
@@ -119,11 +119,10 @@ def plot_factors(results: Results, table: list[dict[str, Any]], out_base: Path) 
     """`out_base`.png and .svg: a column per key, a row per measure (env steps to 50% and to 80%, final
     success); at each of the key's values its seeds as dots (those that reached it, k/n written above)
     and their mean with its 95% t interval."""
-    from matplotlib import rc_context
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from shared.results import mean_ci
+    from shared.results_plot import save_figure
 
     fig = Figure(figsize=(5.2 * len(table), 9.0), layout="constrained")
     FigureCanvasAgg(fig)
@@ -157,9 +156,4 @@ def plot_factors(results: Results, table: list[dict[str, Any]], out_base: Path) 
                 ax.set_xlabel(f"{factor['key']} ({label(other, at)})")
             else:  # a t interval of 2-3 seeds can reach below 0 env steps: cut at 0
                 ax.set_ylim(bottom=0)
-    out_base.parent.mkdir(parents=True, exist_ok=True)
-    paths = [out_base.with_suffix(".png"), out_base.with_suffix(".svg")]
-    with rc_context({"svg.hashsalt": "der-plot"}):  # the same SVG for the same data
-        fig.savefig(paths[0], dpi=120)
-        fig.savefig(paths[1], metadata={"Date": None})
-    return paths
+    return save_figure(fig, out_base)

@@ -43,12 +43,23 @@ def _panel(ax: Any, row: Value, metric: str, arm_curves: dict[ArmKey, dict[str, 
     return handles, labels
 
 
+def save_figure(fig: Any, out_base: Path) -> list[Path]:
+    """`out_base`.png (120 dpi) and .svg of a matplotlib figure; the SVG the same for the same data."""
+    from matplotlib import rc_context
+
+    out_base.parent.mkdir(parents=True, exist_ok=True)
+    paths = [out_base.with_suffix(".png"), out_base.with_suffix(".svg")]
+    with rc_context({"svg.hashsalt": "der-plot"}):
+        fig.savefig(paths[0], dpi=120)
+        fig.savefig(paths[1], metadata={"Date": None})
+    return paths
+
+
 def plot_figure(results: Results, arm_curves: dict[ArmKey, dict[str, Curve]], x_key: str,
                 out_base: Path) -> list[Path]:  # fmt: skip
     """`out_base`.png and .svg: one row per row value (by default per structure), success rate left and
     mean episode reward right, each line value (DER and no DER) as the seeds' mean with a shaded 95%
     band (none where one seed contributes)."""
-    from matplotlib import rc_context
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -66,9 +77,4 @@ def plot_figure(results: Results, arm_curves: dict[ArmKey, dict[str, Curve]], x_
         for ax, metric in zip(axes, METRICS, strict=True):
             handles, labels = _panel(ax, row, metric, arm_curves, x_key, styles)
         axes[0].legend(handles, labels, loc="best", fontsize="small")
-    out_base.parent.mkdir(parents=True, exist_ok=True)
-    paths = [out_base.with_suffix(".png"), out_base.with_suffix(".svg")]
-    with rc_context({"svg.hashsalt": "der-plot"}):  # the same SVG for the same data
-        fig.savefig(paths[0], dpi=120)
-        fig.savefig(paths[1], metadata={"Date": None})
-    return paths
+    return save_figure(fig, out_base)
