@@ -4,8 +4,10 @@ process, N at a time; finished runs are never rerun, interrupted ones continue w
 from __future__ import annotations
 
 import argparse
+import datetime
 import math
 import os
+import re
 import shlex
 import signal
 import socket
@@ -124,17 +126,49 @@ def _duration(seconds: float) -> str:
     return f"{minutes // 60} h {minutes % 60:02d} min" if minutes >= 60 else f"{max(minutes, 1)} min"
 
 
+def _done_times(status: dict[str, dict[str, Any]]) -> list[float]:
+    return [float(s["time_s"]) for s in status.values() if s.get("status") == "done"
+            and type(s.get("time_s")) in (int, float) and math.isfinite(s["time_s"])]  # fmt: skip
+
+
+def median_run_s(status: dict[str, dict[str, Any]]) -> float | None:
+    """The median time_s of the done runs (from their summaries); None before any has one."""
+    times = _done_times(status)
+    return statistics.median(times) if times else None
+
+
 def eta_text(status: dict[str, dict[str, Any]], total: int, parallel: int) -> str:
     """How long the runs not done yet should take, at the median time of the done ones (their summaries'
     time_s), `parallel` at a time; "" before any run is done or once all are."""
-    times = sorted(float(s["time_s"]) for s in status.values() if s.get("status") == "done"
-                   and type(s.get("time_s")) in (int, float) and math.isfinite(s["time_s"]))  # fmt: skip
+    times = _done_times(status)
     left = total - sum(1 for s in status.values() if s.get("status") == "done")
     if not times or left <= 0:
         return ""
     median = statistics.median(times)
     return (f"; about {_duration(left * median / max(parallel, 1))} left: {left} run(s) at the median "
             f"{_duration(median)} of the {len(times)} done")  # fmt: skip
+
+
+def parse_until(text: str, now: datetime.datetime) -> datetime.datetime:
+    """--until: HH:MM (the next such time after `now`) or an ISO date and time (2026-12-20T09:30), as
+    local time without a zone like `now` (datetime.now()); ValueError naming the forms otherwise."""
+    try:
+        if re.fullmatch(r"\d{1,2}:\d{2}", text):
+            hour, minute = (int(x) for x in text.split(":"))
+            at = now.replace(hour=hour, minute=minute, second=0, microsecond=0)
+            return at if at > now else at + datetime.timedelta(days=1)
+        at = datetime.datetime.fromisoformat(text)
+    except ValueError:
+        raise ValueError(
+            f"--until: expected HH:MM or an ISO date and time (2026-12-20T09:30), got {text!r}"
+        ) from None
+    return at.astimezone().replace(tzinfo=None) if at.tzinfo is not None else at  # local, as `now`
+
+
+def may_start(until: datetime.datetime | None, now: datetime.datetime, median_s: float | None) -> bool:
+    """A run may start now if it should end by `until` at the median time of the done runs (before any is
+    done: if `until` has not passed)."""
+    return until is None or now + datetime.timedelta(seconds=median_s or 0.0) <= until
 
 
 def _restart_dir(path: Path) -> None:
@@ -149,12 +183,14 @@ def _restart_dir(path: Path) -> None:
 class GridRunner:
     """Starts the grid's runs N at a time, watches them end, keeps index.json up to date."""
 
-    def __init__(self, grid: Grid, status: dict[str, dict[str, Any]], parallel: int):
-        self.grid, self.status, self.parallel = grid, status, parallel
+    def __init__(self, grid: Grid, status: dict[str, dict[str, Any]], parallel: int,
+                 until: datetime.datetime | None = None):  # fmt: skip
+        self.grid, self.status, self.parallel, self.until = grid, status, parallel, until
         self.by_name = {r.name: r for r in grid.runs}
         self.running: dict[str, tuple[subprocess.Popen, float, Any]] = {}
         self.failed = 0
         self.interrupted = False
+        self.held = 0  # runs not started because they would not end by `until`
 
     def done(self) -> int:
         return sum(1 for s in self.status.values() if s["status"] == "done")
@@ -168,6 +204,10 @@ class GridRunner:
         try:
             while (queue or self.running) and not self.interrupted:
                 while queue and len(self.running) < self.parallel:
+                    if not may_start(self.until, datetime.datetime.now(), median_run_s(self.status)):
+                        self._hold(len(queue))
+                        queue.clear()
+                        break
                     self._start(*queue.pop(0))
                 time.sleep(POLL_S)
                 for name in [n for n, (p, _, _) in self.running.items() if p.poll() is not None]:
@@ -176,6 +216,13 @@ class GridRunner:
             self._stop_all()
             signal.signal(signal.SIGINT, old[0])
             signal.signal(signal.SIGTERM, old[1])
+
+    def _hold(self, left: int) -> None:
+        self.held = left
+        median = median_run_s(self.status)
+        why = f"at the median {_duration(median)} a run" if median is not None else "it has passed"
+        print(f"--until {self.until:%Y-%m-%d %H:%M}: not starting the {left} run(s) left ({why}); "
+              f"the {len(self.running)} going will finish", flush=True)  # fmt: skip
 
     def _log(self, name: str) -> Path:
         return self.grid.out / f"{name}.log"
@@ -234,6 +281,11 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         print(f"error: --parallel: expected >= 1, got {args.parallel}", file=sys.stderr)
         return 2
     try:
+        until = parse_until(args.until, datetime.datetime.now()) if args.until else None
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    try:
         grid = load_grid(args.grid, out=args.out)
         index = read_index(grid.out)  # an unreadable index stops here, before anything is started
     except GridError as e:
@@ -257,13 +309,16 @@ def cmd_experiment(args: argparse.Namespace) -> int:
             print(shlex.join(run_command(grid, name, by_name[name].overrides, resume)))
         return 0
     write_index(grid.out, grid, status)
-    runner = GridRunner(grid, status, args.parallel)
+    runner = GridRunner(grid, status, args.parallel, until)
     runner.run(todo)
     print(f"{runner.done()}/{total} runs done, {runner.failed} failed; index {grid.out / 'index.json'}; "
           f"figures and table: der plot {grid.out}", flush=True)  # fmt: skip
     if runner.interrupted:
         print(f"interrupted: continue with der experiment {grid.path} --resume", file=sys.stderr)
         return 130
+    if runner.held:
+        print(f"{runner.held} run(s) left for later (--until): continue with der experiment {grid.path}",
+              flush=True)  # fmt: skip
     return 1 if runner.failed else 0
 
 
@@ -286,5 +341,9 @@ def add_experiment_command(sub: Any) -> None:
     p.add_argument("--reuse", action="append", default=[], metavar="RESULTS_DIR",
                    help="copy a done run of this other results directory instead of running one with the "
                    "same config (repeatable; see below)")  # fmt: skip
+    p.add_argument("--until", metavar="TIME",
+                   help="start no run that would not end by TIME (HH:MM, the next such time, or an ISO date "
+                   "and time), judged by the median time of the done runs; runs going are never cut: "
+                   "continue later with the same command")  # fmt: skip
     p.add_argument("--dry-run", action="store_true", help="print the der run commands and exit")
     p.set_defaults(func=cmd_experiment)

@@ -3,6 +3,8 @@ checking a grid file, run names, a run directory's state, what a second invocati
 
 from __future__ import annotations
 
+import argparse
+import datetime
 import json
 from pathlib import Path
 
@@ -19,7 +21,16 @@ from shared.experiment import (
     run_state,
     write_index,
 )
-from shared.experiment_cli import eta_text, plan, run_command, take_reusable
+from shared.experiment_cli import (
+    add_experiment_command,
+    eta_text,
+    may_start,
+    median_run_s,
+    parse_until,
+    plan,
+    run_command,
+    take_reusable,
+)
 from shared.provenance import code_provenance
 
 pytestmark = pytest.mark.unit
@@ -271,3 +282,37 @@ def test_the_time_left_is_the_median_done_run_times_the_runs_left() -> None:
     assert eta_text(status, 8, 2) == "; about 40 min left: 4 run(s) at the median 20 min of the 3 done"
     assert eta_text({k: v for k, v in status.items() if v["status"] == "done"}, 4, 1) == ""
     assert eta_text({"a": {"status": "done", "time_s": float("nan")}}, 2, 1) == ""
+
+
+def test_until_is_the_next_such_time_or_an_iso_one_and_holds_runs_that_would_end_past_it() -> None:
+    now = datetime.datetime(2026, 12, 20, 8, 30)
+    assert parse_until("09:45", now) == datetime.datetime(2026, 12, 20, 9, 45)
+    assert parse_until("8:15", now) == datetime.datetime(2026, 12, 21, 8, 15)  # passed today: tomorrow's
+    assert parse_until("2026-12-20T09:30", now) == datetime.datetime(2026, 12, 20, 9, 30)
+    aware = parse_until("2026-12-20T09:30+00:00", now)
+    assert aware.tzinfo is None  # a zone is turned into local time, as datetime.now() gives
+    for bad in ("25:00", "9.30", "tomorrow", ""):
+        with pytest.raises(ValueError, match="--until: expected HH:MM or an ISO date"):
+            parse_until(bad, now)
+    until = datetime.datetime(2026, 12, 20, 9, 30)
+    assert may_start(None, now, 10_000.0)
+    assert may_start(until, now, None) and not may_start(until, until + datetime.timedelta(seconds=1), None)
+    assert may_start(until, now, 3600.0) and not may_start(until, now, 3601.0)
+    assert median_run_s({"a": {"status": "done", "time_s": 10}, "b": {"status": "failed", "time_s": 1},
+                         "c": {"status": "done", "time_s": 30.0}}) == 20.0  # fmt: skip
+    assert median_run_s({"a": {"status": "running"}}) is None
+
+
+def test_a_grid_past_its_until_starts_nothing_and_says_how_to_go_on(tmp_path: Path, capsys) -> None:
+    grid = _grid(tmp_path, f"base: {BASE}\nout: {tmp_path / 'out'}\ngrid: {{seed: [0, 1]}}")
+    parser = argparse.ArgumentParser(prog="der")
+    add_experiment_command(parser.add_subparsers())
+    args = parser.parse_args(["experiment", str(grid), "--until", "2000-01-01T00:00"])
+    assert args.func(args) == 0
+    out = capsys.readouterr().out
+    assert "--until 2000-01-01 00:00: not starting the 2 run(s) left (it has passed)" in out
+    assert f"2 run(s) left for later (--until): continue with der experiment {grid}" in out
+    assert [r["status"] for r in read_index(tmp_path / "out")["runs"]] == ["pending", "pending"]
+    assert not (tmp_path / "out" / "seed-0").exists()
+    args = parser.parse_args(["experiment", str(grid), "--until", "soon"])
+    assert args.func(args) == 2 and "--until: expected HH:MM" in capsys.readouterr().err
