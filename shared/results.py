@@ -26,6 +26,7 @@ too few for one iteration's rate to say whether a seed has got to 50%.
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import math
 from dataclasses import dataclass, field
@@ -221,6 +222,40 @@ def mean_ci(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     t = np.array([t_quantile(int(k) - 1) if k > 1 else np.nan for k in n])
     half = t * np.sqrt(var) / np.sqrt(np.maximum(n, 1))
     return mean, half, n
+
+
+RANK_EXACT_MAX = 100_000  # splits enumerated for the exact rank test; beyond, RANK_RESAMPLES random ones
+RANK_RESAMPLES = 20_000
+
+
+def rank_test(a: np.ndarray, b: np.ndarray, seed: int = BOOTSTRAP_SEED) -> tuple[float, float]:
+    """Mann-Whitney comparison of two arms' per-seed env steps to a threshold, inf for a seed that never
+    reached it (slower than any that did; two such seeds tie): (the share of (a, b) seed pairs where a got
+    there first, ties counting half; the two-sided permutation p-value of that share: the fraction of the
+    ways to split the pooled seeds into groups of these sizes whose share is at least as far from 1/2).
+    Exact up to RANK_EXACT_MAX splits, else over RANK_RESAMPLES random ones (fixed seed). NaN for both
+    when either arm has fewer than 2 seeds."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if len(a) < 2 or len(b) < 2:
+        return math.nan, math.nan
+    pooled = np.concatenate([a, b])
+    n, k = len(pooled), len(a)
+    # pair scores of pooled[i] against pooled[j]: 1 if i is first, 1/2 on a tie (inf == inf included)
+    wins = (pooled[:, None] < pooled[None, :]) + 0.5 * (pooled[:, None] == pooled[None, :])
+
+    def share(idx: np.ndarray) -> np.ndarray:  # rows of a-group indices -> their pair share
+        mask = np.zeros((len(idx), n), dtype=bool)
+        np.put_along_axis(mask, idx, True, axis=1)
+        return np.einsum("si,ij,sj->s", mask.astype(float), wins, (~mask).astype(float)) / (k * (n - k))
+
+    observed = float(share(np.arange(k)[None, :])[0])
+    if math.comb(n, k) <= RANK_EXACT_MAX:
+        splits = np.array(list(itertools.combinations(range(n), k)))
+    else:
+        rng = np.random.default_rng(seed)
+        splits = np.argsort(rng.random((RANK_RESAMPLES, n)), axis=1)[:, :k]
+    far = np.abs(share(splits) - 0.5) >= abs(observed - 0.5) - 1e-12
+    return observed, float(far.mean())
 
 
 def bootstrap_ratio(num: np.ndarray, den: np.ndarray, resamples: int = BOOTSTRAP_RESAMPLES,

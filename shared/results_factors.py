@@ -100,7 +100,8 @@ def factor_markdown(table: list[dict[str, Any]], smooth: int) -> str:
         "One key varied at a time, the other at its default (the value most runs have). Mean ± 95% "
         f"Student-t half-width over seeds; success: {success_window(smooth)}. X / default: the ratio of "
         "X's mean env steps to the default's, with a 95% percentile bootstrap interval (below 1: X got "
-        "there in fewer env steps); — where either has fewer than 2 seeds that reached it."
+        "there in fewer env steps); — where either has fewer than 2 seeds that reached it. First, p: "
+        "the rank test of the table of every setting below, X against the default."
     )
     return "\n\n".join([*parts, note])
 

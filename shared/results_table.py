@@ -34,6 +34,7 @@ from shared.results import (
     heading,
     label,
     mean_ci,
+    rank_test,
     smoothed_success,
 )
 
@@ -95,12 +96,22 @@ def summary_table(results: Results, smooth: int = DEFAULT_SMOOTH) -> list[dict[s
     return table
 
 
+def _censored(arm: dict[str, Any] | None, key: str) -> np.ndarray:
+    """An arm's per-seed env steps to a threshold, inf for each seed that did not reach it."""
+    if arm is None:
+        return np.array([])
+    values = arm[key]["values"]
+    return np.array([*values, *[math.inf] * (arm["seeds"] - len(values))], dtype=float)
+
+
 def _ratio(num: dict[str, Any] | None, den: dict[str, Any] | None, threshold: float) -> dict[str, float]:
     """Arm `num`'s mean env steps to `threshold` over arm `den`'s (arm summaries), with its bootstrap
-    interval."""
+    interval (over the seeds that reached it), and the rank test of all their seeds (results.rank_test:
+    `first`, the share of seed pairs where num's got there first, and its two-sided `p`)."""
     key = f"steps_to_{threshold:g}"
     ratio, low, high = bootstrap_ratio(*(np.array(arm[key]["values"] if arm else []) for arm in (num, den)))
-    return {"ratio": ratio, "low": low, "high": high}
+    first, p = rank_test(_censored(num, key), _censored(den, key))
+    return {"ratio": ratio, "low": low, "high": high, "first": first, "p": p}
 
 
 def _pm(stat: dict[str, Any], fmt: str) -> str:
@@ -121,7 +132,8 @@ def _arm_cells(arm: dict[str, Any] | None) -> list[str]:
 
 
 def _ratio_cell(r: dict[str, float]) -> str:
-    return "—" if math.isnan(r["ratio"]) else f"{r['ratio']:.2f} [{r['low']:.2f}, {r['high']:.2f}]"
+    ratio = "—" if math.isnan(r["ratio"]) else f"{r['ratio']:.2f} [{r['low']:.2f}, {r['high']:.2f}]"
+    return ratio if math.isnan(r["p"]) else f"{ratio}; first {r['first']:.2f}, p={r['p']:.2f}"
 
 
 def _table_columns(rows: list[dict[str, Any]], lines_key: str) -> tuple[list[str], list[str], list[Any]]:
@@ -178,7 +190,11 @@ def markdown_table(rows: list[dict[str, Any]], rows_key: str = DEFAULT_ROWS, lin
         f"{versus} with a 95% "
         "percentile bootstrap interval "
         f"({BOOTSTRAP_RESAMPLES} resamples of each arm's reaching seeds, seed {BOOTSTRAP_SEED}); below 1: "
-        f"{faster}; — where either arm has fewer than 2 seeds that reached it.",
+        f"{faster}; — where either arm has fewer than 2 seeds that reached it. First, p: a rank test "
+        "of all the seeds (Mann-Whitney), a seed that never got there counting as slower than any that did: "
+        "first is the share of seed pairs in which the first-named arm got there in fewer env steps (ties "
+        "half), p its two-sided exact permutation p-value (with 3 seeds an arm the smallest p there is, "
+        "every seed of one arm before every seed of the other, is 0.10).",
     ]
     return "\n".join(lines)
 

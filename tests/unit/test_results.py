@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import itertools
 import json
 import math
 import re
@@ -23,6 +24,7 @@ from shared.results import (
     load_results,
     mean_ci,
     ordered,
+    rank_test,
     smoothed_success,
     t_quantile,
 )
@@ -285,6 +287,42 @@ def test_the_curves_stay_raw_whatever_the_window(plotted, plotted_k1):
     assert doc_k1["table"] != doc["table"]
 
 
+def naive_rank(a: list[float], b: list[float]) -> tuple[float, float]:
+    """The rank test by hand: the share of (a, b) pairs where a is smaller (ties half), and the fraction of
+    all splits of the pooled values into groups of a's and b's sizes whose share is as far from 1/2."""
+
+    def share(x: list[float], y: list[float]) -> float:
+        return sum(1.0 if u < v else 0.5 if u == v else 0.0 for u in x for v in y) / (len(x) * len(y))
+
+    pooled, observed = [*a, *b], share(a, b)
+    splits = list(itertools.combinations(range(len(pooled)), len(a)))
+    far = 0
+    for idx in splits:
+        x = [pooled[i] for i in idx]
+        y = [pooled[i] for i in range(len(pooled)) if i not in idx]
+        far += abs(share(x, y) - 0.5) >= abs(observed - 0.5) - 1e-12
+    return observed, far / len(splits)
+
+
+def test_the_rank_test_equals_a_loop_over_every_split(monkeypatch):
+    inf = math.inf
+    cases = [([1, 2, 3], [4, 5, 6]), ([4, 5, 6], [1, 2, 3]), ([1, 2, inf], [3, inf, inf]),
+             ([100, 250, 250, 400], [250, 300, inf]), ([inf, inf], [inf, inf, inf]),
+             ([5, 1, 9, 2, 7], [3, 8, 4])]  # fmt: skip
+    for a, b in cases:
+        assert rank_test(np.array(a, float), np.array(b, float)) == pytest.approx(naive_rank(a, b))
+    assert rank_test(np.array([1.0, 2, 3]), np.array([4.0, 5, 6])) == pytest.approx((1.0, 0.1))  # 2 of 20
+    assert all(math.isnan(v) for v in rank_test(np.array([1.0]), np.array([2.0, 3.0])))
+    # Past RANK_EXACT_MAX splits it draws random ones (fixed seed): close to the exact value, and the same
+    # every time.
+    a, b = [1.0, 3, 4, 8, 9], [2.0, 5, 6, 7, 10]  # 252 splits
+    exact = naive_rank(a, b)
+    monkeypatch.setattr("shared.results.RANK_EXACT_MAX", 100)
+    drawn = rank_test(np.array(a), np.array(b))
+    assert drawn[0] == exact[0] and abs(drawn[1] - exact[1]) < 0.02
+    assert rank_test(np.array(a), np.array(b)) == drawn
+
+
 def test_the_bootstrap_ratio_is_deterministic_and_brackets_the_point_ratio(plotted_k1):
     root, _, doc, md = plotted_k1
     ratio = doc["table"][0]["ratio_0.5"]  # none: DER 380 mean env steps, no DER 650
@@ -509,7 +547,12 @@ def test_grid_table_rows_columns_and_ratio_to_the_first_line_by_hand(grid_plotte
     assert ratio["ratio"] == pytest.approx(380 / (950 / 3)) and ratio["low"] < ratio["ratio"] < ratio["high"]
     assert bootstrap_ratio(np.array([400.0, 360]), np.array([200.0, 300, 450])) == (
         ratio["ratio"], ratio["low"], ratio["high"])  # fmt: skip
-    assert second["ratio_0.8"] == {"ratio": None, "low": None, "high": None}  # one seed of 1000 got to 80%
+    # one seed of 1000 got to 80%: no ratio, but the rank test takes the seed that did not as the slowest
+    assert {k: second["ratio_0.8"][k] for k in ("ratio", "low", "high")} == dict.fromkeys(
+        ("ratio", "low", "high")
+    )
+    assert (second["ratio_0.8"]["first"], second["ratio_0.8"]["p"]) == pytest.approx(
+        naive_rank([500, math.inf], [400, 600, math.inf]))  # fmt: skip
     assert ten["lines"][1]["ratio_0.5"]["ratio"] == pytest.approx((300 + 400 + 390) / 3 / 200)
     assert ten["lines"][1]["ratio_0.8"]["ratio"] == pytest.approx(450 / 315)
     names = [f"{INTERVAL}=250", f"{INTERVAL}=1000"]
@@ -521,8 +564,10 @@ def test_grid_table_rows_columns_and_ratio_to_the_first_line_by_hand(grid_plotte
     cells = lines[4].strip("| ").split(" | ")
     assert cells[0] == f"{SHARDS}=2" and lines[5].startswith(f"| {SHARDS}=10 | ")
     assert cells[3].endswith("(3/3 reached)") and cells[4].endswith("(2/2 reached)")
-    assert cells[5] == f"{ratio['ratio']:.2f} [{ratio['low']:.2f}, {ratio['high']:.2f}]"
-    assert cells[7] == "500 (1/2 reached)" and cells[8] == "—"
+    rank = f"first {ratio['first']:.2f}, p={ratio['p']:.2f}"
+    assert cells[5] == f"{ratio['ratio']:.2f} [{ratio['low']:.2f}, {ratio['high']:.2f}]; {rank}"
+    r80 = second["ratio_0.8"]
+    assert cells[7] == "500 (1/2 reached)" and cells[8] == f"—; first {r80['first']:.2f}, p={r80['p']:.2f}"
     assert f"X / {names[0]}: the ratio of line X's mean env steps to those of {names[0]}" in md
 
 

@@ -4,6 +4,7 @@ defaults, table and figure against a naive loop over the per-seed lists it was w
 from __future__ import annotations
 
 import json
+import math
 import re
 import shlex
 from pathlib import Path
@@ -13,7 +14,7 @@ import pytest
 
 from shared.results import ResultsError, bootstrap_ratio, load_results
 from shared.results_factors import factor_defaults, factor_table
-from tests.unit.test_results import plot, write_run
+from tests.unit.test_results import naive_rank, plot, write_run
 
 pytestmark = pytest.mark.unit
 
@@ -102,8 +103,11 @@ def test_each_key_at_the_others_default_by_hand(study):
                     assert ratio is None
                     continue
                 base = naive(STUDY[(2, 1000)], thr)
+                slow = [math.inf]  # a seed that never reached it: slower than any that did
+                censored = (reached + slow * (len(seeds) - len(reached)), base + slow * (3 - len(base)))
+                assert (ratio["first"], ratio["p"]) == pytest.approx(naive_rank(*censored))
                 if len(reached) < 2 or len(base) < 2:
-                    assert ratio == {"ratio": None, "low": None, "high": None}
+                    assert (ratio["ratio"], ratio["low"], ratio["high"]) == (None, None, None)
                 else:
                     assert ratio["ratio"] == pytest.approx(np.mean(reached) / np.mean(base))
                     assert (ratio["ratio"], ratio["low"], ratio["high"]) == pytest.approx(
