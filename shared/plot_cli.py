@@ -114,7 +114,8 @@ DESCRIPTION = (
     "and write results_<x>.png/.svg (success rate left, mean episode reward right, one row per value of "
     "--rows, one line per value of --lines; seeds' mean with a 95% Student-t band of the raw per-iteration "
     "values), results.md (final success rate, env steps to 50% and 80% success, and their ratio with a "
-    "bootstrap interval: DER / no DER, or each line value's against the first's; a seed's success there is "
+    "bootstrap interval and a rank test of all the seeds: DER / no DER, or each line value's against the "
+    "first's; a seed's success there is "
     "over its last --smooth iterations' episodes; the command) and results.json (every plotted array). "
     "Partial runs count as far as they got."
 )
