@@ -5,13 +5,10 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import math
 import os
-import re
 import shlex
 import signal
 import socket
-import statistics
 import subprocess
 import sys
 import time
@@ -30,6 +27,7 @@ from shared.experiment import (
     run_state,
     write_index,
 )
+from shared.experiment_time import duration_text, eta_text, may_start, median_run_s, parse_until
 from shared.provenance import code_provenance, read_code
 
 POLL_S = 0.5
@@ -121,56 +119,6 @@ def take_reusable(grid: Grid, todo: list[tuple[str, bool]], sources: list[Path],
     return left, status
 
 
-def _duration(seconds: float) -> str:
-    minutes = round(seconds / 60)
-    return f"{minutes // 60} h {minutes % 60:02d} min" if minutes >= 60 else f"{max(minutes, 1)} min"
-
-
-def _done_times(status: dict[str, dict[str, Any]]) -> list[float]:
-    return [float(s["time_s"]) for s in status.values() if s.get("status") == "done"
-            and type(s.get("time_s")) in (int, float) and math.isfinite(s["time_s"])]  # fmt: skip
-
-
-def median_run_s(status: dict[str, dict[str, Any]]) -> float | None:
-    """The median time_s of the done runs (from their summaries); None before any has one."""
-    times = _done_times(status)
-    return statistics.median(times) if times else None
-
-
-def eta_text(status: dict[str, dict[str, Any]], total: int, parallel: int) -> str:
-    """How long the runs not done yet should take, at the median time of the done ones (their summaries'
-    time_s), `parallel` at a time; "" before any run is done or once all are."""
-    times = _done_times(status)
-    left = total - sum(1 for s in status.values() if s.get("status") == "done")
-    if not times or left <= 0:
-        return ""
-    median = statistics.median(times)
-    return (f"; about {_duration(left * median / max(parallel, 1))} left: {left} run(s) at the median "
-            f"{_duration(median)} of the {len(times)} done")  # fmt: skip
-
-
-def parse_until(text: str, now: datetime.datetime) -> datetime.datetime:
-    """--until: HH:MM (the next such time after `now`) or an ISO date and time (2026-12-20T09:30), as
-    local time without a zone like `now` (datetime.now()); ValueError naming the forms otherwise."""
-    try:
-        if re.fullmatch(r"\d{1,2}:\d{2}", text):
-            hour, minute = (int(x) for x in text.split(":"))
-            at = now.replace(hour=hour, minute=minute, second=0, microsecond=0)
-            return at if at > now else at + datetime.timedelta(days=1)
-        at = datetime.datetime.fromisoformat(text)
-    except ValueError:
-        raise ValueError(
-            f"--until: expected HH:MM or an ISO date and time (2026-12-20T09:30), got {text!r}"
-        ) from None
-    return at.astimezone().replace(tzinfo=None) if at.tzinfo is not None else at  # local, as `now`
-
-
-def may_start(until: datetime.datetime | None, now: datetime.datetime, median_s: float | None) -> bool:
-    """A run may start now if it should end by `until` at the median time of the done runs (before any is
-    done: if `until` has not passed)."""
-    return until is None or now + datetime.timedelta(seconds=median_s or 0.0) <= until
-
-
 def _restart_dir(path: Path) -> None:
     """A run directory with no checkpoint to resume from is kept beside the new run, not deleted."""
     if path.exists():
@@ -220,7 +168,7 @@ class GridRunner:
     def _hold(self, left: int) -> None:
         self.held = left
         median = median_run_s(self.status)
-        why = f"at the median {_duration(median)} a run" if median is not None else "it has passed"
+        why = f"at the median {duration_text(median)} a run" if median is not None else "it has passed"
         print(f"--until {self.until:%Y-%m-%d %H:%M}: not starting the {left} run(s) left ({why}); "
               f"the {len(self.running)} going will finish", flush=True)  # fmt: skip
 

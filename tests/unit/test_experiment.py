@@ -21,16 +21,8 @@ from shared.experiment import (
     run_state,
     write_index,
 )
-from shared.experiment_cli import (
-    add_experiment_command,
-    eta_text,
-    may_start,
-    median_run_s,
-    parse_until,
-    plan,
-    run_command,
-    take_reusable,
-)
+from shared.experiment_cli import add_experiment_command, plan, run_command, take_reusable
+from shared.experiment_time import eta_text, may_start, median_run_s, parse_until
 from shared.provenance import code_provenance
 
 pytestmark = pytest.mark.unit
