@@ -169,8 +169,9 @@ class GridRunner:
         self.held = left
         median = median_run_s(self.status)
         why = f"at the median {duration_text(median)} a run" if median is not None else "it has passed"
-        print(f"--until {self.until:%Y-%m-%d %H:%M}: not starting the {left} run(s) left ({why}); "
-              f"the {len(self.running)} going will finish", flush=True)  # fmt: skip
+        going = f"; the {len(self.running)} going will finish" if self.running else ""
+        print(f"--until {self.until:%Y-%m-%d %H:%M}: not starting the {left} run(s) left ({why}){going}",
+              flush=True)  # fmt: skip
 
     def _log(self, name: str) -> Path:
         return self.grid.out / f"{name}.log"
