@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from shared.results import THRESHOLDS, Results, ResultsError, Value, label, mean_ci, ordered, value_text
-from shared.results_table import _pm, _ratio, _ratio_cell, arm_summary, final_success, success_window
+from shared.results_table import arm_ratio, arm_summary, final_success, pm_cell, ratio_cell, success_window
 
 
 def factor_defaults(results: Results) -> dict[str, Value]:
@@ -67,7 +67,7 @@ def factor_table(results: Results, smooth: int) -> list[dict[str, Any]]:
             seeds = results.arms[arm_of(value)]
             summary = arm_summary(seeds, smooth)
             is_default = value == defaults[key]
-            ratios = {f"ratio_{t:g}": None if is_default else _ratio(summary, base, t) for t in THRESHOLDS}
+            ratios = {f"ratio_{t:g}": None if is_default else arm_ratio(summary, base, t) for t in THRESHOLDS}
             finals = [final_success(r, smooth) for r in seeds]
             values.append({"value": value, "default": is_default, "summary": summary,
                            "final_values": finals, **ratios})  # fmt: skip
@@ -87,12 +87,12 @@ def factor_markdown(table: list[dict[str, Any]], smooth: int) -> str:
         for entry in factor["values"]:
             s = entry["summary"]
             name = value_text(entry["value"]) + (" (default)" if entry["default"] else "")
-            cells = [name, f"{_pm(s['final_success'], '.2f')} (n={s['seeds']})"]
+            cells = [name, f"{pm_cell(s['final_success'], '.2f')} (n={s['seeds']})"]
             for t in THRESHOLDS:
                 st = s[f"steps_to_{t:g}"]
-                cells.append(f"{_pm(st, ',.0f')} ({st['reached']}/{s['seeds']} reached)")
+                cells.append(f"{pm_cell(st, ',.0f')} ({st['reached']}/{s['seeds']} reached)")
             cells += [
-                "reference" if entry["default"] else _ratio_cell(entry[f"ratio_{t:g}"]) for t in THRESHOLDS
+                "reference" if entry["default"] else ratio_cell(entry[f"ratio_{t:g}"]) for t in THRESHOLDS
             ]
             rows.append("| " + " | ".join(cells) + " |")
         parts.append("\n".join(rows))

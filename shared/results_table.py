@@ -85,11 +85,13 @@ def summary_table(results: Results, smooth: int = DEFAULT_SMOOTH) -> list[dict[s
                      for line in lines]  # fmt: skip
         if results.paired:  # lines: [True, False]
             row: dict[str, Any] = {row_field: value, "der": summaries[0], "no_der": summaries[1]}
-            row.update({f"ratio_{thr:g}": _ratio(summaries[0], summaries[1], thr) for thr in THRESHOLDS})
+            row.update({f"ratio_{thr:g}": arm_ratio(summaries[0], summaries[1], thr) for thr in THRESHOLDS})
         else:
             entries = []
             for i, (line, summary) in enumerate(zip(lines, summaries, strict=True)):
-                ratios = {f"ratio_{t:g}": _ratio(summary, summaries[0], t) if i else None for t in THRESHOLDS}
+                ratios = {
+                    f"ratio_{t:g}": arm_ratio(summary, summaries[0], t) if i else None for t in THRESHOLDS
+                }
                 entries.append({line_field: line, "summary": summary, **ratios})
             row = {row_field: value, "lines": entries}
         table.append(row)
@@ -104,7 +106,7 @@ def _censored(arm: dict[str, Any] | None, key: str) -> np.ndarray:
     return np.array([*values, *[math.inf] * (arm["seeds"] - len(values))], dtype=float)
 
 
-def _ratio(num: dict[str, Any] | None, den: dict[str, Any] | None, threshold: float) -> dict[str, float]:
+def arm_ratio(num: dict[str, Any] | None, den: dict[str, Any] | None, threshold: float) -> dict[str, float]:
     """Arm `num`'s mean env steps to `threshold` over arm `den`'s (arm summaries), with its bootstrap
     interval (over the seeds that reached it), and the rank test of all their seeds (results.rank_test:
     `first`, the share of seed pairs where num's got there first, and its two-sided `p`)."""
@@ -114,7 +116,7 @@ def _ratio(num: dict[str, Any] | None, den: dict[str, Any] | None, threshold: fl
     return {"ratio": ratio, "low": low, "high": high, "first": first, "p": p}
 
 
-def _pm(stat: dict[str, Any], fmt: str) -> str:
+def pm_cell(stat: dict[str, Any], fmt: str) -> str:
     if stat["n"] == 0:
         return "—"
     mean = format(stat["mean"], fmt)
@@ -124,14 +126,14 @@ def _pm(stat: dict[str, Any], fmt: str) -> str:
 def _arm_cells(arm: dict[str, Any] | None) -> list[str]:
     if arm is None:
         return ["no runs"] * (1 + len(THRESHOLDS))
-    cells = [f"{_pm(arm['final_success'], '.2f')} (n={arm['seeds']})"]
+    cells = [f"{pm_cell(arm['final_success'], '.2f')} (n={arm['seeds']})"]
     for thr in THRESHOLDS:
         st = arm[f"steps_to_{thr:g}"]
-        cells.append(f"{_pm(st, ',.0f')} ({st['reached']}/{arm['seeds']} reached)")
+        cells.append(f"{pm_cell(st, ',.0f')} ({st['reached']}/{arm['seeds']} reached)")
     return cells
 
 
-def _ratio_cell(r: dict[str, float]) -> str:
+def ratio_cell(r: dict[str, float]) -> str:
     ratio = "—" if math.isnan(r["ratio"]) else f"{r['ratio']:.2f} [{r['low']:.2f}, {r['high']:.2f}]"
     return ratio if math.isnan(r["p"]) else f"{ratio}; first {r['first']:.2f}, p={r['p']:.2f}"
 
@@ -170,7 +172,7 @@ def markdown_table(rows: list[dict[str, Any]], rows_key: str = DEFAULT_ROWS, lin
         arm_cells = [_arm_cells(arm) for arm in summaries]
         cells = [heading(rows_key, row[row_field], "`"), *(c[0] for c in arm_cells)]
         for i, thr in enumerate(THRESHOLDS, 1):
-            cells += [*(c[i] for c in arm_cells), *(_ratio_cell(r[f"ratio_{thr:g}"]) for r in ratio_dicts)]
+            cells += [*(c[i] for c in arm_cells), *(ratio_cell(r[f"ratio_{thr:g}"]) for r in ratio_dicts)]
         lines.append("| " + " | ".join(cells) + " |")
     if lines_key == DER_KEY:
         versus = "DER / no DER: the ratio of those mean env steps"
