@@ -25,11 +25,16 @@ lint: install
 	$(VENV)/bin/ruff format --check .
 
 # Every group but multihost (which needs root and network namespaces: `make test-multihost`).
+# The unit group is pure CPU work in one process a test, so it runs on every core (pytest-xdist);
+# integration and system tests start Zenoh sessions and whole runs of their own, so they run one at a time.
+# Each call fails on pytest's exit 5 (no tests collected), as on any non-zero exit.
+TEST_WORKERS ?= auto
 test: install lint
-	$(PY) -m pytest -m "unit or integration or system" -q --durations=25 $(PYTEST_ARGS)
+	$(PY) -m pytest -m unit -q -n $(TEST_WORKERS) --durations=15 $(PYTEST_ARGS)
+	$(PY) -m pytest -m "integration or system" -q --durations=25 $(PYTEST_ARGS)
 
 test-unit: install
-	$(PY) -m pytest -m unit -q $(PYTEST_ARGS)
+	$(PY) -m pytest -m unit -q -n $(TEST_WORKERS) $(PYTEST_ARGS)
 
 test-integration: install
 	$(PY) -m pytest -m integration -q $(PYTEST_ARGS)
