@@ -16,6 +16,7 @@ from shared.results import (
     DEFAULT_ROWS,
     DEFAULT_SMOOTH,
     X_AXES,
+    Results,
     ResultsError,
     curves,
     load_results,
@@ -44,11 +45,11 @@ def plot_command(args: argparse.Namespace) -> str:
 
 def write_plots(results_dir: Path, out: Path, x_axes: list[str], points: int, command: str,
                 rows: str = DEFAULT_ROWS, lines: str = DEFAULT_LINES, smooth: int = DEFAULT_SMOOTH,
-                one_factor: bool = False) -> tuple[list[Path], str]:  # fmt: skip
+                one_factor: bool = False) -> tuple[list[Path], str, list[str]]:  # fmt: skip
     """Figures, results.md and results.json of a results directory under `out`, a figure row per value of
     config key `rows` and a line per value of `lines` (raw per-iteration curves), the table's success
     over each seed's last `smooth` iterations' episodes; with `one_factor`, also each key's effect at the
-    other's default (shared/results_factors.py); the paths and the table."""
+    other's default (shared/results_factors.py); the paths, the table and the runs not finished."""
     results = load_results(results_dir, rows, lines)
     curves_by_x = {x: curves(results, x, points) for x in x_axes}
     table = summary_table(results, smooth)
@@ -67,6 +68,8 @@ def write_plots(results_dir: Path, out: Path, x_axes: list[str], points: int, co
         skipped += (f"\n{len(equal)} of the runs have no episodes_this_iter column (older runs): each of "
                     "their iterations weighs the same in the success window (results.json: "
                     "equal_weight_runs).")  # fmt: skip
+    if unfinished := unfinished_runs(results):
+        skipped += f"\n{unfinished_note(unfinished)}"
     per_run = runs_table(results, smooth)
     md = (f"# Results: {results.env_id}\n\n{text}\n{skipped}\n\n{figures}\n\n"
           f"## Runs\n\n{runs_markdown(per_run, smooth)}\n\n"
@@ -76,7 +79,19 @@ def write_plots(results_dir: Path, out: Path, x_axes: list[str], points: int, co
     paths.append(out / "results.json")
     doc = results_document(results, curves_by_x, table, command, smooth, per_run, factors)
     paths[-1].write_text(json.dumps(doc, indent=1) + "\n")
-    return paths, text
+    return paths, text, unfinished
+
+
+def unfinished_runs(results: Results) -> list[str]:
+    """The names of the plotted runs without a summary.json (running, or stopped before writing one)."""
+    return [r.name for seeds in results.arms.values() for r in seeds if r.stop is None]
+
+
+def unfinished_note(names: list[str]) -> str:
+    """What results.md and der plot's stderr say of runs that have not finished: they count as they stand."""
+    return (f"Not finished: {len(names)} run(s) have no summary.json yet ({', '.join(names)}). They are "
+            "plotted and counted as they stand: their curves end at their last iteration so far, and one "
+            "that has not reached a success level counts as not reaching it.")  # fmt: skip
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
@@ -92,8 +107,10 @@ def cmd_plot(args: argparse.Namespace) -> int:
     out = Path(args.out or args.results_dir)
     x_axes = list(X_AXES) if args.x == "both" else [args.x]
     try:
-        paths, table = write_plots(Path(args.results_dir), out, x_axes, args.points, plot_command(args),
-                                   args.rows, args.lines, args.smooth, args.one_factor)  # fmt: skip
+        paths, table, unfinished = write_plots(
+            Path(args.results_dir), out, x_axes, args.points, plot_command(args), args.rows, args.lines,
+            args.smooth, args.one_factor,
+        )  # fmt: skip
     except ResultsError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -102,6 +119,8 @@ def cmd_plot(args: argparse.Namespace) -> int:
         return 2
     print(table)
     print()
+    if unfinished:
+        print(f"warning: {unfinished_note(unfinished)}", file=sys.stderr)
     for p in paths:
         print(f"wrote {p}")
     return 0
@@ -117,7 +136,8 @@ DESCRIPTION = (
     "bootstrap interval and a rank test of all the seeds: DER / no DER, or each line value's against the "
     "first's; a seed's success there is "
     "over its last --smooth iterations' episodes; the command) and results.json (every plotted array). "
-    "Partial runs count as far as they got."
+    "Partial runs count as far as they got: runs without a summary.json yet are named in results.md and "
+    "warned of on stderr."
 )
 EPILOG = """\
 --rows and --lines take any dotted config key whose values are strings, bools or numbers (numbers are
@@ -137,7 +157,7 @@ the axis: it is done, not missing, and without it the mean past its end would be
 learning only. Seeds that stopped for any other reason end where they stopped.
 
 A study grid of refresh intervals (lines) by shard counts (rows), one key varied at a time:
-  der plot runs/experiments/peg-in-hole-study --rows replay.num_shards --lines der.refresh_interval \
+  der plot runs/experiments/peg-in-hole-study --rows replay.num_shards --lines der.refresh_interval \\
       --one-factor"""
 
 

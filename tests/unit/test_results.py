@@ -775,7 +775,7 @@ def write_diagnostic_run(run_dir: Path, der: bool, seed: int, rows: list[tuple],
         (run_dir / "summary.json").write_text(json.dumps({"reason": reason, "env_steps": rows[-1][0]}))
 
 
-def test_the_runs_table_gives_each_seeds_first_success_pool_and_zones_by_hand(tmp_path):
+def test_the_runs_table_gives_each_seeds_first_success_pool_and_zones_by_hand(tmp_path, capsys):
     root = tmp_path / "exp"
     runs = {
         (True, 0): [
@@ -833,6 +833,11 @@ def test_the_runs_table_gives_each_seeds_first_success_pool_and_zones_by_hand(tm
         "| none/no_der | 1 | (summary.json not readable) | 200 | 200 | 0.15 | — | — | — | — | — | — |"
         in runs_md
     )
+    # the run without a summary.json (DER seed 1) is named as not finished, in results.md and on stderr;
+    # the one whose summary.json cannot be read has finished and is not
+    note = "Not finished: 1 run(s) have no summary.json yet (der-s1)."
+    assert note in md[: md.index("## Runs")]
+    assert f"warning: {note}" in capsys.readouterr().err
 
 
 def test_the_runs_table_says_when_the_zones_lost_the_last_of_their_human_demos(tmp_path):
