@@ -256,7 +256,7 @@ class LearnerConfig(Section):
 
 
 # How a learner's stop reason (summary.json's `reason`) begins when the run stopped at its success target;
-# der plot holds such a seed's last value to the end of the axis (shared/results.py).
+# der plot holds such a seed's last value to the end of its arm's curve (shared/results.py).
 SUCCESS_STOP = "success_rate"
 
 

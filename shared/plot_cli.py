@@ -153,8 +153,10 @@ env steps to X% those of its first iteration at >= X. K=1: each iteration alone.
 are always the raw per-iteration values.
 
 A seed that stopped at its success target (summary.json's reason) keeps its last value to the end of
-the axis: it is done, not missing, and without it the mean past its end would be over the seeds still
-learning only. Seeds that stopped for any other reason end where they stopped.
+its arm's curve, the furthest x any seed of that arm got to: it is done, not missing, and without it the
+mean past its end would be over the seeds still learning only. An arm whose seeds all stopped at the
+target ends where the last of them stopped, short of arms that ran on, so a curve is never drawn where
+no seed of its arm was measured. Seeds that stopped for any other reason end where they stopped.
 
 A study grid of refresh intervals (lines) by shard counts (rows), one key varied at a time:
   der plot runs/experiments/peg-in-hole-study --rows replay.num_shards --lines der.refresh_interval \\

@@ -14,7 +14,8 @@ rows whose value is empty (an iteration without episodes) are skipped, so the se
 value there. The curves are these raw per-iteration values.
 
 Except past the end of a seed that stopped because it reached its success target (summary.json's reason
-says so): it is done, not missing, so it keeps its last value to the end of the axis. Leaving it out
+says so): it is done, not missing, so it keeps its last value to the end of its arm's curve (the
+furthest x any seed of that arm got to; an arm whose seeds all stopped there ends there). Leaving it out
 would leave the mean to the seeds still learning, and a curve would fall just as its best seeds
 finished. Its extent counts as the arm's longest seed's for where the env-steps axis ends.
 

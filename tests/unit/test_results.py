@@ -857,9 +857,10 @@ def test_the_runs_table_says_when_the_zones_lost_the_last_of_their_human_demos(t
     assert "| 600 | 0 | 300 |" in (root / "plots" / "results.md").read_text()
 
 
-def test_a_seed_that_stopped_at_its_target_holds_its_last_value_to_the_end_of_the_axis(tmp_path):
+def test_a_seed_that_stopped_at_its_target_holds_its_last_value_to_the_end_of_its_arms_curve(tmp_path):
     # none/der: seed 0 stopped at its success target at 300 env steps, seed 1 ran to its budget (900),
     # seed 2 stopped at 500 with an unreadable summary.json (so it does not count as at its target).
+    # none/no_der: both seeds stopped at the target, at 200 and 300 env steps.
     root = tmp_path / "exp"
     seeds = [
         ([100, 200, 300], [0.2, 0.6, 0.95]),
@@ -873,6 +874,11 @@ def test_a_seed_that_stopped_at_its_target_holds_its_last_value_to_the_end_of_th
     )
     (root / "none-der-s1" / "summary.json").write_text(json.dumps({"reason": "env step budget 900 reached"}))
     (root / "none-der-s2" / "summary.json").write_text("{not json")
+    for seed, (steps, success) in enumerate([([100, 200], [0.5, 0.95]), ([100, 200, 300], [0.3, 0.9, 0.92])]):
+        write_run(root / f"none-noder-s{seed}", "none", False, seed, steps, success)
+        (root / f"none-noder-s{seed}" / "summary.json").write_text(
+            json.dumps({"reason": f"success_rate {success[-1]:.3f} over the last 3 iterations >= 0.9"})
+        )
     out = root / "plots"
     assert plot([str(root), "--out", str(out), "--points", "7"]) == 0
     doc = json.loads((out / "results.json").read_text())
@@ -889,3 +895,9 @@ def test_a_seed_that_stopped_at_its_target_holds_its_last_value_to_the_end_of_th
     assert it["mean"][5] == pytest.approx((0.95 + 0.5) / 2)
     reward = doc["curves"]["iteration"]["none/der"]["episode_reward_mean"]
     assert reward["n"][5] == 2  # the reward is held the same way
+    # An arm whose seeds all stopped at the target ends where the last of them stopped (300), not where
+    # the other arm's curve ends (900): no value is drawn past where any seed of the arm was measured.
+    done = doc["curves"]["env_steps"]["none/no_der"]["success_rate"]
+    assert done["x"] == pytest.approx([50.0 * k for k in range(7)])
+    assert done["n"][-1] == 2 and done["mean"][-1] == pytest.approx((0.95 + 0.92) / 2)
+    assert doc["curves"]["iteration"]["none/no_der"]["success_rate"]["x"] == [1, 2, 3]
