@@ -190,5 +190,7 @@ def add_plot_command(sub: Any) -> None:
     p.add_argument("--one-factor", action="store_true",
                    help="the grid varies --rows and --lines one at a time around a default setting (the "
                    "value most runs have): also table and draw each key's effect at the other's default, "
-                   "against the default (results_factors.png/.svg)")  # fmt: skip
+                   "against the default (results_factors.png/.svg; its env-steps panels end a quarter "
+                   "above the highest seed, and an interval cut there has its end written at the "
+                   "top)")  # fmt: skip
     p.set_defaults(func=cmd_plot)

@@ -110,6 +110,18 @@ MEASURES = (("steps_to_0.5", "env steps to 50% success"), ("steps_to_0.8", "env 
             ("final", "final success rate"))  # fmt: skip
 
 
+# The env-steps panels end this far above their highest seed: a t interval of 2-3 seeds can run to
+# several times the budget, and an axis drawn to its end would squash every seed's dot to the bottom.
+STEPS_HEADROOM = 1.25
+
+
+def steps_axis_top(points: list[np.ndarray]) -> float | None:
+    """The top of an env-steps panel whose values' seeds are `points`: STEPS_HEADROOM x the highest seed
+    (None where no seed got there: matplotlib's own limits)."""
+    highest = max((float(ys.max()) for ys in points if len(ys)), default=None)
+    return None if highest is None or highest <= 0 else STEPS_HEADROOM * highest
+
+
 def _points(entry: dict[str, Any], measure: str) -> np.ndarray:
     if measure == "final":
         return np.array([v for v in entry["final_values"] if not math.isnan(v)], dtype=float)
@@ -119,7 +131,8 @@ def _points(entry: dict[str, Any], measure: str) -> np.ndarray:
 def plot_factors(results: Results, table: list[dict[str, Any]], out_base: Path) -> list[Path]:
     """`out_base`.png and .svg: a column per key, a row per measure (env steps to 50% and to 80%, final
     success); at each of the key's values its seeds as dots (those that reached it, k/n written above)
-    and their mean with its 95% t interval."""
+    and their mean with its 95% t interval. An env-steps panel ends at `steps_axis_top`; an interval cut
+    there has its upper end written at the top ("↑ 614,000")."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -135,8 +148,9 @@ def plot_factors(results: Results, table: list[dict[str, Any]], out_base: Path) 
         other, at = next(iter(factor["at"].items()))
         for row, (measure, ylabel) in enumerate(MEASURES):
             ax = axes[row][col]
-            for x, entry in enumerate(entries):
-                ys = _points(entry, measure)
+            points = [_points(entry, measure) for entry in entries]
+            top = None if measure == "final" else steps_axis_top(points)
+            for x, (entry, ys) in enumerate(zip(entries, points, strict=True)):
                 seeds = entry["summary"]["seeds"]
                 ax.scatter(x + rng.uniform(-0.12, 0.12, len(ys)), ys, s=18, color="tab:gray", alpha=0.8,
                            zorder=2)  # fmt: skip
@@ -144,6 +158,10 @@ def plot_factors(results: Results, table: list[dict[str, Any]], out_base: Path) 
                     mean, half, _ = mean_ci(ys[:, None])
                     err = None if math.isnan(half[0]) else half[0]
                     ax.errorbar([x], mean, yerr=err, fmt="o", color="tab:blue", capsize=5, ms=7, zorder=3)
+                    if top is not None and err is not None and mean[0] + err > top:
+                        ax.annotate(f"↑ {mean[0] + err:,.0f}", (x, 0.98), xycoords=("data", "axes fraction"),
+                                    xytext=(6, 0), textcoords="offset points", ha="left", va="top",
+                                    fontsize="small", color="tab:blue")  # fmt: skip
                 if measure != "final":
                     ax.annotate(f"{len(ys)}/{seeds}", (x, 1.0), xycoords=("data", "axes fraction"),
                                 ha="center", va="bottom", fontsize="small")  # fmt: skip
@@ -156,5 +174,5 @@ def plot_factors(results: Results, table: list[dict[str, Any]], out_base: Path) 
                 ax.set_ylim(-0.03, 1.03)
                 ax.set_xlabel(f"{factor['key']} ({label(other, at)})")
             else:  # a t interval of 2-3 seeds can reach below 0 env steps: cut at 0
-                ax.set_ylim(bottom=0)
+                ax.set_ylim(bottom=0, top=top)
     return save_figure(fig, out_base)

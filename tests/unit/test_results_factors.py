@@ -142,3 +142,21 @@ def test_a_tie_for_the_default_or_no_default_setting_is_refused(tmp_path, capsys
     gap = write_study(tmp_path / "gap", gap)
     with pytest.raises(ResultsError, match=f"no runs at the default setting {SHARDS}=2, {INTERVAL}=1000"):
         factor_table(load_results(gap, SHARDS, INTERVAL), 1)
+
+
+def test_an_env_steps_panel_ends_above_its_highest_seed_and_names_the_intervals_it_cuts(study):
+    _, out, doc, _ = study
+    t95 = {1: 12.706, 2: 4.303}  # Student t, two-sided 95%, by degrees of freedom
+    expected = []
+    for factor in doc["factors"]:
+        for measure in ("steps_to_0.5", "steps_to_0.8"):
+            seeds = [[float(v) for v in e["summary"][measure]["values"]] for e in factor["values"]]
+            top = 1.25 * max(v for vs in seeds for v in vs)
+            for vs in seeds:
+                if len(vs) >= 2:
+                    upper = np.mean(vs) + t95[len(vs) - 1] * np.std(vs, ddof=1) / math.sqrt(len(vs))
+                    if upper > top:
+                        expected.append(f"{upper:,.0f}")
+    assert expected, "the synthetic study should have an interval past its panel's top"
+    svg = (out / "results_factors.svg").read_text()
+    assert sorted(re.findall(r"<!-- ↑ ([\d,]+) -->", svg)) == sorted(expected)
