@@ -26,7 +26,7 @@ actor:
   # Pendulum seed in three stuck near -200 (docs/experiments.md).
   noise_type: gaussian
   noise_scale: 0.25
-  exploration_steps: 1000
+  exploration_steps: 2000
   # Leave a core to the learner on 2 cores.
   max_steps_per_s: 200
 learner:

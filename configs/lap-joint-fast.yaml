@@ -18,7 +18,7 @@ actor:
   workers: 2
   noise_type: gaussian
   noise_scale: 2.0
-  exploration_steps: 1000
+  exploration_steps: 2000
   max_steps_per_s: 100
 learner:
   hidden: [256, 256]

@@ -19,7 +19,7 @@ actor:
   # As in point-insertion: Gaussian exploration, worker 0 with std 0.8, worker 1 nearly greedy.
   noise_type: gaussian
   noise_scale: 2.0
-  exploration_steps: 1000
+  exploration_steps: 2000
   # About 300 decisions/s per worker unpaced; pacing leaves the learner a core.
   max_steps_per_s: 100
 learner:

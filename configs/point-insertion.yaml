@@ -22,7 +22,7 @@ actor:
   # (docs/experiments.md); the paper's OU is the default.
   noise_type: gaussian
   noise_scale: 2.0
-  exploration_steps: 1000
+  exploration_steps: 2000
   max_steps_per_s: 150
 learner:
   train_batch_size: 256

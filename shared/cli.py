@@ -20,10 +20,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-from shared.config import ConfigError, RunConfig, config_to_yaml, load_config
+from shared.config import INTEGRITY_STOP, ConfigError, RunConfig, config_to_yaml, load_config
 from shared.provenance import record_code
 
 SERVICE_STOP_S = 6.0
+# An actor's worker processes end one after another on a small machine (each tears down torch and a
+# Zenoh session: 30 of them took longer than SERVICE_STOP_S on 2 cores), so its deadline grows with them.
+WORKER_STOP_S = 0.3
 
 
 def _load(args: argparse.Namespace) -> RunConfig:
@@ -195,16 +198,16 @@ class Launcher:
             for name in group:
                 if self.procs[name].poll() is None:
                     self.procs[name].send_signal(signal.SIGTERM)
-            deadline = time.monotonic() + SERVICE_STOP_S
+            within = SERVICE_STOP_S + (
+                WORKER_STOP_S * self.cfg.actor.workers if any(n.startswith("actor") for n in group) else 0
+            )
+            deadline = time.monotonic() + within
             for name in group:
                 p = self.procs[name]
                 try:
                     p.wait(timeout=max(0.1, deadline - time.monotonic()))
                 except subprocess.TimeoutExpired:
-                    print(
-                        f"warning: {name} did not stop within {SERVICE_STOP_S:g} s; killing it",
-                        file=sys.stderr,
-                    )
+                    print(f"warning: {name} did not stop within {within:g} s; killing it", file=sys.stderr)
                     p.kill()
                     p.wait()
 
@@ -266,6 +269,7 @@ def _train(cfg: RunConfig, args: argparse.Namespace, findings: list[str]) -> int
     from shared.bus import LiveSet, open_session, payload_bytes
     from shared.keys import Keys
     from shared.messages import Done, Progress, decode_message
+    from shared.q_range import QRangeWatch
     from shared.stall import StallWatch
 
     keys = Keys(cfg.run_id)
@@ -341,6 +345,7 @@ def _train(cfg: RunConfig, args: argparse.Namespace, findings: list[str]) -> int
     signal.signal(signal.SIGTERM, on_signal)
     shown = bad_shown = 0
     stall = StallWatch()
+    q_watch = QRangeWatch()
     t0 = time.monotonic()
     hard_limit = (cfg.stop.time_s or float("inf")) + 120.0
     try:
@@ -357,8 +362,9 @@ def _train(cfg: RunConfig, args: argparse.Namespace, findings: list[str]) -> int
                 break
             while shown < len(rows):
                 print(rows[shown][1], flush=True)
-                if (warning := stall.observe(rows[shown][0])) is not None:
-                    print(f"warning: {warning}", file=sys.stderr, flush=True)
+                for watch in (stall, q_watch):
+                    if (warning := watch.observe(rows[shown][0])) is not None:
+                        print(f"warning: {warning}", file=sys.stderr, flush=True)
                 shown += 1
             if bad_progress[0] > bad_shown:
                 bad_shown = bad_progress[0]
@@ -441,6 +447,8 @@ def _print_summary(cfg: RunConfig, interrupted: bool) -> int:
           f"learner updates {s['learner_updates']} ({algorithm}), {s['time_s']} s")  # fmt: skip
     print(f"  success rate: final {s['final_success_rate']:.3f}, best {s['best_success_rate']:.3f}")
     print(f"  run directory: {cfg.run_dir} (progress.csv, summary.json, checkpoints/, logs/)")
+    if str(s["reason"]).startswith(INTEGRITY_STOP):
+        return 1
     return 130 if interrupted else 0
 
 

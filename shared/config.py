@@ -155,7 +155,11 @@ class ActorConfig(Section):
     n_step: int = Field(3, ge=1, le=100, description="n of the n-step returns (computed on the worker)")
     gamma: float = Field(0.99, gt=0.0, le=1.0, description="discount factor")
     weight_sync_steps: int = Field(
-        400, ge=1, description="a worker pulls new weights at most every N of its steps"
+        800,
+        ge=1,
+        description="env steps of the actor in all between weight pulls: each of its W workers pulls every "
+        "ceil(N / W) of its own steps, so the policy a worker acts with lags the learner by the same env "
+        "steps whatever W (RLlib's 400 per worker is this default at 2 workers)",
     )
     noise_scale: float = Field(
         0.1, ge=0.0, description="OU noise scale before the per-worker 0.4^(1+7i/(N-1))"
@@ -166,10 +170,22 @@ class ActorConfig(Section):
     ou_theta: float = Field(0.15, ge=0.0, description="OU mean reversion")
     ou_sigma: float = Field(0.2, ge=0.0, description="OU diffusion")
     exploration_steps: int = Field(
-        1000, ge=0, description="uniform random actions for a worker's first steps"
+        2000,
+        ge=0,
+        description="uniform random actions for the actor's first N env steps in all: each of its W workers "
+        "takes ceil(N / W), so the warm-up does not grow with W (RLlib's 1,000 per worker is this default "
+        "at 2 workers)",
     )
     max_steps_per_s: float | None = Field(
         None, gt=0.0, description="cap on each worker's env steps per second (leave CPU to the learner)"
+    )
+    nice: int = Field(
+        19,
+        ge=0,
+        le=19,
+        description="niceness of the worker processes: on a host they share with the learner they yield the "
+        "CPU to it, so many workers slow themselves rather than the learner's updates per env step (0: as "
+        "every other process)",
     )
     ack_timeout_s: float = Field(2.0, gt=0.0, description="resend an unacknowledged message after this long")
     max_unacked: int = Field(64, ge=1, description="messages in flight before the worker waits for acks")
@@ -258,6 +274,8 @@ class LearnerConfig(Section):
 # How a learner's stop reason (summary.json's `reason`) begins when the run stopped at its success target;
 # der plot holds such a seed's last value to the end of its arm's curve (shared/results.py).
 SUCCESS_STOP = "success_rate"
+# How it begins when debug.integrity found a sampled row that does not fit its episode (der run exits 1).
+INTEGRITY_STOP = "data integrity check failed"
 
 
 class StopConfig(Section):
@@ -339,6 +357,16 @@ class BusConfig(Section):
     security: SecurityConfig = Field(default_factory=SecurityConfig)
 
 
+class DebugConfig(Section):
+    integrity: bool = Field(
+        False,
+        description="data-integrity check (slow; for debugging): workers stamp every row with (sender, "
+        "episode, step) and send each episode whole to the learner, shards keep the stamps, and the learner "
+        "checks every sampled row against the episode it names; a row that does not fit stops the run "
+        "with what differed (docs/experiments.md, issue 33)",
+    )
+
+
 class RunConfig(Section):
     run_id: str = Field("", description="run name; keys live under der/<run_id>/ (empty: generated)")
     seed: int = Field(0, description="base seed of the run")
@@ -353,6 +381,7 @@ class RunConfig(Section):
     learner: LearnerConfig = Field(default_factory=LearnerConfig)
     stop: StopConfig = Field(default_factory=StopConfig)
     bus: BusConfig = Field(default_factory=BusConfig)
+    debug: DebugConfig = Field(default_factory=DebugConfig)
 
     @property
     def run_dir(self) -> Path:

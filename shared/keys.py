@@ -77,6 +77,11 @@ class Keys:
     def episode_metrics(self) -> str:
         return f"{self.base}/actor/metrics"
 
+    @property
+    def debug_episodes(self) -> str:
+        """debug.integrity: every finished episode, whole, from the workers to the learner."""
+        return f"{self.base}/actor/debug/episodes"
+
     def ack(self, sender: str, incarnation: str) -> str:
         """Acks for one incarnation of a sender: a restarted sender never hears its previous life's."""
         return f"{self.base}/ack/{check_token(sender, 'sender')}/{check_token(incarnation, 'incarnation')}"

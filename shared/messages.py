@@ -16,6 +16,7 @@ from typing import Annotated, Any, ClassVar
 import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictInt, ValidationError, ValidationInfo
 
+from shared.stamps import NO_STAMP, STAMP_WIDTH
 from shared.transitions import COLUMNS, PackedColumns, column_shapes, pack_columns, row_width
 from shared.wire import (
     _ARRAY_KEYS,
@@ -162,10 +163,22 @@ def _construct(cls: type[BaseModel], values: dict[str, Any]) -> Any:
     own steps: the instance dict, the fields set, no extras or private attributes; no validation)."""
     m = cls.__new__(cls)
     object.__setattr__(m, "__dict__", values)
-    object.__setattr__(m, "__pydantic_fields_set__", set(values))
+    fields_set = set(values)
+    for name in getattr(cls, "_OMIT_IF_NONE", ()):  # left at its default, as pydantic would record it
+        if values.get(name) is None:
+            fields_set.discard(name)
+    object.__setattr__(m, "__pydantic_fields_set__", fields_set)
     object.__setattr__(m, "__pydantic_extra__", None)
     object.__setattr__(m, "__pydantic_private__", None)
     return m
+
+
+def _check_stamps(stamps: np.ndarray, field: str, rows: int) -> None:
+    """debug.integrity's row stamps: int64 [rows, 3], each (sender key, episode, step) or all NO_STAMP."""
+    _check_shape(stamps, field, (rows, STAMP_WIDTH), "int64")
+    unstamped = (stamps == NO_STAMP).all(axis=1)
+    if ((stamps < 0).any(axis=1) & ~unstamped).any():
+        raise WireError(field, f"a stamp holds a negative value (only all {NO_STAMP}: not stamped)")
 
 
 def _plain_int(v: Any, lo: int, hi: int) -> bool:
@@ -246,6 +259,9 @@ class Message(BaseModel):
     KIND: ClassVar[str] = ""
     registry: ClassVar[dict[str, type[Message]]] = {}
     _PACKED_FIELDS: ClassVar[frozenset[str]] = frozenset()  # fields of type Packed
+    # Optional fields left out of the encoding while None: a message without them has the bytes it had
+    # before they existed (the hot paths' hand-written encoders and compiled parsers rely on it).
+    _OMIT_IF_NONE: ClassVar[frozenset[str]] = frozenset()
 
     def __init_subclass__(cls, **kw: Any) -> None:
         super().__init_subclass__(**kw)
@@ -267,6 +283,8 @@ class Message(BaseModel):
         body = {}
         for name in type(self).model_fields:
             v = getattr(self, name)
+            if v is None and name in type(self)._OMIT_IF_NONE:
+                continue
             if isinstance(v, np.ndarray):
                 v = encode_array(v)
             elif name in type(self)._PACKED_FIELDS:
@@ -340,10 +358,15 @@ class ExperienceFragment(Message):
     worker: int = Field(ge=0)
     policy_version: int = Field(ge=-1)
     columns: Packed
+    # debug.integrity: (sender key, episode, step) of each row, int64 [rows, 3] (shared/stamps.py).
+    stamps: Array | None = None
     _PACKED_FIELDS: ClassVar[frozenset[str]] = frozenset(("columns",))
+    _OMIT_IF_NONE: ClassVar[frozenset[str]] = frozenset(("stamps",))
 
     def check(self, spec: RunSpec) -> None:
-        check_columns(self.columns, spec)
+        rows = check_columns(self.columns, spec)
+        if self.stamps is not None:
+            _check_stamps(self.stamps, "experience.stamps", rows)
 
     _KEYS: ClassVar[frozenset[str]] = frozenset(
         ("sender", "incarnation", "seq", "worker", "policy_version", "columns")
@@ -366,7 +389,7 @@ class ExperienceFragment(Message):
         if columns is None:
             return None
         values = {k: body[k] for k in ("sender", "incarnation", "seq", "worker", "policy_version")}
-        return _construct(cls, {**values, "columns": columns})  # in field order, whatever the body's
+        return _construct(cls, {**values, "columns": columns, "stamps": None})  # in field order
 
     @classmethod
     def encode_rows(
@@ -439,8 +462,9 @@ def _rows_ok(block: np.ndarray, spec: RunSpec) -> bool:
 
 def decode_fragment(
     payload: bytes, spec: RunSpec, max_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES
-) -> tuple[str, str, int, np.ndarray]:
-    """An ExperienceFragment's (sender, incarnation, seq, packed rows): a shard's insert path.
+) -> tuple[str, str, int, np.ndarray, np.ndarray | None]:
+    """An ExperienceFragment's (sender, incarnation, seq, packed rows, stamps or None): a shard's insert
+    path.
 
     It accepts what `decode_message(payload, (ExperienceFragment,), spec, max_bytes)` accepts, with the
     same values, without building the message; the rows are a read-only view of the payload, of the
@@ -451,10 +475,10 @@ def decode_fragment(
     if kind == "experience" and ExperienceFragment._plain_header(body):
         block = _plain_rows(body["columns"], spec, spec.max_fragment_rows)
         if block is not None and _rows_ok(block, spec):
-            return body["sender"], body["incarnation"], body["seq"], block
+            return body["sender"], body["incarnation"], body["seq"], block, None
     msg = decode_message(payload, (ExperienceFragment,), spec, max_bytes)
     assert isinstance(msg, ExperienceFragment)  # noqa: S101 (decode_message checked the kind)
-    return msg.sender, msg.incarnation, msg.seq, pack_columns(msg.columns).block
+    return msg.sender, msg.incarnation, msg.seq, pack_columns(msg.columns).block, msg.stamps
 
 
 class Ack(Message):
@@ -630,7 +654,10 @@ class SampleBatch(Message):
     weights: Array
     source: Array
     columns: Packed
+    # debug.integrity: the stamp kept with each sampled slot, int64 [rows, 3] (shared/stamps.py).
+    stamps: Array | None = None
     _PACKED_FIELDS: ClassVar[frozenset[str]] = frozenset(("columns",))
+    _OMIT_IF_NONE: ClassVar[frozenset[str]] = frozenset(("stamps",))
     _KEYS: ClassVar[frozenset[str]] = frozenset(
         ("shard_id", "indices", "uids", "weights", "source", "columns")
     )
@@ -647,14 +674,15 @@ class SampleBatch(Message):
             values[k] = a
         # A writable copy of the rows: the learner hands them to torch, which wants writable memory.
         values["columns"] = _plain_packed(body["columns"], copy=True)
+        values["stamps"] = None
         return None if values["columns"] is None else _construct(cls, values)
 
     @classmethod
-    def trusted(cls, **values: Any) -> SampleBatch:
+    def trusted(cls, stamps: np.ndarray | None = None, **values: Any) -> SampleBatch:
         """A batch built by a shard from its own storage, without validation: the receiver validates."""
         if values.keys() != cls._KEYS:
             raise TypeError(f"SampleBatch.trusted: expected the fields {sorted(cls._KEYS)}")
-        return _construct(cls, values)  # type: ignore[no-any-return]
+        return _construct(cls, {**values, "stamps": stamps})  # type: ignore[no-any-return]
 
     def check(self, spec: RunSpec) -> None:
         rows = check_columns(self.columns, _batch_spec(spec))
@@ -663,6 +691,8 @@ class SampleBatch(Message):
         _check_shape(self.weights, "sample_batch.weights", (rows,), "float32")
         _check_shape(self.source, "sample_batch.source", (rows,), "uint8")
         _check_finite(self.weights, "sample_batch.weights")
+        if self.stamps is not None:
+            _check_stamps(self.stamps, "sample_batch.stamps", rows)
 
 
 # A SampleBatch's vectors: name, dtype, item size
@@ -704,6 +734,7 @@ def decode_sample_reply(payload: bytes, spec: RunSpec, max_bytes: int = DEFAULT_
             else:
                 if _rows_ok(block, spec) and np.isfinite(values["weights"]).all():
                     values["columns"] = PackedColumns(block, spec.obs_dim)
+                    values["stamps"] = None
                     return _construct(SampleBatch, {k: values[k] for k in SampleBatch.model_fields})
     return decode_message(payload, (SampleBatch, Empty, ErrorReply), spec, max_bytes)
 

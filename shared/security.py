@@ -42,7 +42,12 @@ def _role_rules(base: str) -> dict[str, dict[str, list[str]]]:
     watch = {"declare_liveliness_subscriber": [alive], "liveliness_query": [alive]}
     return {
         "actor": {  # the actor service and its workers
-            "put": [f"{base}/replay/*/insert", f"{base}/pool/episodes", f"{base}/actor/metrics"],
+            "put": [
+                f"{base}/replay/*/insert",
+                f"{base}/pool/episodes",
+                f"{base}/actor/metrics",
+                f"{base}/actor/debug/episodes",
+            ],
             "declare_subscriber": [f"{base}/ack/**"],
             "query": [f"{base}/learner/weights"],
             "declare_queryable": [f"{base}/worker/*/stats", f"{base}/actor/*/stats"],
@@ -76,7 +81,7 @@ def _role_rules(base: str) -> dict[str, dict[str, list[str]]]:
         },
         "learner": {  # the learner and its feeder process
             "put": [f"{base}/replay/*/priorities", f"{base}/learner/progress", f"{base}/learner/done"],
-            "declare_subscriber": [f"{base}/actor/metrics"],
+            "declare_subscriber": [f"{base}/actor/metrics", f"{base}/actor/debug/episodes"],
             "query": [f"{base}/replay/*/sample", *any_stats],
             "declare_queryable": [f"{base}/learner/weights", f"{base}/learner/*/stats"],
             "reply": [f"{base}/learner/weights", f"{base}/learner/*/stats"],

@@ -120,3 +120,38 @@ def pack_columns(columns: dict[str, np.ndarray]) -> PackedColumns:
 @functools.lru_cache(maxsize=256)
 def _shapes(obs_dim: int, act_dim: int, n: int) -> dict[str, tuple[int, ...]]:
     return {k: (n, *tail) for k, tail in column_shapes(obs_dim, act_dim).items()}
+
+
+class RowChunks:
+    """Collects blocks of rows (2-D arrays, in order) and hands them out in chunks of exactly `size` rows;
+    `flush` gives the shorter rest. A worker's fragments (rollout.FragmentBuffer) and their stamps
+    (debug.integrity) are cut by it, so fragment k's rows and stamps stay together."""
+
+    def __init__(self, size: int) -> None:
+        if int(size) != size or size < 1:
+            raise ValueError(f"size: expected an integer >= 1, got {size}")
+        self.size = int(size)
+        self._parts: list[np.ndarray] = []
+        self.rows = 0  # held, not yet handed out
+
+    def add(self, block: np.ndarray) -> list[np.ndarray]:
+        """Add rows; returns the full chunks now ready (possibly none), views of one merged block."""
+        if len(block) == 0:
+            return []
+        self._parts.append(block)
+        self.rows += len(block)
+        if self.rows < self.size:
+            return []
+        merged = np.concatenate(self._parts) if len(self._parts) > 1 else self._parts[0]
+        full = self.rows // self.size * self.size
+        rest = merged[full:]
+        self._parts, self.rows = ([rest] if len(rest) else []), len(rest)
+        return [merged[i : i + self.size] for i in range(0, full, self.size)]
+
+    def flush(self) -> np.ndarray | None:
+        """The remaining rows (fewer than size), or None when there are none."""
+        if not self._parts:
+            return None
+        rest = np.concatenate(self._parts) if len(self._parts) > 1 else self._parts[0]
+        self._parts, self.rows = [], 0
+        return rest

@@ -77,7 +77,8 @@ class ActorService(Service):
         for i, w in self._workers.items():
             if w.is_alive():
                 self._stops[i].set()
-        deadline = time.monotonic() + 4.0
+        # Processes end one after another on a small machine: a deadline that grows with them.
+        deadline = time.monotonic() + 4.0 + 0.2 * len(self._workers)
         for w in self._workers.values():
             w.join(timeout=max(0.1, deadline - time.monotonic()))
         for i, w in self._workers.items():

@@ -2,8 +2,9 @@
 
 Runs in a spawned process (or a thread for in-process tests). Fragments of `sample_batch_size`
 n-step transitions go to a random live shard; whole successful episodes go to the pool; weights
-and normaliser are pulled at most every `weight_sync_steps` steps, by version within the learner
-incarnation the worker follows (weights_follower.py).
+and normaliser are pulled by version within the learner incarnation the worker follows
+(weights_follower.py). The random warm-up and the weights' pull interval are the worker's share of
+the actor's `exploration_steps` and `weight_sync_steps` (rollout.per_worker_steps).
 """
 
 from __future__ import annotations
@@ -25,9 +26,9 @@ import zenoh
 from services.actor.rollout import (
     FragmentBuffer,
     GaussianNoise,
-    NStepAccumulator,
     OUNoise,
     per_worker_noise_scale,
+    per_worker_steps,
 )
 from services.actor.weights_follower import Offer, WeightsFollower
 from shared.bus import AckedSender, LiveSet, blocking_publisher, open_session, payload_bytes
@@ -48,7 +49,10 @@ from shared.messages import (
 )
 from shared.nets import actor_tensors, make_policy
 from shared.normalize import ObsStatsAccumulator, RunningMeanStd
+from shared.nstep import NStepAccumulator
 from shared.spec import env_info, run_spec
+from shared.stamps import episode_stamps, sender_key
+from shared.transitions import RowChunks, num_rows
 
 RATE_CONTROLLED_UNACKED = 2  # messages in flight per worker when the shards hold a replay ratio
 
@@ -108,6 +112,9 @@ class ActorWorker:
         self.policy = make_policy(cfg.learner.algorithm, self.spec.obs_dim, self.spec.act_dim,
                                   tuple(cfg.learner.hidden))  # fmt: skip
         self.norm = RunningMeanStd(self.spec.obs_dim, clip=cfg.learner.obs_clip)
+        # Shares of actor-wide budgets: N workers explore and lag, in env steps, as one worker would.
+        self.exploration_steps = per_worker_steps(a.exploration_steps, a.workers)
+        self.sync_every = per_worker_steps(a.weight_sync_steps, a.workers, least=1)
         self.version = -1
         self.follower = WeightsFollower()  # which learner incarnation's weights it takes
         self.steps = 0
@@ -115,6 +122,7 @@ class ActorWorker:
         self.successes = 0
         self._last_sync_step = -(10**9)
         self.counters: Counter[str] = Counter()  # replies refused, weights taken (its stats query)
+        self.audit_pub: Any = None  # debug.integrity's publisher of whole episodes (set in run)
         self._started = time.monotonic()
 
     def _orphaned(self) -> bool:
@@ -212,7 +220,7 @@ class ActorWorker:
                          chosen.version)  # fmt: skip
 
     def _act(self, obs: np.ndarray) -> np.ndarray:
-        if self.steps < self.cfg.actor.exploration_steps or self.version < 0:
+        if self.steps < self.exploration_steps or self.version < 0:
             return self.np_rng.uniform(-1.0, 1.0, self.spec.act_dim).astype(np.float32)
         x = torch.from_numpy(self.norm.normalize(obs)[None])
         with torch.no_grad():
@@ -223,7 +231,18 @@ class ActorWorker:
             a = self.policy(x)[0].numpy()
         return np.clip(a + self.noise.sample(), -1.0, 1.0).astype(np.float32)
 
-    def _send_fragment(self, cols: dict[str, np.ndarray], stop: threading.Event) -> None:
+    def _encode_fragment(self, seq: int, cols: dict[str, np.ndarray], stamps: np.ndarray | None) -> bytes:
+        if stamps is None:
+            return ExperienceFragment.encode_rows(
+                self.sender_id, self.sender.incarnation, seq, self.worker_index, self.version, cols
+            )
+        return ExperienceFragment(
+            sender=self.sender_id, incarnation=self.sender.incarnation, seq=seq, worker=self.worker_index,
+            policy_version=self.version, columns=cols, stamps=stamps,
+        ).encode()  # fmt: skip
+
+    def _send_fragment(self, cols: dict[str, np.ndarray], stop: threading.Event,
+                       stamps: np.ndarray | None = None) -> None:  # fmt: skip
         self.sender.wait_capacity(stop)
         key = self._pick_shard()
         while key is None and not stop.is_set() and not self._orphaned():  # no shard: wait for one
@@ -232,10 +251,7 @@ class ActorWorker:
         if key is None:
             return
         seq = self.sender.next_seq()
-        payload = ExperienceFragment.encode_rows(
-            self.sender_id, self.sender.incarnation, seq, self.worker_index, self.version, cols
-        )
-        self.sender.send(seq, payload, key, rekey=self._resend_key)
+        self.sender.send(seq, self._encode_fragment(seq, cols, stamps), key, rekey=self._resend_key)
 
     def _end_episode(self, ep: dict[str, list], terminated: bool, truncated: bool, success: bool,
                      obs_stats: ObsStatsAccumulator, ep_seed: int) -> None:  # fmt: skip
@@ -250,18 +266,22 @@ class ActorWorker:
                 obs_mean=np.asarray(mean, np.float64), obs_m2=np.asarray(m2, np.float64),
             ).encode()
         )  # fmt: skip
+        if not (success or self.audit_pub is not None):
+            return
+        rec = EpisodeRecord(
+            sender=self.sender_id, incarnation=self.sender.incarnation, seq=0, actor_id=self.actor_id,
+            worker=self.worker_index,
+            episode_id=self.episodes, policy_version=self.version, seed=ep_seed,
+            obs=np.asarray(ep["obs"], np.float32), action=np.asarray(ep["action"], np.float32),
+            reward=np.asarray(ep["reward"], np.float32), terminated=terminated, truncated=truncated,
+            success=success,
+        )  # fmt: skip
+        if self.audit_pub is not None:  # debug.integrity: the learner checks sampled rows against it
+            self.audit_pub.put(rec.encode())
         if success:
             self.successes += 1
             seq = self.sender.next_seq()
-            rec = EpisodeRecord(
-                sender=self.sender_id, incarnation=self.sender.incarnation, seq=seq, actor_id=self.actor_id,
-                worker=self.worker_index,
-                episode_id=self.episodes, policy_version=self.version, seed=ep_seed,
-                obs=np.asarray(ep["obs"], np.float32), action=np.asarray(ep["action"], np.float32),
-                reward=np.asarray(ep["reward"], np.float32), terminated=terminated, truncated=truncated,
-                success=True,
-            )  # fmt: skip
-            self.sender.send(seq, rec.encode(), self.keys.pool_episodes)
+            self.sender.send(seq, rec.model_copy(update={"seq": seq}).encode(), self.keys.pool_episodes)
 
     # ---- the loop ----------------------------------------------------------------------------------
     def run(self, stop: threading.Event) -> None:
@@ -282,6 +302,12 @@ class ActorWorker:
         )
         self.shards = LiveSet.shards(self.session, self.keys, self.cfg.replay.num_shards)
         self.metrics_pub = blocking_publisher(self.session, self.keys.episode_metrics)
+        # debug.integrity: rows stamped (sender, episode, step), every episode sent whole to the learner.
+        audit = self.cfg.debug.integrity
+        self.audit_pub = blocking_publisher(self.session, self.keys.debug_episodes) if audit else None
+        stamp_key = sender_key(self.sender_id, self.sender.incarnation)
+        stamp_chunks = RowChunks(a.sample_batch_size) if audit else None  # cut as `frags` cuts rows
+        ep_rows = 0  # rows of the episode emitted so far: the step of the next one
         stats_q = self.session.declare_queryable(self.keys.stats("worker", self.sender_id), self._on_stats)
         token = self.session.liveliness().declare_token(self.keys.alive("worker", self.sender_id))
         nstep = NStepAccumulator(a.n_step, a.gamma, self.spec.obs_dim, self.spec.act_dim)
@@ -306,7 +332,7 @@ class ActorWorker:
                 pace.wait(stop)
                 if self.steps % 200 == 0 and self._orphaned():
                     break
-                if self.steps - self._last_sync_step >= a.weight_sync_steps:
+                if self.steps - self._last_sync_step >= self.sync_every:
                     self._sync_weights()
                 action = self._act(np.asarray(obs, np.float32))
                 next_obs, reward, terminated, truncated, info = env.step(self.actions.to_env(action))
@@ -315,8 +341,17 @@ class ActorWorker:
                 ep["obs"].append(next_obs)
                 ep["action"].append(action)
                 ep["reward"].append(reward)
-                for frag in frags.add(nstep.push(obs, action, reward, next_obs, terminated, truncated)):
-                    self._send_fragment(frag, stop)
+                new_rows = nstep.push(obs, action, reward, next_obs, terminated, truncated)
+                ready = frags.add(new_rows)
+                if stamp_chunks is None:
+                    for frag in ready:
+                        self._send_fragment(frag, stop)
+                else:
+                    n = num_rows(new_rows)
+                    chunks = stamp_chunks.add(episode_stamps(stamp_key, self.episodes + 1, ep_rows, n))
+                    ep_rows += n
+                    for frag, stamps in zip(ready, chunks, strict=True):
+                        self._send_fragment(frag, stop, stamps)
                 obs = next_obs
                 if terminated or truncated:
                     obs_stats.add(np.asarray(ep["obs"], np.float64))
@@ -326,18 +361,17 @@ class ActorWorker:
                     ep_seed = self.seed * 7919 + self.episodes
                     obs, _ = env.reset(seed=ep_seed)
                     ep = {"obs": [obs], "action": [], "reward": []}
+                    ep_rows = 0
                     rule.reset()
                     self.noise.reset()
                 self.sender.poll()
             rest = frags.flush()
+            rest_stamps = stamp_chunks.flush() if stamp_chunks is not None else None
             live_key = self._pick_shard()
             # At shutdown never wait for capacity: the shards may be stopping too.
             if rest is not None and live_key is not None and self.sender.in_flight < self.max_unacked:
                 seq = self.sender.next_seq()
-                payload = ExperienceFragment.encode_rows(
-                    self.sender_id, self.sender.incarnation, seq, self.worker_index, self.version, rest
-                )
-                self.sender.send(seq, payload, live_key)
+                self.sender.send(seq, self._encode_fragment(seq, rest, rest_stamps), live_key)
             if not self.sender.flush(timeout_s=1.5):
                 self.log.warning("%d messages unacknowledged at shutdown", self.sender.in_flight)
             self.log.info("worker %d stopped (incarnation %s): %d steps, %d episodes, %s",
@@ -347,6 +381,8 @@ class ActorWorker:
             token.undeclare()
             stats_q.undeclare()
             self.metrics_pub.undeclare()
+            if self.audit_pub is not None:
+                self.audit_pub.undeclare()
             self.shards.close()
             self.sender.close()
             self.session.close()
@@ -367,6 +403,11 @@ def worker_process_main(cfg_json: str, actor_id: str, worker_index: int, stop: A
     # the handler, it waited for itself for good (an orphaned worker ignored SIGTERM that way).
     signal.signal(signal.SIGTERM, lambda *_: threading.Thread(target=stop.set, daemon=True).start())
     cfg = RunConfig.model_validate_json(cfg_json)
+    # Workers are paced and the learner is the bottleneck: on a host they share, they yield the CPU to it.
+    # 30 workers at nice 0 took two thirds of 2 cores and left the learner 29 updates/s (23 trained
+    # samples per env step, against about 100 with 2 workers); at nice 19 it kept 110 (issue 33).
+    if cfg.actor.nice:
+        os.nice(cfg.actor.nice)
     ActorWorker(cfg, actor_id, worker_index, in_process=True, parent_pid=parent_pid).run(stop)
 
 

@@ -17,7 +17,8 @@ rest over two Connections (pickled tuples, never from the network):
   for the batches decoded from now on; ("stop",).
 - feeder -> trainer: ("ready",) once its session is open; ("rejected", field, reason) a reply that
   failed validation; ("refused", field, reason) a shard's ErrorReply; ("counts", {...}) its counters,
-  at most every COUNTS_EVERY_S; ("fatal", text) before it exits on an error.
+  at most every COUNTS_EVERY_S; ("fatal", text) before it exits on an error; ("integrity", text) a
+  sampled row that does not fit the episode its stamp names (debug.integrity: integrity.py).
 """
 
 from __future__ import annotations
@@ -38,20 +39,24 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from services.learner.integrity import AuditResult, TransitionAudit
 from services.learner.records import RecordReader, RecordWriter, pack_ready, unpack_returned
 from shared.bus import Inbox, LiveSet, blocking_publisher, open_session, payload_bytes
 from shared.config import RunConfig
 from shared.keys import Keys
 from shared.messages import (
     Empty,
+    EpisodeRecord,
     ErrorReply,
     PriorityUpdate,
     RunSpec,
     SampleBatch,
     SampleRequest,
+    decode_message,
     decode_sample_reply,
 )
 from shared.normalize import normalize_with
+from shared.stamps import sender_key
 from shared.transitions import pack_columns, row_layout, row_width
 from shared.wire import WireError
 
@@ -129,12 +134,23 @@ class Feeder:
         self._sent_counts: dict[str, int] = {}
         self._last_counts = 0.0
         self.stopping = False
+        a = cfg.actor
+        self.audit = (
+            TransitionAudit(spec.obs_dim, spec.act_dim, a.n_step, a.gamma) if cfg.debug.integrity else None
+        )
+        self._audited_senders: set[int] = set()  # whose rows the audit has checked
+        self._audit_sub: Any = None  # its subscriber to the workers' whole episodes
 
     # ---- the loop --------------------------------------------------------------------------------
     def run(self) -> None:
         self.session = open_session(self.cfg.bus, "learner", self.cfg.run_id)
         try:
             self.shards = LiveSet.shards(self.session, self.keys, self.cfg.replay.num_shards)
+            if self.audit is not None:
+                inbox = self.inbox
+                self._audit_sub = self.session.declare_subscriber(
+                    self.keys.debug_episodes, lambda s: inbox.put("audit_episode", payload_bytes(s))
+                )
             threading.Thread(
                 target=forward_pipe,
                 args=(self.ctl, self.inbox, "control", ("stop",), ("stop",)),
@@ -158,6 +174,8 @@ class Feeder:
                         return
             self._send_counts()
         finally:
+            if self._audit_sub is not None:
+                self._audit_sub.undeclare()
             for pub in self._pubs.values():
                 pub.undeclare()
             self.shards.close()
@@ -257,6 +275,8 @@ class Feeder:
             raise WireError("sample_batch.columns", f"{n} rows > the {cap} requested")
         if (msg.weights < 0).any():  # NaN and inf are refused by the decoder already
             raise WireError("sample_batch.weights", "importance weights must be >= 0")
+        if self.audit is not None:
+            self._audit(shard, block, msg.stamps)
         rows = self.slots.rows(slot, n)
         rows[:] = block
         if self.stats_norm is not None:
@@ -267,6 +287,45 @@ class Feeder:
         self.filled[slot] = (int(shard), msg.indices, msg.uids)
         self.counters["batches"] += 1
         self.ready.put(pack_ready(slot, n, int(shard)))
+
+    # ---- debug.integrity ---------------------------------------------------------------------------
+    def on_audit_episode(self, payload: bytes) -> None:
+        """A worker's whole episode: the rows stamped with it are checked against it (those sampled
+        before it came, now)."""
+        try:
+            ep = decode_message(payload, (EpisodeRecord,), self.spec, self.cfg.bus.max_payload_bytes)
+        except WireError as e:
+            self.counters["rejected.audit_episode"] += 1
+            log.warning("debug.integrity: refused an episode: %s", e)
+            return
+        assert isinstance(ep, EpisodeRecord) and self.audit is not None  # noqa: S101
+        key = sender_key(ep.sender, ep.incarnation)
+        self.counters["integrity_episodes"] += 1
+        found = self.audit.add_episode(key, ep.episode_id, ep.obs, ep.action, ep.reward, ep.terminated)
+        self._audit_found(found, "held rows")
+
+    def _audit(self, shard: str, block: np.ndarray, stamps: np.ndarray | None) -> None:
+        """Check a batch's raw rows against the episodes their stamps name; a misfit stops the run."""
+        assert self.audit is not None  # noqa: S101
+        if stamps is None:
+            self.counters["integrity_unstamped_batches"] += 1
+            return
+        self._audit_found(self.audit.check(block, stamps), f"a batch of shard {shard}")
+
+    def _audit_found(self, found: AuditResult, where: str) -> None:
+        c = self.counters
+        self._audited_senders |= found.senders
+        c["integrity_senders"] = len(self._audited_senders)
+        for name in ("checked", "held", "unverified", "unstamped"):
+            c[f"integrity_{name}"] += getattr(found, name)
+        c["integrity_held_now"] = self.audit.held_rows if self.audit is not None else 0
+        if found.mismatches:
+            c["integrity_mismatches"] += len(found.mismatches)
+            text = f"{len(found.mismatches)} sampled rows ({where}) do not fit the episodes their stamps " + (
+                "name: " + "; ".join(found.mismatches[:3])
+            )
+            log.error("debug.integrity: %s", text)
+            self.out.send(("integrity", text))
 
     # ---- the trainer's messages ------------------------------------------------------------------
     def _take_returned(self) -> None:

@@ -20,7 +20,7 @@ def progress_columns(num_shards: int) -> list[str]:
     cols = [
         "iteration", "time_s", "env_steps", "episodes", "episodes_this_iter", "success_rate",
         "episode_reward_mean", "episode_len_mean", "learner_updates", "samples_trained", "samples_per_s",
-        "updates_per_s", "critic_loss", "actor_loss", "mean_q", "td_abs_mean", "alpha", "entropy",
+        "updates_per_s", "critic_loss", "actor_loss", "mean_q", "q_bound", "td_abs_mean", "alpha", "entropy",
         "weights_version", "pool_episodes",
         "pool_transitions", "zone_human_total", "zone_pool_total", "samples_per_insert", "inserts_deferred",
         "samples_refused", "replay_ratio", "sampled_human_share", "sampled_pool_share",
@@ -28,6 +28,10 @@ def progress_columns(num_shards: int) -> list[str]:
     for k in range(num_shards):
         cols += [f"shard{k}_size", f"shard{k}_zone_human", f"shard{k}_zone_pool", f"shard{k}_zone_agent"]
     return cols
+
+
+# Columns added after runs were committed with progress.csv files: a resumed older run gets them empty.
+ADDED_COLUMNS = frozenset({"q_bound"})
 
 
 def _opt(value: Any, digits: int) -> float | str:
@@ -64,9 +68,10 @@ class IterationLog:
         if resume_at is not None and self.path.is_file():
             with open(self.path, newline="") as f:
                 reader = csv.DictReader(f)
-                if reader.fieldnames is not None and list(reader.fieldnames) != self.columns:
-                    missing = [c for c in self.columns if c not in reader.fieldnames]
-                    extra = [c for c in reader.fieldnames if c not in self.columns]
+                missing = [c for c in self.columns if c not in (reader.fieldnames or self.columns)]
+                extra = [c for c in reader.fieldnames or () if c not in self.columns]
+                # A file of an older der lacks only columns added since: its rows keep them empty.
+                if extra or not set(missing) <= ADDED_COLUMNS:
                     raise ValueError(
                         f"{self.path}: its columns differ from this run's (missing {missing[:6]}, extra "
                         f"{extra[:6]}): replay.num_shards changed, or an older der wrote it; resume with "
@@ -133,6 +138,8 @@ class IterationLog:
             "critic_loss": round(metrics.get("critic_loss", float("nan")), 6),
             "actor_loss": round(metrics.get("actor_loss", float("nan")), 6),
             "mean_q": round(metrics.get("mean_q", float("nan")), 4),
+            # The range the rewards allow Q (shared/q_range.py): |mean_q| well above it is divergence.
+            "q_bound": _opt(state.get("q_bound") or None, 4),
             # Mean |TD| of the last batch, and SAC's temperature and policy entropy (empty for DDPG/TD3).
             "td_abs_mean": _opt(metrics.get("td_abs_mean"), 6),
             "alpha": _opt(metrics.get("alpha"), 6),

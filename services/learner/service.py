@@ -30,7 +30,7 @@ from services.learner.offpolicy import make_learner
 from services.learner.progress import EpisodeLog, IterationLog
 from services.learner.tensorboard_log import ScalarLog
 from shared.bus import LiveSet, blocking_publisher, new_incarnation
-from shared.config import RunConfig, config_to_yaml
+from shared.config import INTEGRITY_STOP, RunConfig, config_to_yaml
 from shared.members import KnownMembers, watch_members
 from shared.messages import (
     Done,
@@ -42,6 +42,7 @@ from shared.messages import (
     Weights,
     WeightsRequest,
 )
+from shared.q_range import QRangeWatch, q_bound
 from shared.service import Service
 from shared.transitions import PackedColumns
 from shared.wire import WireError
@@ -73,6 +74,10 @@ class LearnerService(Service):
         self.env_steps = 0
         self.episodes = 0
         self.last_metrics: dict[str, float] = {}
+        # The largest |R| / (1 - discount (1 - done)) of the rows trained on: no Q of a correct critic
+        # is above it (shared/q_range.py); progress.csv's q_bound, and the learner warns past it.
+        self.q_bound = 0.0
+        self.q_watch = QRangeWatch()
         self.shards: LiveSet | None = None  # the live shards, from setup() on
         # Workers ever seen holding a token in this run: only their EpisodeMetrics count (issue 8).
         self.workers = KnownMembers(self.keys, "worker")
@@ -231,6 +236,9 @@ class LearnerService(Service):
             self.log.warning("sample refused: %s: %s", msg[1], msg[2])
         elif kind == "fatal":
             self._feeder_failure = f"the feeder process failed:\n{msg[1]}"
+        elif kind == "integrity" and not self.finished:  # a sampled row is not its episode's: a data fault
+            self.finished = f"{INTEGRITY_STOP} (debug.integrity): {msg[1]}"
+            self.log.error("stopping: %s", self.finished)
         elif kind == "exit" and not self._feeder_failure:
             self._feeder_failure = self.feeder.describe_exit() if self.feeder else "the feeder process exited"
 
@@ -315,11 +323,13 @@ class LearnerService(Service):
         # The feeder validated the batch (finite float32 rows of the run's layout, finite weights >= 0) and
         # only it writes the slot: no second pass here. The losses are read every few updates.
         read_metrics = not self.last_metrics or (self.algo.updates + 1) % METRICS_EVERY_UPDATES == 0
+        batch = PackedColumns(slots.rows(slot, rows), self.spec.obs_dim)
+        if read_metrics:  # as often as the losses are read: the bound of the rows Q is trained on
+            self.q_bound = max(self.q_bound, q_bound(batch["reward"], batch["done"], batch["discount"]))
         try:
             metrics, td_abs = self.algo.update(
-                PackedColumns(slots.rows(slot, rows), self.spec.obs_dim), slots.weights(slot, rows),
-                checked=True, metrics=read_metrics,
-            )  # fmt: skip
+                batch, slots.weights(slot, rows), checked=True, metrics=read_metrics
+            )
         except ValueError as e:  # e.g. negative importance weights: refused, never trained on
             self._note_feeder_failure(self.feeder.give_back(slot, done=False))
             self.reject("batch", WireError("sample_batch", str(e)))
@@ -375,9 +385,11 @@ class LearnerService(Service):
             "time_s": now - self.t0, "dt": now - self.iter_start, "env_steps": self.env_steps,
             "episodes": self.episodes, "updates": self.algo.updates, "samples": self.algo.samples_trained,
             "updates0": self._iter_updates0, "samples0": self._iter_samples0, "metrics": self.last_metrics,
-            "weights_version": self.version,
+            "weights_version": self.version, "q_bound": self.q_bound,
         }  # fmt: skip
         row = self.iterations.close(state, self.cluster.shards, self.cluster.pool)
+        if (warning := self.q_watch.observe(row)) is not None:
+            self.log.warning("%s", warning)
         self.episode_log.flush()
         self.scalars.write(row, self.cluster.shards)
         self.progress_pub.put(Progress(row=row).encode())
@@ -420,6 +432,12 @@ class LearnerService(Service):
             "structure": self.cfg.replay.structure,
             "pool": self.cluster.pool,
             "shards": {k: v["shard"] for k, v in sorted(self.cluster.shards.items())},
+            # How far the critic's mean Q went past the range the rewards allow (shared/q_range.py).
+            "q_range": {
+                "bound": self.q_bound,
+                "excursions": self.q_watch.excursions,
+                "largest_abs_mean_q_outside": self.q_watch.largest,
+            },  # fmt: skip
             "checkpoint": str(self.run_dir / "checkpoints" / "final.pt"),
             "counters": {**self.feed_counts, **self.counters},
         }

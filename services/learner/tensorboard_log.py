@@ -25,6 +25,8 @@ def scalars(row: dict[str, Any], shard_stats: dict[int, dict[str, Any]]) -> dict
             continue
         m = SHARD_COLUMN.match(col)
         out[f"shard{m.group(1)}/{m.group(2)}" if m else f"progress/{col}"] = float(value)
+    if "progress/q_bound" in out:  # the band's lower edge, for the critic chart
+        out["progress/q_bound_low"] = -out["progress/q_bound"]
     for k, st in sorted(shard_stats.items()):
         shard = st.get("shard", {})
         for source, n in shard.get("inserted", {}).items():
@@ -50,6 +52,10 @@ class ScalarLog:
             from torch.utils.tensorboard import SummaryWriter
 
             self._writer = SummaryWriter(log_dir=str(self.log_dir))
+            # One chart of the critic's mean Q against the range the rewards allow (shared/q_range.py): a
+            # diverging critic is the line leaving the band (issue 33).
+            self._writer.add_custom_scalars({"critic": {"mean Q and the range the rewards allow": [
+                "Margin", ["progress/mean_q", "progress/q_bound_low", "progress/q_bound"]]}})  # fmt: skip
         step = int(row["env_steps"])
         for tag, value in scalars(row, shard_stats).items():
             self._writer.add_scalar(tag, value, global_step=step)

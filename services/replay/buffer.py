@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from services.replay.sumtree import SumTree, _all_finite, _jit
+from shared.stamps import NO_STAMP, STAMP_WIDTH
 from shared.transitions import (
     COLUMNS,
     SOURCE_AGENT,
@@ -121,6 +122,7 @@ class ReplayShard:
         demo_priority: str = "td",
         demo_bonus: float = 1.0,
         seed: int | None = None,
+        stamped: bool = False,
     ) -> None:
         _check_int("capacity", capacity, low=2)
         _check_int("obs_dim", obs_dim, low=1)
@@ -160,6 +162,8 @@ class ReplayShard:
         self._data = dict(PackedColumns(self._rows, self.obs_dim))
         self.source = np.full(self.capacity, SOURCE_AGENT, dtype=np.uint8)
         self.uid = np.full(self.capacity, EMPTY_UID, dtype=np.int64)
+        # debug.integrity: the stamp of each slot's row (shared/stamps.py), written with it, sampled with it.
+        self.stamps = np.full((self.capacity, STAMP_WIDTH), NO_STAMP, dtype=np.int64) if stamped else None
         self._tree = SumTree(self.capacity)
         self._next_uid = 0
         self._size = 0
@@ -195,7 +199,7 @@ class ReplayShard:
             episode_room=env_dims(cfg.env)[2], der_enabled=cfg.der.enabled, alpha=r.alpha, beta=r.beta,
             eps=r.eps, protect_human_demos=r.protect_human_demos, demo_priority=r.demo_priority,
             demo_bonus=r.demo_priority_bonus,
-            seed=cfg.seed * 1000 + 17 + shard_id if seed is None else seed,
+            seed=cfg.seed * 1000 + 17 + shard_id if seed is None else seed, stamped=cfg.debug.integrity,
         )  # fmt: skip
 
     def load_human_demos(self, episodes: list[dict[str, np.ndarray]]) -> None:
@@ -226,12 +230,14 @@ class ReplayShard:
         elif self.der_enabled:
             self._zone_ptr = n % self._zone_capacity
 
-    def add(self, columns: dict[str, np.ndarray], checked: bool = False) -> None:
+    def add(
+        self, columns: dict[str, np.ndarray], checked: bool = False, stamps: np.ndarray | None = None
+    ) -> None:
         """Agent transitions into the agent ring, overwriting the oldest; new rows get max priority.
 
         `checked`: the columns are those of a message already validated against this shard's shapes
         (shared.messages.check_columns: the six keys, float32, the row shapes, all finite), so they are
-        not checked again."""
+        not checked again. `stamps`: the rows' stamps (a stamped shard keeps them; None: not stamped)."""
         if checked:
             n = int(columns["reward"].shape[0])
         else:
@@ -241,19 +247,27 @@ class ReplayShard:
         if n > ring:  # earlier rows would be overwritten by later ones within this very call: only the
             skip = n - ring  # last `ring` rows are written, each where one add per row would leave it
             columns = _rows_slice(columns, skip, n)
+            stamps = None if stamps is None else stamps[skip:]
             self.inserted["agent"] += skip
             ptr, n = (ptr + skip) % ring, ring
-        self._write_ring(self._ring_base, ring, ptr, n, columns, SOURCE_AGENT)
+        self._write_ring(self._ring_base, ring, ptr, n, columns, SOURCE_AGENT, stamps)
         self._agent_ptr = (ptr + n) % ring
 
-    def add_rows(self, blocks: list[np.ndarray]) -> None:
+    def add_rows(self, blocks: list[np.ndarray], stamps: list[np.ndarray | None] | None = None) -> None:
         """`add` of several packed-row blocks in order (a shard's burst of fragments), as one write: one
         copy into the ring (two at its wrap), one priority fill. Each block is (rows, row width) float32,
-        finite: a validated fragment's rows (shared.messages.decode_fragment), not checked again."""
+        finite: a validated fragment's rows (shared.messages.decode_fragment), not checked again.
+        `stamps`: per block its stamps or None (kept by a stamped shard)."""
         if not blocks:
             return
         block = blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
-        self.add(PackedColumns(block, self.obs_dim), checked=True)
+        joined = None
+        if self.stamps is not None and stamps is not None and any(st is not None for st in stamps):
+            joined = np.concatenate([
+                np.full((len(b), STAMP_WIDTH), NO_STAMP, np.int64) if st is None else st
+                for b, st in zip(blocks, stamps, strict=True)
+            ])  # fmt: skip
+        self.add(PackedColumns(block, self.obs_dim), checked=True, stamps=joined)
 
     def add_from_buffer(self, buf: np.ndarray, offsets: list[int], counts: list[int]) -> None:
         """`add_rows` of blocks that lie in one byte buffer (a shard's joined burst, services/replay/
@@ -264,7 +278,8 @@ class ReplayShard:
         if n == 0:
             return
         ring, ptr = self.agent_capacity, self._agent_ptr
-        if n > ring:  # later rows overwrite earlier ones within the call: add's rule decides which stay
+        # A stamped shard (debug.integrity) writes its slots' stamps too: the plain path, unstamped rows.
+        if n > ring or self.stamps is not None:  # later rows overwrite earlier ones: add's rule decides
             self.add_rows([self.rows_in(buf, o, c) for o, c in zip(offsets, counts, strict=True)])
             return
         self._demos_loaded = True  # the zone size is fixed from now on
@@ -286,7 +301,9 @@ class ReplayShard:
         width = self._rows.shape[1]
         return buf[offset : offset + 4 * width * count].view(np.float32).reshape(count, width)
 
-    def add_demo_episode(self, columns: dict[str, np.ndarray], source: int = SOURCE_POOL) -> None:
+    def add_demo_episode(
+        self, columns: dict[str, np.ndarray], source: int = SOURCE_POOL, stamps: np.ndarray | None = None
+    ) -> None:
         """One whole demo episode (DER refresh) into the zone FIFO, evicting its oldest unpinned rows."""
         if not self.der_enabled:
             raise ValueError("add_demo_episode needs der_enabled=True (without DER the zone is fixed)")
@@ -302,28 +319,31 @@ class ReplayShard:
                 f"(zone {self._zone_capacity}, pinned {self._zone_pinned})"
             )
         self._demos_loaded = True
-        self._write_ring(self._zone_pinned, writable, self._zone_ptr, n, columns, int(source))
+        self._write_ring(self._zone_pinned, writable, self._zone_ptr, n, columns, int(source), stamps)
         self._zone_ptr = (self._zone_ptr + n) % writable
         self.refreshes += 1
 
-    def _write_ring(
-        self, base: int, length: int, ptr: int, n: int, columns: dict[str, np.ndarray], source: int
-    ) -> None:
+    def _write_ring(self, base: int, length: int, ptr: int, n: int, columns: dict[str, np.ndarray],
+                    source: int, stamps: np.ndarray | None = None) -> None:  # fmt: skip
         """Rows into ring slots base + (ptr + i) % length, i < n <= length: one or two slice writes."""
         first = min(n, length - ptr)
         if first == n:
-            self._write(slice(base + ptr, base + ptr + n), columns, source)
+            self._write(slice(base + ptr, base + ptr + n), columns, source, stamps)
         else:
-            self._write(slice(base + ptr, base + length), _rows_slice(columns, 0, first), source)
-            self._write(slice(base, base + n - first), _rows_slice(columns, first, n), source)
+            head, tail = (None, None) if stamps is None else (stamps[:first], stamps[first:n])
+            self._write(slice(base + ptr, base + length), _rows_slice(columns, 0, first), source, head)
+            self._write(slice(base, base + n - first), _rows_slice(columns, first, n), source, tail)
 
-    def _write(self, slots: np.ndarray | slice, columns: dict[str, np.ndarray], source: int) -> None:
+    def _write(self, slots: np.ndarray | slice, columns: dict[str, np.ndarray], source: int,
+               stamps: np.ndarray | None = None) -> None:  # fmt: skip
         """Store rows at slots (an index array, or a slice for a contiguous run: plain copies)."""
         if isinstance(columns, PackedColumns) and columns.obs_dim == self.obs_dim:
             self._rows[slots] = columns.block  # the same row layout: one copy
         else:
             for k in COLUMNS:
                 self._data[k][slots] = columns[k]
+        if self.stamps is not None:  # an overwritten slot never keeps its old row's stamp
+            self.stamps[slots] = NO_STAMP if stamps is None else stamps
         self._write_meta(slots, source)
 
     def _write_meta(self, slots: np.ndarray | slice, source: int) -> None:
@@ -394,6 +414,8 @@ class ReplayShard:
             "indices": idx, "uids": self.uid.take(idx), "weights": weights, "source": self.source.take(idx),
             "probabilities": probabilities,
         }  # fmt: skip
+        if self.stamps is not None:
+            extra["stamps"] = self.stamps.take(idx, axis=0)
         self._sampled += np.bincount(extra["source"], minlength=len(SOURCE_NAMES))[: len(SOURCE_NAMES)]
         return columns, extra
 

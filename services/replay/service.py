@@ -8,7 +8,6 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from services.actor.rollout import nstep_episode
 from services.replay.buffer import RefreshSchedule, ReplayShard, warm_up
 from services.replay.ingest import DATA, OK, PLAIN, ROWS, SEQ, FragmentParser
 from services.replay.rate import RateLimiter
@@ -28,9 +27,11 @@ from shared.messages import (
     SampleRequest,
     decode_fragment,
 )
+from shared.nstep import nstep_episode
 from shared.persist import iter_records
 from shared.security import required_provenance
 from shared.spec import human_demos
+from shared.stamps import episode_stamps, sender_key
 from shared.transitions import SOURCE_POOL
 from shared.wire import WireError
 
@@ -184,7 +185,7 @@ class ReplayService(DurableService):
         goes through decode_fragment, which accepts it or names what is wrong."""
         acks: dict[tuple[str, str], tuple[list[int], list[int]]] = {}
         new: list[tuple[tuple[str, str], int, int, int, bytes]] = []  # key, seq, data offset, rows, payload
-        slow: dict[int, np.ndarray] = {}  # rows of the new fragments that decode_fragment read, by index
+        slow: dict[int, tuple[np.ndarray, np.ndarray | None]] = {}  # (rows, stamps) decode_fragment read
         burst: set[tuple[str, str, int]] = set()  # a fragment resent within this very burst
         dedup, rate, counters, parser = self.dedup, self.rate, self.counters, self.parser
         counters["insert_bursts"] += 1  # fragments_inserted / insert_bursts: how many a pass takes
@@ -197,7 +198,7 @@ class ReplayService(DurableService):
                 else:
                     counters["fragments_decoded_slowly"] += 1  # not the workers' form, or refused
                     try:
-                        sender, inc, seq, rows = decode_fragment(payload, self.spec, parser.max_bytes)
+                        sender, inc, seq, rows, stamps = decode_fragment(payload, self.spec, parser.max_bytes)
                     except WireError as e:
                         self.reject_acked("insert", payload, e)
                         continue
@@ -216,14 +217,14 @@ class ReplayService(DurableService):
                     continue
                 burst.add((sender, inc, seq))
                 if rows is not None:
-                    slow[len(new)] = rows
+                    slow[len(new)] = (rows, stamps)
                 new.append((key, seq, row[DATA], nrows, payload))
                 entry[0].append(seq)  # acked only once it is stored and logged (_store_burst)
         finally:  # what was decoded is stored, logged and acked even if a later message broke the handler
             self._store_burst(buf, new, slow, acks)
 
     def _store_burst(self, buf: np.ndarray, new: list[tuple[tuple[str, str], int, int, int, bytes]],
-                     slow: dict[int, np.ndarray],
+                     slow: dict[int, tuple[np.ndarray, np.ndarray | None]],
                      acks: dict[tuple[str, str], tuple[list[int], list[int]]]) -> None:  # fmt: skip
         """Store, record and log a burst's new fragments, then ack every sender of the burst (nothing is
         acked when storing fails: the senders resend)."""
@@ -231,10 +232,11 @@ class ReplayService(DurableService):
             if not slow:  # every one read by the compiled pass: its rows go from the buffer to the ring
                 self.shard.add_from_buffer(buf, [f[2] for f in new], [f[3] for f in new])
             else:
-                self.shard.add_rows([
-                    slow[i] if i in slow else self.shard.rows_in(buf, off, n)
-                    for i, (_, _, off, n, _) in enumerate(new)
-                ])  # fmt: skip
+                self.shard.add_rows(
+                    [slow[i][0] if i in slow else self.shard.rows_in(buf, off, n)
+                     for i, (_, _, off, n, _) in enumerate(new)],
+                    [slow[i][1] if i in slow else None for i in range(len(new))],
+                )  # fmt: skip
             for (sender, inc), seq, *_ in new:  # stored: a resend is a duplicate from now on
                 self.dedup.seen(sender, inc, seq)
             self.counters["fragments_inserted"] += len(new)
@@ -250,7 +252,7 @@ class ReplayService(DurableService):
         """Store a fragment unless it is a duplicate (the caller logs what it stored before acking)."""
         if self.dedup.seen(frag.sender, frag.incarnation, frag.seq):
             return False
-        self.shard.add(frag.columns, checked=True)
+        self.shard.add(frag.columns, checked=True, stamps=frag.stamps)
         return True
 
     # ---- sampling and priorities -------------------------------------------------------------------
@@ -283,7 +285,7 @@ class ReplayService(DurableService):
         # go out as they were taken (one block, no repacking).
         return SampleBatch.trusted(
             shard_id=self.shard_id, indices=s["indices"], uids=s["uids"], weights=s["weights"],
-            source=s["source"], columns=columns,
+            source=s["source"], columns=columns, stamps=s.get("stamps"),
         )  # fmt: skip
 
     def on_priorities(self, payload: bytes) -> None:
@@ -386,7 +388,11 @@ class ReplayService(DurableService):
     def _store_episode(self, msg: EpisodeRecord) -> None:
         a = self.cfg.actor
         cols = nstep_episode(msg.obs, msg.action, msg.reward, msg.terminated, a.n_step, a.gamma)
-        self.shard.add_demo_episode(cols, source=SOURCE_POOL)
+        stamps = None
+        if self.shard.stamps is not None:  # debug.integrity: the pool episode's rows checked like any
+            rows = int(cols["reward"].shape[0])
+            stamps = episode_stamps(sender_key(msg.sender, msg.incarnation), msg.episode_id, 0, rows)
+        self.shard.add_demo_episode(cols, source=SOURCE_POOL, stamps=stamps)
 
     def stats(self) -> dict[str, Any]:
         self.apply_pending_priorities()  # what a caller reads is what the tree holds

@@ -22,7 +22,7 @@ from services.replay.service import ReplayService
 from shared.config import load_config
 from shared.spec import run_spec
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
 BUDGET_S = 290.0
 

@@ -40,7 +40,7 @@ def _agrees(parser: FragmentParser, payloads: list[bytes]) -> list[bool]:
         if row[OK] != PLAIN:
             plain.append(False)
             continue
-        sender, inc, seq, rows = decode_fragment(payload, SPEC, parser.max_bytes)
+        sender, inc, seq, rows, _ = decode_fragment(payload, SPEC, parser.max_bytes)
         assert parser.ids(buf, row) == (sender, inc)
         assert row[SEQ] == seq
         assert np.array_equal(_rows_of(buf, row), rows)

@@ -190,3 +190,23 @@ def test_resuming_a_progress_csv_with_other_columns_names_them(tmp_path) -> None
     with pytest.raises(ValueError, match=r"missing \[\], extra \['shard1_size'"):
         one.open(resume_at=1)
     assert len(list(csv.DictReader(path.open()))) == 1  # the refused resume left the file as it was
+
+
+def test_a_progress_csv_of_an_older_der_resumes_with_the_columns_added_since_left_empty(tmp_path) -> None:
+    path = tmp_path / "progress.csv"
+    cfg = load_config(None, ["replay.num_shards=1"])
+    old_columns = [c for c in progress_columns(1) if c != "q_bound"]  # before issue 33 added it
+    log = IterationLog(cfg, path)
+    log.open()
+    row = log.close(_state(q_bound=15.5), {}, {})
+    assert row["q_bound"] == 15.5 and log.close(_state(), {}, {})["q_bound"] == ""  # none known yet
+    log.close_file()
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=old_columns, extrasaction="ignore")
+        w.writeheader()
+        w.writerow(row)
+    resumed = IterationLog(cfg, path)
+    assert resumed.open(resume_at=1) == 1
+    resumed.close_file()
+    rows = list(csv.DictReader(path.open()))
+    assert list(rows[0]) == progress_columns(1) and rows[0]["q_bound"] == "" and rows[0]["iteration"] == "1"

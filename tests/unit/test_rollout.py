@@ -5,13 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.actor.rollout import (
-    FragmentBuffer,
-    NStepAccumulator,
-    OUNoise,
-    nstep_episode,
-    per_worker_noise_scale,
-)
+from services.actor.rollout import FragmentBuffer, OUNoise, per_worker_noise_scale, per_worker_steps
+from shared.nstep import NStepAccumulator, nstep_episode
 from shared.transitions import COLUMNS, concat_columns, empty_columns, num_rows
 
 pytestmark = pytest.mark.unit
@@ -201,3 +196,13 @@ def test_gaussian_noise_is_independent_with_the_given_std():
     assert abs(lag1) < 0.05  # unlike OU, no correlation between steps
     with pytest.raises(ValueError, match="scale"):
         GaussianNoise(6, scale=-1.0)
+
+
+@pytest.mark.parametrize(("total", "workers", "share"), [(2000, 2, 1000), (2000, 30, 67), (800, 30, 27),
+                                                         (0, 7, 0), (5, 10, 1), (1000, 1, 1000)])  # fmt: skip
+def test_a_workers_share_of_an_actor_budget_keeps_the_total_whatever_the_workers(total, workers, share):
+    assert per_worker_steps(total, workers) == share
+    assert total <= share * workers < total + workers  # the whole budget, at most one step each over
+    assert per_worker_steps(0, 3, least=1) == 1
+    with pytest.raises(ValueError, match="num_workers"):
+        per_worker_steps(10, 0)

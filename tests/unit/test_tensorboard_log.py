@@ -45,6 +45,24 @@ def test_event_files_read_back_at_each_iterations_env_steps(tmp_path) -> None:
     assert math.isclose(acc.Scalars("progress/mean_q")[-1].value, -3.5)
 
 
+def test_mean_q_is_drawn_in_the_band_the_rewards_allow(tmp_path) -> None:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    from tensorboard.plugins.custom_scalar import metadata
+
+    got = scalars({**ROW, "q_bound": 15.5}, {})
+    assert got["progress/q_bound"] == 15.5 and got["progress/q_bound_low"] == -15.5
+    assert "progress/q_bound_low" not in scalars({**ROW, "q_bound": ""}, {})
+    log = ScalarLog(tmp_path / "tb")
+    log.write({**ROW, "q_bound": 15.5}, {})
+    log.close()
+    acc = EventAccumulator(str(tmp_path / "tb"))
+    acc.Reload()
+    assert acc.Scalars("progress/q_bound")[-1].value == 15.5
+    (tag,) = acc.PluginTagToContent(metadata.PLUGIN_NAME)  # the critic chart's layout
+    layout = acc.Tensors(tag)[0].tensor_proto.string_val[0]
+    assert b"progress/mean_q" in layout and b"progress/q_bound_low" in layout
+
+
 def test_off_writes_nothing(tmp_path) -> None:
     log = ScalarLog(tmp_path / "tb", enabled=False)
     log.write(ROW, SHARDS)

@@ -331,7 +331,7 @@ def test_ack_encode_fields_gives_the_models_bytes(accepted, rejected, deferred, 
 
 def test_decode_fragment_gives_what_decode_message_gives() -> None:
     msg = _finite_fragment()
-    sender, inc, seq, rows = decode_fragment(msg.encode(), SPEC)
+    sender, inc, seq, rows, _ = decode_fragment(msg.encode(), SPEC)
     assert (sender, inc, seq) == ("a.w0", "0123456789abcdef", 11)
     assert rows.dtype == np.float32 and rows.shape == (6, 35)
     assert np.array_equal(rows, pack_columns(msg.columns).block)
@@ -378,7 +378,7 @@ def test_decode_fragment_agrees_with_decode_message_off_its_fast_path(name: str,
             decode_fragment(payload, SPEC)
         assert str(got.value) == str(e)
         return
-    sender, inc, seq, rows = decode_fragment(payload, SPEC)
+    sender, inc, seq, rows, _ = decode_fragment(payload, SPEC)
     assert (sender, inc, seq) == (expected.sender, expected.incarnation, expected.seq)
     assert np.array_equal(rows, pack_columns(expected.columns).block)
 
