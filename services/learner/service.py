@@ -437,7 +437,7 @@ class LearnerService(Service):
                 "bound": self.q_bound,
                 "excursions": self.q_watch.excursions,
                 "largest_abs_mean_q_outside": self.q_watch.largest,
-            },  # fmt: skip
+            },
             "checkpoint": str(self.run_dir / "checkpoints" / "final.pt"),
             "counters": {**self.feed_counts, **self.counters},
         }
