@@ -6,7 +6,7 @@ PYTHON ?= python3
 CONFIG ?= configs/point-insertion.yaml
 PYTEST_ARGS ?=
 
-.PHONY: install train test test-unit test-integration test-system test-multihost lint bench clean
+.PHONY: install train test test-unit test-quick test-integration test-system lint bench clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -24,7 +24,7 @@ lint: install
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 
-# Every group but multihost (which needs root and network namespaces: `make test-multihost`).
+# Every group of tests (tests/unit, tests/integration, tests/system).
 # The unit group is pure CPU work in one process a test, so it runs on every core (pytest-xdist);
 # integration and system tests start Zenoh sessions and whole runs of their own, so they run one at a time.
 # Each call fails on pytest's exit 5 (no tests collected), as on any non-zero exit.
@@ -36,14 +36,15 @@ test: install lint
 test-unit: install
 	$(PY) -m pytest -m unit -q -n $(TEST_WORKERS) $(PYTEST_ARGS)
 
+# The unit tests that do not train, on every core: the loop to run while editing.
+test-quick: install
+	$(PY) -m pytest -m "unit and not slow" -q -n $(TEST_WORKERS) $(PYTEST_ARGS)
+
 test-integration: install
 	$(PY) -m pytest -m integration -q $(PYTEST_ARGS)
 
 test-system: install
 	$(PY) -m pytest -m system -q $(PYTEST_ARGS)
-
-test-multihost: install
-	$(PY) -m pytest -m multihost -q $(PYTEST_ARGS)
 
 bench: install
 	$(PY) bench/run_all.py

@@ -1,6 +1,6 @@
 """Learner speed: our DDPG.update against a bare hand-written torch DDPG step, the same nets, one thread.
 
-1. learner_update256: `DDPG.update` (services/learner/ddpg.py) called in a loop on pre-made numpy
+1. learner_update256: `DDPG.update` (services/learner/algorithms/ddpg.py) called in a loop on pre-made numpy
    batches of 256 (obs 13, act 6, 64x64 MLPs from shared/nets.py), against a minimal torch step on
    pre-made tensors: target Q without grad, critic Huber loss with IS weights, Adam step, actor loss
    -mean(Q(s, pi(s))), Adam step; no validation, no L2, no target-copy bookkeeping, no metrics, no
@@ -66,10 +66,10 @@ from timing import (
 )
 from torch.nn import functional as F
 
-from services.learner.ddpg import DDPG, DDPGConfig
+from services.learner.algorithms.ddpg import DDPG, DDPGConfig
 from services.learner.service import METRICS_EVERY_UPDATES
 from shared.nets import Actor, Critic
-from shared.transitions import pack_columns
+from shared.protocol.transitions import pack_columns
 
 OBS, ACT, HIDDEN, BATCH = 13, 6, (64, 64), 256
 ROUNDS, REPS, N_BATCHES = 7, 200, 16
@@ -190,11 +190,11 @@ FRAG = 50
 # Where the learner's time goes: each category is the cumulative time of these functions (by file and
 # name) inside the profiled window, as a share of the main loop's (Service.run) time in that window.
 CATEGORIES = {
-    "update (DDPG.update)": [("offpolicy.py", "update")],
+    "update (DDPG.update)": [("base.py", "update")],
     "handing |TD| back to the feeder (_tell_feeder)": [("service.py", "_tell_feeder")],
     "publishing weights (_publish_weights)": [("service.py", "_publish_weights")],
-    "reading the feeder's pipe (FeederLink.messages)": [("feeder_link.py", "messages")],
-    "waiting for batches (FeederLink.wait, Inbox.get)": [("feeder_link.py", "wait"), ("bus.py", "get")],
+    "reading the feeder's pipe (FeederLink.messages)": [("link.py", "messages")],
+    "waiting for batches (FeederLink.wait, Inbox.get)": [("link.py", "wait"), ("inbox.py", "get")],
 }
 
 
@@ -216,7 +216,7 @@ def _in_learner_step(svc: Any) -> None:
     loop's step (BareDDPG, built here) on the batch the feeder handed it, |TD| from that step going back
     as priorities; after OURS_IN_LEARNER, DDPG.update again. Everything else (the process, its feeder,
     the shards, the loop, the slots) stays as it is, so the two arms differ only in the step."""
-    from services.learner.offpolicy import as_tensors  # the views DDPG.update makes of a checked batch
+    from services.learner.algorithms.base import as_tensors  # the views DDPG.update makes of a checked batch
 
     ddpg, ours = svc.algo, svc.algo.update
     bare = BareDDPG(ADAMS["fused"])
@@ -273,8 +273,8 @@ def serve_learner(overrides: list[str], stop: Any, profile_path: str) -> None:
 
 
 def _learner_stats(session: Any, keys: Any) -> dict[str, Any] | None:
-    from shared.bus import payload_bytes
-    from shared.messages import Stats, StatsRequest, decode_message
+    from shared.bus.session import payload_bytes
+    from shared.protocol.messages import Stats, StatsRequest, decode_message
 
     for r in session.get(keys.stats("learner", "0"), payload=StatsRequest().encode(), timeout=3.0):
         if r.ok is not None:
@@ -298,8 +298,8 @@ def _wait(pred: Any, timeout: float, what: str, procs: list[Any]) -> Any:
 
 def _fill(session: Any, keys: Any, shards: int, rows: int) -> None:
     """FILL_ROWS transitions over the shards, acknowledged (as actor workers would send them)."""
-    from shared.bus import AckedSender
-    from shared.messages import ExperienceFragment
+    from shared.bus.delivery import AckedSender
+    from shared.protocol.messages import ExperienceFragment
 
     rng = np.random.default_rng(7)
     sender = AckedSender(session, "filler", keys, timeout_s=5.0, max_unacked=64, max_attempts=10)
@@ -374,9 +374,9 @@ def _pin_main(pid: int, own: set[int], rest: set[int]) -> None:
 
 
 def service_bench(rounds: int, shards: int, extra: list[str], pin: bool, main_only: bool = False) -> None:
-    from shared.bus import open_session
+    from shared.bus.session import open_session
     from shared.config import load_config
-    from shared.keys import Keys
+    from shared.protocol.keys import Keys
 
     torch.set_num_threads(1)
     tag = f"bl{os.getpid()}"

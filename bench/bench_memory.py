@@ -37,11 +37,13 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from services.replay.buffer import ReplayShard  # noqa: E402
-from shared.bus import AckedSender, LiveSet, open_session, payload_bytes  # noqa: E402
+from shared.bus.delivery import AckedSender  # noqa: E402
+from shared.bus.liveness import LiveSet  # noqa: E402
+from shared.bus.session import open_session, payload_bytes  # noqa: E402
 from shared.config import BusConfig  # noqa: E402
-from shared.keys import Keys  # noqa: E402
-from shared.messages import ExperienceFragment, Stats, StatsRequest, decode_message  # noqa: E402
-from shared.transitions import random_columns  # noqa: E402
+from shared.protocol.keys import Keys  # noqa: E402
+from shared.protocol.messages import ExperienceFragment, Stats, StatsRequest, decode_message  # noqa: E402
+from shared.protocol.transitions import random_columns  # noqa: E402
 
 OBS, ACT, FRAG = 13, 6, 50
 RAW_BYTES = 4 * (OBS + ACT + 1 + OBS + 1 + 1)  # 140

@@ -1,6 +1,7 @@
 """The cost of durability: the write-ahead log on every insert, checkpoints, restore and WAL replay.
 
-Every shard appends each fragment it accepts to its WAL before acking (shared/persist.py, StateDir.log;
+Every shard appends each fragment it accepts to its WAL before acking (shared/service/persist.py,
+StateDir.log;
 an unbuffered write, fsync every persist.wal_fsync_s) and checkpoints its whole state periodically. On
 a shard of the paper's size (2M / 6 = 333,333 slots, obs 13, action 6, full, random priorities):
 
@@ -46,13 +47,14 @@ from timing import interleaved_median_rates  # noqa: E402
 
 from services.replay.buffer import ReplayShard  # noqa: E402
 from services.replay.service import WAL_FRAGMENT, ReplayService  # noqa: E402
-from shared.bus import Dedup, new_incarnation  # noqa: E402
+from shared.bus.delivery import Dedup  # noqa: E402
+from shared.bus.session import new_incarnation  # noqa: E402
 from shared.config import load_config  # noqa: E402
-from shared.durable import state_dir  # noqa: E402
-from shared.messages import ExperienceFragment, decode_message  # noqa: E402
-from shared.persist import StateDir, read_checkpoint, tagged, write_checkpoint  # noqa: E402
+from shared.protocol.messages import ExperienceFragment, decode_message  # noqa: E402
+from shared.protocol.transitions import COLUMNS, random_columns  # noqa: E402
+from shared.service.durable import state_dir  # noqa: E402
+from shared.service.persist import StateDir, read_checkpoint, tagged, write_checkpoint  # noqa: E402
 from shared.spec import run_spec  # noqa: E402
-from shared.transitions import COLUMNS, random_columns  # noqa: E402
 
 OBS, ACT, FRAG = 13, 6, 50
 ROUNDS, ADD_REPS = 25, 400

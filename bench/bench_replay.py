@@ -33,7 +33,7 @@ import numpy as np
 from timing import interleaved_median_rates
 
 from services.replay.buffer import ReplayShard
-from shared.transitions import COLUMNS, random_columns
+from shared.protocol.transitions import COLUMNS, random_columns
 
 CAPACITY, ZONE, OBS, ACT = 333_333, 3333, 13, 6
 BATCH, FRAG, CHUNK = 512, 50, 10_000
@@ -87,7 +87,7 @@ import time
 t0 = time.perf_counter()
 import numpy as np
 from services.replay.buffer import ReplayShard
-from shared.transitions import empty_columns
+from shared.protocol.transitions import empty_columns
 t1 = time.perf_counter()
 s = ReplayShard(capacity=1000, obs_dim=3, act_dim=2, demo_capacity=10, der_enabled=True, seed=0)
 s.add_demo_episode(empty_columns(3, 2, 5))

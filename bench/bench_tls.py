@@ -3,7 +3,7 @@ against the same shard over plain TCP, in the same run (issue 8; docs/security.m
 
 Two ReplayService shard processes, each on its own Zenoh network (a TLS network refuses plain TCP):
 - plain: security off, the loopback default;
-- tls: `bus.security.tls=true` with certificates from shared.certs and the generated access-control
+- tls: `bus.security.tls=true` with certificates from shared.security.certs and the generated access-control
   rules on every session (the shard as `replay`, the driver's senders as `actor` and `learner`).
 Figures, each the median of ROUNDS rounds taken in turn with its baseline (bench/timing.py):
 - tls_insert50: transitions/s of an AckedSender stream of 50-row fragments (bench_wire's OursInsert);
@@ -38,11 +38,11 @@ from bench_wire import (
 )
 from timing import bench_line, free_port, interleaved_median_round_rates, join_or_terminate, rate
 
-from shared import certs
-from shared.bus import open_session
+from shared.bus.session import open_session
 from shared.config import load_config
-from shared.keys import Keys
-from shared.messages import RunSpec
+from shared.protocol.keys import Keys
+from shared.protocol.messages import RunSpec
+from shared.security import certs
 
 
 def main() -> None:

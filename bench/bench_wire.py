@@ -13,7 +13,7 @@
      PriorityUpdate publish; against raw Zenoh: a query of the same request and reply sizes answered by
      the other process's thread, then a publish of the update's size.
    The raw receiver follows ZENOH.md as the services do (callbacks only enqueue, a thread answers) and
-   uses the same session config (shared.bus.open_session); only the message layer differs.
+   uses the same session config (shared.bus.session.open_session); only the message layer differs.
 
 Each figure is the median of ROUNDS rounds taken in turn with its baseline (bench/timing.py). Comment
 lines (#) give every round's rate and the CPU each side spent per message (receiver: the shard or raw
@@ -50,10 +50,11 @@ from timing import (
     thread_cpu_s,
 )
 
-from shared.bus import AckedSender, blocking_publisher, open_session, payload_bytes
+from shared.bus.delivery import AckedSender
+from shared.bus.session import blocking_publisher, open_session, payload_bytes
 from shared.config import ActorConfig, RunConfig, load_config
-from shared.keys import Keys
-from shared.messages import (
+from shared.protocol.keys import Keys
+from shared.protocol.messages import (
     Ack,
     ExperienceFragment,
     PriorityUpdate,
@@ -63,7 +64,7 @@ from shared.messages import (
     decode_message,
     decode_sample_reply,
 )
-from shared.transitions import pack_columns, random_columns
+from shared.protocol.transitions import pack_columns, random_columns
 
 ROWS = 512
 OBS, ACT = 13, 6

@@ -36,7 +36,7 @@ from timing import free_port, join_or_terminate, local_stop, quiet_logs
 
 from services.pool.service import PoolService
 from shared.config import load_config
-from shared.messages import EpisodeRecord
+from shared.protocol.messages import EpisodeRecord
 from shared.spec import run_spec
 
 SENDERS = (("actor-0.w0", "0123456789abcdef"), ("actor-0.w1", "fedcba9876543210"))
@@ -78,9 +78,10 @@ def anon_mib(pid: int) -> float:
 
 
 def wire(args: argparse.Namespace) -> None:
-    from shared.bus import AckedSender, open_session, payload_bytes
-    from shared.keys import Keys
-    from shared.messages import EpisodeRequest, StatsRequest
+    from shared.bus.delivery import AckedSender
+    from shared.bus.session import open_session, payload_bytes
+    from shared.protocol.keys import Keys
+    from shared.protocol.messages import EpisodeRequest, StatsRequest
 
     out = tempfile.mkdtemp(prefix="der-pool-rss-wire-")
     ov = [f"run_id=poolrss{os.getpid()}", f"bus.hub=tcp/127.0.0.1:{free_port()}", f"out_dir={out}",

@@ -108,8 +108,8 @@ def service_pids(launcher_pid: int) -> dict[str, int]:
 
 def shard_sizes(session, run_id: str, num_shards: int) -> dict[int, tuple[int, int]]:
     """shard -> (size, capacity) from each shard's stats query; shards that do not answer are absent."""
-    from shared.bus import payload_bytes
-    from shared.messages import Stats, StatsRequest, decode_message
+    from shared.bus.session import payload_bytes
+    from shared.protocol.messages import Stats, StatsRequest, decode_message
 
     out = {}
     for k in range(num_shards):
@@ -189,7 +189,7 @@ def main() -> int:
         cmd, stdout=der_out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=ROOT
     )
 
-    from shared.bus import open_session
+    from shared.bus.session import open_session
     from shared.config import BusConfig, load_config
 
     cfg = load_config(str(ROOT / "configs" / "point-insertion.yaml"), overrides)

@@ -97,13 +97,13 @@ def run_sb3(seed: int) -> list[tuple[int, float]]:
 
 def run_der(seed: int, changes: str, every: int, noise_std: float, sync: int) -> list[tuple[int, float]]:
     from services.actor.rollout import GaussianNoise
-    from services.learner.ddpg import DDPG, DDPGConfig
+    from services.learner.algorithms.ddpg import DDPG, DDPGConfig
     from services.replay.buffer import ReplayShard
     from shared.actions import ActionScaler
     from shared.config import ActorConfig, LearnerConfig, ReplayConfig
     from shared.normalize import RunningMeanStd
     from shared.nstep import NStepAccumulator
-    from shared.transitions import num_rows
+    from shared.protocol.transitions import num_rows
 
     lc, rc, ac = LearnerConfig(), ReplayConfig(), ActorConfig()
     use_norm = "f" not in changes

@@ -146,15 +146,15 @@ def evaluate(cfg, actor, norm, make_env) -> tuple[float, float]:
 
 
 def run(args) -> dict:
-    from services.learner.offpolicy import make_learner
+    from services.learner.algorithms.registry import make_learner
     from services.replay.buffer import ReplayShard
-    from services.replay.structures import demos_for_shard
+    from services.replay.zone import demos_for_shard
     from shared.config import load_config
     from shared.envs import make_env
     from shared.normalize import RunningMeanStd
     from shared.nstep import nstep_episode
+    from shared.protocol.transitions import SOURCE_POOL
     from shared.spec import human_demos, run_spec
-    from shared.transitions import SOURCE_POOL
 
     overrides = [f"actor.workers={args.workers}", f"seed={args.seed}", *args.set]
     cfg = load_config(args.config, overrides, warn=lambda m: None)

@@ -91,7 +91,7 @@ class DemosConfig(Section):
     source: Literal["scripted", "files"] = Field(
         "scripted",
         description="where human demos come from: the task's scripted demonstrator, or der-demo files in "
-        "demos.path (see shared/demos.py)",
+        "demos.path (see shared/demos/files.py)",
     )
     count: int = Field(
         6, ge=0, le=1000, description="number of human demos (paper: 6; at least 1 unless structure is none)"
@@ -125,7 +125,8 @@ class PoolConfig(Section):
 
 
 class PersistConfig(Section):
-    """Durable state of the shards and the pool (shared/persist.py; docs/architecture.md, Durability)."""
+    """Durable state of the shards and the pool (shared/service/persist.py; docs/architecture.md,
+    Durability)."""
 
     enabled: bool = Field(
         True, description="write-ahead log + checkpoints under <run_dir>/state/ (off: state is in RAM only)"
@@ -272,7 +273,7 @@ class LearnerConfig(Section):
 
 
 # How a learner's stop reason (summary.json's `reason`) begins when the run stopped at its success target;
-# der plot holds such a seed's last value to the end of its arm's curve (shared/results.py).
+# der plot holds such a seed's last value to the end of its arm's curve (der/results/load.py).
 SUCCESS_STOP = "success_rate"
 # How it begins when debug.integrity found a sampled row that does not fit its episode (der run exits 1).
 INTEGRITY_STOP = "data integrity check failed"
@@ -544,7 +545,7 @@ def load_config(
         cfg.run_id = new_run_id()
     if not cfg.run_id:
         return cfg
-    from shared.keys import check_token
+    from shared.protocol.keys import check_token
 
     try:
         check_token(cfg.run_id, "run_id")

@@ -7,7 +7,7 @@ from collections import deque
 
 import numpy as np
 
-from shared.transitions import empty_columns
+from shared.protocol.transitions import empty_columns
 
 
 def _discounted_sum(rewards: list[float], gamma: float) -> float:

@@ -11,7 +11,7 @@ import numpy as np
 
 from shared.actions import ActionScaler
 from shared.config import EnvConfig, RunConfig
-from shared.messages import RunSpec
+from shared.protocol.messages import RunSpec
 
 
 @dataclass(frozen=True)
@@ -102,7 +102,7 @@ def human_demos(cfg: RunConfig) -> list[dict[str, np.ndarray]]:
 def matching_demos(cfg: RunConfig) -> tuple[list, int]:
     """The demos in demos.path recorded on this run's task and preset (name order), and how many demo
     files the directory holds in all; DemoError for a missing directory or a bad file."""
-    from shared.demos import load_dir
+    from shared.demos.files import load_dir
 
     info = env_info(cfg.env)
     preset = cfg.env.kwargs.get("preset", info.preset)
@@ -112,7 +112,7 @@ def matching_demos(cfg: RunConfig) -> tuple[list, int]:
 
 def select_demos(cfg: RunConfig, found: list) -> list:
     """The first demos.count of the matching demos, checked against the env's dims."""
-    from shared.demos import DemoError
+    from shared.demos.files import DemoError
 
     info = env_info(cfg.env)
     if len(found) < cfg.demos.count:

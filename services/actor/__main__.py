@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from shared.service import base_parser, service_main
+from shared.service.cli import base_parser, service_main
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from shared.transitions import PackedColumns, RowChunks, num_rows, pack_columns
+from shared.protocol.transitions import PackedColumns, RowChunks, num_rows, pack_columns
 
 
 def per_worker_noise_scale(base_scale: float, worker_index: int, num_workers: int) -> float:
@@ -90,7 +90,8 @@ class GaussianNoise:
 
 class FragmentBuffer:
     """Collects transition rows and hands them out in fragments of exactly size rows, as packed rows
-    (shared.transitions.PackedColumns: what goes on the wire, so a fragment is encoded without a copy)."""
+    (shared.protocol.transitions.PackedColumns: what goes on the wire, so a fragment is encoded without a
+    copy)."""
 
     def __init__(self, size: int) -> None:
         self._chunks = RowChunks(size)

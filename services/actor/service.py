@@ -11,8 +11,8 @@ from typing import Any
 
 from services.actor.worker import ActorWorker, worker_process_main
 from shared.config import RunConfig
-from shared.messages import RunSpec
-from shared.service import Service
+from shared.protocol.messages import RunSpec
+from shared.service.base import Service
 
 RESTART_BACKOFF_S = 1.0
 

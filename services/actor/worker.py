@@ -31,12 +31,17 @@ from services.actor.rollout import (
     per_worker_steps,
 )
 from services.actor.weights_follower import Offer, WeightsFollower
-from shared.bus import AckedSender, LiveSet, blocking_publisher, open_session, payload_bytes
+from shared.bus.delivery import AckedSender
+from shared.bus.liveness import LiveSet
+from shared.bus.session import blocking_publisher, open_session, payload_bytes
 from shared.config import RunConfig
 from shared.envs import make_env
 from shared.envs.success import SuccessRule
-from shared.keys import Keys
-from shared.messages import (
+from shared.nets import actor_tensors, make_policy
+from shared.normalize import ObsStatsAccumulator, RunningMeanStd
+from shared.nstep import NStepAccumulator
+from shared.protocol.keys import Keys
+from shared.protocol.messages import (
     EpisodeMetrics,
     EpisodeRecord,
     ErrorReply,
@@ -47,12 +52,9 @@ from shared.messages import (
     WeightsRequest,
     decode_message,
 )
-from shared.nets import actor_tensors, make_policy
-from shared.normalize import ObsStatsAccumulator, RunningMeanStd
-from shared.nstep import NStepAccumulator
+from shared.protocol.stamps import episode_stamps, sender_key
+from shared.protocol.transitions import RowChunks, num_rows
 from shared.spec import env_info, run_spec
-from shared.stamps import episode_stamps, sender_key
-from shared.transitions import RowChunks, num_rows
 
 RATE_CONTROLLED_UNACKED = 2  # messages in flight per worker when the shards hold a replay ratio
 
@@ -394,7 +396,7 @@ def worker_process_main(cfg_json: str, actor_id: str, worker_index: int, stop: A
     """Entry point of a spawned worker process."""
     import signal
 
-    from shared.service import setup_logging
+    from shared.service.cli import setup_logging
 
     setup_logging(log_level)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides; it sets `stop`

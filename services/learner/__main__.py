@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from shared.service import base_parser, service_main
+from shared.service.cli import base_parser, service_main
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -22,7 +22,12 @@ def main(argv: list[str] | None = None) -> int:
 
         return LearnerService(cfg, run_spec(cfg), resume=args.resume)
 
-    return service_main(p, argv, "learner", build)
+    def checks(cfg, info, args):
+        from services.learner.checks import check_learner
+
+        return check_learner(cfg, info)
+
+    return service_main(p, argv, "learner", build, checks)
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ from typing import Any
 
 import torch
 
-from services.learner.offpolicy import OffPolicyLearner
+from services.learner.algorithms.base import OffPolicyLearner
 from shared.config import RunConfig
 from shared.normalize import RunningMeanStd
 

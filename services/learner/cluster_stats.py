@@ -15,11 +15,12 @@ from typing import Annotated, Any
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from shared.bus import payload_bytes, reply_handler
+from shared.bus.inbox import reply_handler
+from shared.bus.session import payload_bytes
 from shared.config import RunConfig
-from shared.keys import Keys, shard_index
-from shared.messages import Stats, StatsRequest, decode_message
-from shared.wire import WireError
+from shared.protocol.keys import Keys, shard_index
+from shared.protocol.messages import Stats, StatsRequest, decode_message
+from shared.protocol.wire import WireError
 
 MAX_COUNT = 2**53  # larger counts are refused: no shard holds or inserts that many transitions
 Count = Annotated[int, Field(strict=True, ge=0, le=MAX_COUNT)]
@@ -31,7 +32,7 @@ class _View(BaseModel):
 
 
 class PerSourceView(_View):
-    """A count per transition source (shared.transitions.SOURCE_NAMES)."""
+    """A count per transition source (shared.protocol.transitions.SOURCE_NAMES)."""
 
     agent: Count = 0
     human_demo: Count = 0

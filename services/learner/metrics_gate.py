@@ -12,8 +12,8 @@ from __future__ import annotations
 import collections
 from typing import Literal
 
-from shared.members import KnownMembers, Probation, plausible_instance
-from shared.messages import EpisodeMetrics
+from shared.bus.members import KnownMembers, Probation, plausible_instance
+from shared.protocol.messages import EpisodeMetrics
 
 MEMBER_GRACE_S = 2.0
 MAX_HELD_METRICS = 1000

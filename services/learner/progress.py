@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from shared.config import SUCCESS_STOP, RunConfig
-from shared.transitions import SOURCE_NAMES
+from shared.protocol.transitions import SOURCE_NAMES
 
 
 def progress_columns(num_shards: int) -> list[str]:
@@ -138,7 +138,8 @@ class IterationLog:
             "critic_loss": round(metrics.get("critic_loss", float("nan")), 6),
             "actor_loss": round(metrics.get("actor_loss", float("nan")), 6),
             "mean_q": round(metrics.get("mean_q", float("nan")), 4),
-            # The range the rewards allow Q (shared/q_range.py): |mean_q| well above it is divergence.
+            # The range the rewards allow Q (services/learner/q_range.py): |mean_q| well above it is
+            # divergence.
             "q_bound": _opt(state.get("q_bound") or None, 4),
             # Mean |TD| of the last batch, and SAC's temperature and policy entropy (empty for DDPG/TD3).
             "td_abs_mean": _opt(metrics.get("td_abs_mean"), 6),

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 import zenoh
 
+from services.learner.algorithms.registry import make_learner
 from services.learner.checkpoint import (
     VersionLease,
     learner_state,
@@ -23,16 +24,17 @@ from services.learner.checkpoint import (
     write_summary,
 )
 from services.learner.cluster_stats import ClusterStats
-from services.learner.feeder_link import EXITED, FeederDied, FeederLink
+from services.learner.feed.link import EXITED, FeederDied, FeederLink
 from services.learner.metrics_gate import MetricsGate, worker_id
 from services.learner.obs_stats import ObsStats
-from services.learner.offpolicy import make_learner
 from services.learner.progress import EpisodeLog, IterationLog
+from services.learner.q_range import QRangeWatch, q_bound
 from services.learner.tensorboard_log import ScalarLog
-from shared.bus import LiveSet, blocking_publisher, new_incarnation
+from shared.bus.liveness import LiveSet
+from shared.bus.members import KnownMembers, watch_members
+from shared.bus.session import blocking_publisher, new_incarnation
 from shared.config import INTEGRITY_STOP, RunConfig, config_to_yaml
-from shared.members import KnownMembers, watch_members
-from shared.messages import (
+from shared.protocol.messages import (
     Done,
     EpisodeMetrics,
     Message,
@@ -42,10 +44,9 @@ from shared.messages import (
     Weights,
     WeightsRequest,
 )
-from shared.q_range import QRangeWatch, q_bound
-from shared.service import Service
-from shared.transitions import PackedColumns
-from shared.wire import WireError
+from shared.protocol.transitions import PackedColumns
+from shared.protocol.wire import WireError
+from shared.service.base import Service
 
 STATS_POLL_S = 2.0
 FEED_WAIT_S = 0.001  # while training, the loop waits on the feeder's pipe this long at most (queries wait)
@@ -75,7 +76,7 @@ class LearnerService(Service):
         self.episodes = 0
         self.last_metrics: dict[str, float] = {}
         # The largest |R| / (1 - discount (1 - done)) of the rows trained on: no Q of a correct critic
-        # is above it (shared/q_range.py); progress.csv's q_bound, and the learner warns past it.
+        # is above it (services/learner/q_range.py); progress.csv's q_bound, and the learner warns past it.
         self.q_bound = 0.0
         self.q_watch = QRangeWatch()
         self.shards: LiveSet | None = None  # the live shards, from setup() on
@@ -118,8 +119,10 @@ class LearnerService(Service):
         self.shards = LiveSet.shards(self.session, self.keys, self.cfg.replay.num_shards)
         self.declare(self.shards)
         self.declare(watch_members(self.session, self.keys, self.workers))  # before the metrics arrive
-        self.subscribe(self.keys.episode_metrics, "metrics")
-        self.queryable(self.keys.weights, "weights")
+        self.subscribe(self.keys.episode_metrics, "metrics", self.on_metrics)
+        self.queryable(self.keys.weights, "weights", self.on_weights)
+        self.handles("stats_reply", self.on_stats_reply)  # ClusterStats.poll's queries (reply_handler)
+        self.handles("feed", self.on_feed)  # what the feeder process sends (next_item)
         self.progress_pub = self.declare(blocking_publisher(self.session, self.keys.progress))
         self.done_pub = self.declare(blocking_publisher(self.session, self.keys.done))
         self._publish_weights()
@@ -432,7 +435,7 @@ class LearnerService(Service):
             "structure": self.cfg.replay.structure,
             "pool": self.cluster.pool,
             "shards": {k: v["shard"] for k, v in sorted(self.cluster.shards.items())},
-            # How far the critic's mean Q went past the range the rewards allow (shared/q_range.py).
+            # How far the critic's mean Q went past the range the rewards allow (services/learner/q_range.py).
             "q_range": {
                 "bound": self.q_bound,
                 "excursions": self.q_watch.excursions,

@@ -52,8 +52,8 @@ class ScalarLog:
             from torch.utils.tensorboard import SummaryWriter
 
             self._writer = SummaryWriter(log_dir=str(self.log_dir))
-            # One chart of the critic's mean Q against the range the rewards allow (shared/q_range.py): a
-            # diverging critic is the line leaving the band (issue 33).
+            # One chart of the critic's mean Q against the range the rewards allow
+            # (services/learner/q_range.py): a diverging critic is the line leaving the band (issue 33).
             self._writer.add_custom_scalars({"critic": {"mean Q and the range the rewards allow": [
                 "Margin", ["progress/mean_q", "progress/q_bound_low", "progress/q_bound"]]}})  # fmt: skip
         step = int(row["env_steps"])

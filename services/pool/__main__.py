@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from shared.service import add_restore_flag, base_parser, service_main
+from shared.service.cli import add_restore_flag, base_parser, service_main
 
 
 def main(argv: list[str] | None = None) -> int:

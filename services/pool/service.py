@@ -11,13 +11,13 @@ import time
 from typing import Any
 
 from services.pool.store import EpisodeStore
-from shared.bus import Dedup
-from shared.durable import Durability, DurableService
-from shared.members import KnownMembers, Probation, watch_members
-from shared.messages import Empty, EpisodeRecord, EpisodeRequest, Message
-from shared.persist import iter_records
-from shared.security import provenance
-from shared.wire import WireError
+from shared.bus.delivery import Dedup
+from shared.bus.members import KnownMembers, Probation, watch_members
+from shared.protocol.messages import Empty, EpisodeRecord, EpisodeRequest, Message
+from shared.protocol.wire import WireError
+from shared.security.session import provenance
+from shared.service.durable import Durability, DurableService
+from shared.service.persist import iter_records
 
 WAL_EPISODE = b"E"
 # An episode of a sender not (yet) seen holding a worker token is deferred until this long after its first
@@ -52,9 +52,9 @@ class PoolService(DurableService):
 
     def setup(self) -> None:
         self.declare(watch_members(self.session, self.keys, self.workers))  # before the episodes arrive
-        self.subscribe(self.keys.pool_episodes, "episode")
-        self.queryable(self.keys.pool_sample, "sample")
-        self.queryable(self.keys.checkpoint(self.role, self.instance), "checkpoint")
+        self.subscribe(self.keys.pool_episodes, "episode", self.on_episode)
+        self.queryable(self.keys.pool_sample, "sample", self.on_sample)
+        self.queryable(self.keys.checkpoint(self.role, self.instance), "checkpoint", self.on_checkpoint)
 
     # ---- durability --------------------------------------------------------------------------------
     def _snapshot(self) -> tuple[dict[str, Any], dict[str, Any]]:

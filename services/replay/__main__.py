@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from shared.service import add_restore_flag, base_parser, service_main
+from shared.service.cli import add_restore_flag, base_parser, service_main
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -18,7 +18,12 @@ def main(argv: list[str] | None = None) -> int:
 
         return ReplayService(cfg, run_spec(cfg), args.shard_id, restore=args.restore)
 
-    return service_main(p, argv, "replay", build, shard_ids=lambda args: [args.shard_id])
+    def checks(cfg, info, args):
+        from services.replay.checks import check_replay
+
+        return check_replay(cfg, info, [args.shard_id])
+
+    return service_main(p, argv, "replay", build, checks)
 
 
 if __name__ == "__main__":

@@ -21,9 +21,11 @@ from typing import Any
 
 import numpy as np
 
-from services.replay.sumtree import SumTree, _all_finite, _jit
-from shared.stamps import NO_STAMP, STAMP_WIDTH
-from shared.transitions import (
+from services.replay.compiled import all_finite, jit
+from services.replay.sumtree import SumTree
+from services.replay.zone import zone_plan
+from shared.protocol.stamps import NO_STAMP, STAMP_WIDTH
+from shared.protocol.transitions import (
     COLUMNS,
     SOURCE_AGENT,
     SOURCE_HUMAN,
@@ -49,7 +51,7 @@ SOURCES = (SOURCE_AGENT, SOURCE_HUMAN, SOURCE_POOL)
 DEMO_PRIORITIES = ("td", "top", "bonus")  # what a zone row's priority is after an update (update_priorities)
 
 
-@_jit
+@jit
 def _copy_into_ring(
     rows, uid, source, base, ring, ptr, buf, offsets, counts, first_uid, src
 ):  # pragma: no cover - compiled
@@ -74,33 +76,6 @@ def _copy_into_ring(
             if slot == ring:
                 slot = 0
     return empty
-
-
-def zone_plan(lengths: list[int], *, capacity: int, demo_capacity: int, episode_room: int,
-              der_enabled: bool, protect: bool) -> tuple[int, int]:  # fmt: skip
-    """(zone capacity, reserved slots C) of a shard that preloads human demos of these lengths.
-
-    C = max(demo_capacity, sum(lengths) + episode_room) slots come before the agent ring in both arms, so
-    the agent ring (capacity - C) does not depend on DER. DER on: the zone is the C slots (every demo, and
-    room for a pool episode of episode_room after them). DER off: the zone is the demos alone. ValueError,
-    naming the sizes, when C is more than half the shard, or when protected demos would leave the FIFO
-    no room for an episode as long as the longest demo. Pure, so `der run --check` asks the same question
-    before any shard runs.
-    """
-    total = sum(lengths)
-    reserved = max(int(demo_capacity), total + int(episode_room))
-    if reserved > capacity // 2:
-        raise ValueError(
-            f"the demo zone needs {reserved} slots (human demos {total} + room for a pool episode "
-            f"{episode_room}, at least demo_capacity {demo_capacity}), more than half the shard "
-            f"({capacity // 2} of {capacity}): raise replay.capacity_total or load fewer demos"
-        )
-    if der_enabled and protect and lengths and reserved - total < max(lengths):
-        raise ValueError(
-            f"protected human demos hold {total} transitions; the zone of {reserved} "
-            f"must keep room for one more episode of {max(lengths)} (the longest demo)"
-        )
-    return (reserved if der_enabled else total), reserved
 
 
 class ReplayShard:
@@ -152,8 +127,8 @@ class ReplayShard:
         self.max_priority = 1.0
 
         self._shapes = column_shapes(self.obs_dim, self.act_dim)
-        # One float32 row per slot, the six columns side by side (shared.transitions: packed rows), so a
-        # fragment is stored with one copy and a batch gathered with one take; _data holds column views.
+        # One float32 row per slot, the six columns side by side (shared.protocol.transitions: packed rows),
+        # so a fragment is stored with one copy and a batch gathered with one take; _data holds column views.
         # Touched now, not at the first write into each page: with transparent huge pages a first write
         # zeroes 2 MB, and while the ring filled, a shard's insert path spent 23% of its time in those
         # page faults (perf, bench/bench_wire.py). The ring's memory is resident from the start.
@@ -162,7 +137,8 @@ class ReplayShard:
         self._data = dict(PackedColumns(self._rows, self.obs_dim))
         self.source = np.full(self.capacity, SOURCE_AGENT, dtype=np.uint8)
         self.uid = np.full(self.capacity, EMPTY_UID, dtype=np.int64)
-        # debug.integrity: the stamp of each slot's row (shared/stamps.py), written with it, sampled with it.
+        # debug.integrity: the stamp of each slot's row (shared/protocol/stamps.py), written with it, sampled
+        # with it.
         self.stamps = np.full((self.capacity, STAMP_WIDTH), NO_STAMP, dtype=np.int64) if stamped else None
         self._tree = SumTree(self.capacity)
         self._next_uid = 0
@@ -236,8 +212,8 @@ class ReplayShard:
         """Agent transitions into the agent ring, overwriting the oldest; new rows get max priority.
 
         `checked`: the columns are those of a message already validated against this shard's shapes
-        (shared.messages.check_columns: the six keys, float32, the row shapes, all finite), so they are
-        not checked again. `stamps`: the rows' stamps (a stamped shard keeps them; None: not stamped)."""
+        (shared.protocol.messages.check_columns: the six keys, float32, the row shapes, all finite), so they
+        are not checked again. `stamps`: the rows' stamps (a stamped shard keeps them; None: not stamped)."""
         if checked:
             n = int(columns["reward"].shape[0])
         else:
@@ -256,7 +232,7 @@ class ReplayShard:
     def add_rows(self, blocks: list[np.ndarray], stamps: list[np.ndarray | None] | None = None) -> None:
         """`add` of several packed-row blocks in order (a shard's burst of fragments), as one write: one
         copy into the ring (two at its wrap), one priority fill. Each block is (rows, row width) float32,
-        finite: a validated fragment's rows (shared.messages.decode_fragment), not checked again.
+        finite: a validated fragment's rows (shared.protocol.messages.decode_fragment), not checked again.
         `stamps`: per block its stamps or None (kept by a stamped shard)."""
         if not blocks:
             return
@@ -375,7 +351,7 @@ class ReplayShard:
                 raise ValueError(f"{what}: column {k!r} has shape {v.shape}, expected {expected}")
             out[k] = v
         # One compiled pass over all columns (numpy's isfinite().all() costs ~3 us per column).
-        if not _all_finite(tuple(out.values())):
+        if not all_finite(tuple(out.values())):
             self._raise_non_finite(out, what)
         if isinstance(columns, PackedColumns) and columns.block.dtype == np.float32:
             return columns, n  # its views passed as they are: keep the block for a one-copy write
@@ -611,58 +587,6 @@ class ReplayShard:
         return self._tree.total()
 
 
-class RefreshSchedule:
-    """When a shard should pull a pool episode: every interval_transitions inserted and/or interval_s seconds.
-
-    Due as soon as either set interval has elapsed since the last mark (or since start_inserted/start_s);
-    pass start_s=time.monotonic() at start, else the time interval counts from 0. `retry` makes it due
-    again after a short delay, for an attempt that brought nothing (an empty pool before the first success):
-    without it a shard could wait a whole interval after the pool's first episode.
-    """
-
-    def __init__(
-        self,
-        interval_transitions: int | None = None,
-        interval_s: float | None = None,
-        *,
-        start_inserted: int = 0,
-        start_s: float = 0.0,
-    ) -> None:
-        if interval_transitions is None and interval_s is None:
-            raise ValueError("RefreshSchedule needs interval_transitions or interval_s (or both)")
-        if interval_transitions is not None:
-            _check_int("interval_transitions", interval_transitions, low=1)
-        if interval_s is not None and not (np.isfinite(interval_s) and interval_s > 0):
-            raise ValueError(f"interval_s must be finite and > 0, got {interval_s!r}")
-        self.interval_transitions = interval_transitions
-        self.interval_s = interval_s
-        self.last_inserted = int(start_inserted)
-        self.last_s = float(start_s)
-        self.retry_at: float | None = None
-
-    def due(self, inserted_total: int, now_s: float) -> bool:
-        """True when a refresh should happen now."""
-        by_count = (
-            self.interval_transitions is not None
-            and inserted_total - self.last_inserted >= self.interval_transitions
-        )
-        by_time = self.interval_s is not None and now_s - self.last_s >= self.interval_s
-        by_retry = self.retry_at is not None and now_s >= self.retry_at
-        return by_count or by_time or by_retry
-
-    def mark(self, inserted_total: int, now_s: float) -> None:
-        """Record that a refresh happened (or was attempted) at this point."""
-        self.last_inserted = int(inserted_total)
-        self.last_s = float(now_s)
-        self.retry_at = None
-
-    def retry(self, now_s: float, delay_s: float) -> None:
-        """The last attempt brought nothing: be due again `delay_s` after `now_s` (or earlier by interval)."""
-        if not (np.isfinite(delay_s) and delay_s > 0):
-            raise ValueError(f"delay_s must be finite and > 0, got {delay_s!r}")
-        self.retry_at = float(now_s) + float(delay_s)
-
-
 def warm_up() -> float:
     """Compile (or load from numba's on-disk cache) every compiled path a shard uses; returns seconds.
 
@@ -672,7 +596,7 @@ def warm_up() -> float:
     import time
 
     from services.replay.ingest import warm_up_parser
-    from shared.transitions import empty_columns, pack_columns
+    from shared.protocol.transitions import empty_columns, pack_columns
 
     t0 = time.perf_counter()
     warm_up_parser()

@@ -1,7 +1,7 @@
 """A shard's insert path for a burst of ExperienceFragments: one compiled pass reads them all.
 
-`shared.messages.decode_fragment` costs a shard ~6 us of Python per fragment (msgpack builds the body's
-dicts and a bytes copy of the rows, then ~20 checks and two numpy views), and its numpy calls release
+`shared.protocol.messages.decode_fragment` costs a shard ~6 us of Python per fragment (msgpack builds the
+body's dicts and a bytes copy of the rows, then ~20 checks and two numpy views), and its numpy calls release
 the GIL, which the Zenoh callback thread then takes while the shard waits. In `bench/bench_wire.py` a
 shard's main thread spent 28-40 us per fragment with it, and 15-25 us with this path
 (docs/benchmarks.md, eighth pass). Here a burst's payloads are joined into one buffer and a
@@ -15,17 +15,17 @@ compiled pass (ReplayShard.add_from_buffer).
 A payload that does not have that form is not judged here: the caller hands it to `decode_fragment`,
 which accepts what `decode_message` accepts and raises the WireError naming the field otherwise. So
 this path can only take a strict subset of what the general one takes, with the same values
-(tests/unit/test_ingest.py checks both on canonical, reordered, re-encoded and corrupted payloads).
+(tests/unit/replay/test_ingest.py checks both on canonical, reordered, re-encoded and corrupted payloads).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from services.replay.sumtree import _jit
-from shared.messages import RunSpec
-from shared.transitions import row_width
-from shared.wire import WIRE_VERSION
+from services.replay.compiled import jit
+from shared.protocol.messages import RunSpec
+from shared.protocol.transitions import row_width
+from shared.protocol.wire import WIRE_VERSION
 
 # Columns of the parser's output, one row per payload.
 OK, SEQ, ROWS, DATA, SENDER, SENDER_LEN, INC, INC_LEN = range(8)
@@ -50,7 +50,7 @@ _TEMPLATE = (_K_V, _K_K, _K_B, _KIND, _K_SENDER, _K_INC, _K_SEQ, _K_WORKER, _K_P
              _K_OBS, _K_DTYPE, _K_SHAPE, _K_DATA, _FLOAT32)  # fmt: skip
 
 
-@_jit
+@jit
 def _match(buf, pos, end, lit):  # pragma: no cover - compiled
     """pos after `lit` when buf[pos:] starts with it, else -1."""
     n = lit.size
@@ -62,7 +62,7 @@ def _match(buf, pos, end, lit):  # pragma: no cover - compiled
     return pos + n
 
 
-@_jit
+@jit
 def _uint(buf, pos, end, nbytes):  # pragma: no cover - compiled
     """A big-endian unsigned int of nbytes at pos; -1 when it is past end or >= 2**63."""
     if pos + nbytes > end:
@@ -76,7 +76,7 @@ def _uint(buf, pos, end, nbytes):  # pragma: no cover - compiled
     return v
 
 
-@_jit
+@jit
 def _int(buf, pos, end, lo):  # pragma: no cover - compiled
     """A msgpack int at pos, any width: (value, next pos), or (0, -1) when it is no int, below lo or
     >= 2**63 (what _plain_int refuses)."""
@@ -108,7 +108,7 @@ def _int(buf, pos, end, lo):  # pragma: no cover - compiled
     return v, pos + 1 + n
 
 
-@_jit
+@jit
 def _str(buf, pos, end):  # pragma: no cover - compiled
     """A msgpack str at pos: (start of its bytes, length), or (-1, 0)."""
     if pos < 0 or pos >= end:
@@ -131,9 +131,9 @@ def _str(buf, pos, end):  # pragma: no cover - compiled
     return start, n
 
 
-@_jit
+@jit
 def _sender_ok(buf, start, n):  # pragma: no cover - compiled
-    """[A-Za-z0-9_.-]{1,200}, as shared.messages._SENDER."""
+    """[A-Za-z0-9_.-]{1,200}, as shared.protocol.messages._SENDER."""
     if n < 1 or n > 200:
         return False
     for i in range(n):
@@ -143,9 +143,9 @@ def _sender_ok(buf, start, n):  # pragma: no cover - compiled
     return True
 
 
-@_jit
+@jit
 def _incarnation_ok(buf, start, n):  # pragma: no cover - compiled
-    """[0-9a-f]{16}, as shared.messages._INCARNATION."""
+    """[0-9a-f]{16}, as shared.protocol.messages._INCARNATION."""
     if n != 16:
         return False
     for i in range(n):
@@ -155,7 +155,7 @@ def _incarnation_ok(buf, start, n):  # pragma: no cover - compiled
     return True
 
 
-@_jit
+@jit
 def _rows_finite(buf, start, count):  # pragma: no cover - compiled
     """The count float32 at buf[start:] (any alignment) are all finite: no exponent of all ones."""
     v = buf[start : start + 4 * count].view(np.uint32)
@@ -165,10 +165,10 @@ def _rows_finite(buf, start, count):  # pragma: no cover - compiled
     return True
 
 
-@_jit
+@jit
 def _rows_in_range(buf, start, rows, width, obs_dim):  # pragma: no cover - compiled
-    """shared.messages.out_of_range finds nothing in the rows at buf[start:]: actions in [-1, 1], done 0
-    or 1, discount in [0, 1] (a row is [obs, action, reward, next_obs, done, discount])."""
+    """shared.protocol.messages.out_of_range finds nothing in the rows at buf[start:]: actions in [-1, 1],
+    done 0 or 1, discount in [0, 1] (a row is [obs, action, reward, next_obs, done, discount])."""
     v = buf[start : start + 4 * width * rows].view(np.float32)
     a1 = width - obs_dim - 3  # the action's end: obs_dim + act_dim
     for r in range(rows):
@@ -182,7 +182,7 @@ def _rows_in_range(buf, start, rows, width, obs_dim):  # pragma: no cover - comp
     return True
 
 
-@_jit
+@jit
 def _parse_one(buf, pos, end, version, obs_dim, width, max_rows, t, out):  # pragma: no cover - compiled
     """Fill out (one row) for the payload buf[pos:end]; out[OK] stays 0 unless all of it is plain."""
     k_v, k_k, k_b, kind, k_sender, k_inc, k_seq, k_worker, k_pv, k_columns = t[:10]
@@ -242,7 +242,7 @@ def _parse_one(buf, pos, end, version, obs_dim, width, max_rows, t, out):  # pra
     out[SENDER], out[SENDER_LEN], out[INC], out[INC_LEN] = s0, sn, i0, i_n
 
 
-@_jit
+@jit
 def _parse(buf, starts, ends, version, obs_dim, width, max_rows, t, out):  # pragma: no cover - compiled
     for i in range(starts.size):
         _parse_one(buf, starts[i], ends[i], version, obs_dim, width, max_rows, t, out[i])
@@ -291,8 +291,8 @@ class FragmentParser:
 
 def warm_up_parser() -> None:
     """Compile (or load from numba's cache) the parser, so a shard's first burst is not slow."""
-    from shared.messages import ExperienceFragment
-    from shared.transitions import empty_columns
+    from shared.protocol.messages import ExperienceFragment
+    from shared.protocol.transitions import empty_columns
 
     spec = RunSpec(1, 1, max_fragment_rows=2)
     payload = ExperienceFragment.encode_rows("w", "0" * 16, 1, 0, 0, empty_columns(1, 1, 2))

@@ -21,7 +21,12 @@ still counted from min_size), so it then defers until the learner has caught up.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
+
+if TYPE_CHECKING:
+    from shared.config import RunConfig
 
 
 class RateLimiter:
@@ -102,3 +107,15 @@ class RateLimiter:
     def load_state(self, state: dict[str, int]) -> None:
         for k in ("inserted", "sampled", "deferred_inserts", "refused_samples"):
             setattr(self, k, int(state[k]))
+
+
+def rate_limiter(cfg: RunConfig) -> RateLimiter | None:
+    """The shard's samples-per-insert limiter (replay.samples_per_insert or learner.replay_ratio), or None
+    when it is off."""
+    r, spi = cfg.replay, cfg.samples_per_insert
+    if spi is None:
+        return None
+    batch, frag = cfg.learner.train_batch_size, cfg.actor.sample_batch_size
+    tolerance = r.rate_tolerance if r.rate_tolerance is not None else 2 * (batch + spi * frag)
+    starts = cfg.learner.learning_starts
+    return RateLimiter(spi, tolerance, starts // r.num_shards, batch, frag, start_at=starts)

@@ -8,14 +8,17 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from services.replay.buffer import RefreshSchedule, ReplayShard, warm_up
+from services.replay.buffer import ReplayShard, warm_up
+from services.replay.der import DemoRefresh, store_pool_episode
 from services.replay.ingest import DATA, OK, PLAIN, ROWS, SEQ, FragmentParser
-from services.replay.rate import RateLimiter
-from services.replay.structures import demos_for_shard
-from shared.bus import Dedup, payload_bytes, reply_handler
+from services.replay.rate import rate_limiter
+from services.replay.zone import demos_for_shard
+from shared.bus.delivery import Dedup
+from shared.bus.inbox import reply_handler
+from shared.bus.session import payload_bytes
 from shared.config import RunConfig
-from shared.durable import Durability, DurableService
-from shared.messages import (
+from shared.nstep import nstep_episode
+from shared.protocol.messages import (
     Empty,
     EpisodeRecord,
     EpisodeRequest,
@@ -27,27 +30,12 @@ from shared.messages import (
     SampleRequest,
     decode_fragment,
 )
-from shared.nstep import nstep_episode
-from shared.persist import iter_records
-from shared.security import required_provenance
+from shared.protocol.wire import WireError
+from shared.service.durable import Durability, DurableService
+from shared.service.persist import iter_records
 from shared.spec import human_demos
-from shared.stamps import episode_stamps, sender_key
-from shared.transitions import SOURCE_POOL
-from shared.wire import WireError
 
 WAL_FRAGMENT, WAL_EPISODE = b"F", b"E"
-
-
-def rate_limiter(cfg: RunConfig) -> RateLimiter | None:
-    """The shard's samples-per-insert limiter (replay.samples_per_insert or learner.replay_ratio), or None
-    when it is off."""
-    r, spi = cfg.replay, cfg.samples_per_insert
-    if spi is None:
-        return None
-    batch, frag = cfg.learner.train_batch_size, cfg.actor.sample_batch_size
-    tolerance = r.rate_tolerance if r.rate_tolerance is not None else 2 * (batch + spi * frag)
-    starts = cfg.learner.learning_starts
-    return RateLimiter(spi, tolerance, starts // r.num_shards, batch, frag, start_at=starts)
 
 
 class ReplayService(DurableService):
@@ -62,16 +50,9 @@ class ReplayService(DurableService):
         self.log.info("compiled replay paths ready in %.2f s", warm_up())
         self.shard = ReplayShard.for_run(cfg, spec.obs_dim, spec.act_dim, shard_id)
         self.dedup = Dedup()
-        self._required_provenance = required_provenance(cfg.bus)  # of pool episodes (issue 8)
         self.parser = FragmentParser(spec, cfg.bus.max_payload_bytes)
         self._priority_sub_key = self.keys.shard_priorities(shard_id)
-        self.schedule = (
-            RefreshSchedule(cfg.der.refresh_interval, cfg.der.refresh_interval_s, start_s=time.monotonic())
-            if cfg.der.enabled
-            else None
-        )
-        self._refresh_in_flight = False
-        self._refresh_got = 0
+        self.refresh = DemoRefresh(cfg, self.shard, time.monotonic()) if cfg.der.enabled else None
         self._prefetched: tuple[int, bytes] | None = None  # (batch size, an encoded SampleBatch)
         self._want_batch = 0  # the batch size last asked for (replay.prefetch)
         self._pending_updates: list[bytes] = []  # priority updates received, not yet applied
@@ -165,10 +146,14 @@ class ReplayService(DurableService):
         return ids
 
     def setup(self) -> None:
-        self.subscribe(self.keys.shard_insert(self.shard_id), "insert")
-        self.subscribe(self._priority_sub_key, "priorities")
-        self.queryable(self.keys.shard_sample(self.shard_id), "sample")
-        self.queryable(self.keys.checkpoint(self.role, self.instance), "checkpoint")
+        self.subscribe(
+            self.keys.shard_insert(self.shard_id), "insert", self.on_insert, batch=self.on_insert_batch
+        )
+        self.subscribe(self._priority_sub_key, "priorities", self.on_priorities)
+        self.queryable(self.keys.shard_sample(self.shard_id), "sample", self.on_sample)
+        self.queryable(self.keys.checkpoint(self.role, self.instance), "checkpoint", self.on_checkpoint)
+        self.handles("pool_reply", self.on_pool_reply)  # the DER refresh's query (reply_handler)
+        self.handles("pool_done", self.on_pool_done)
 
     # ---- inserts (acknowledged) --------------------------------------------------------------------
     RATE_RETRY_MS = 50  # a deferred insert is resent after this long
@@ -342,57 +327,37 @@ class ReplayService(DurableService):
         return self._maybe_refresh() or worked
 
     def _maybe_refresh(self) -> bool:
-        if self.schedule is None or self._refresh_in_flight:
+        if self.refresh is None or not self.refresh.start_if_due(time.monotonic()):
             return False
-        inserted = self.shard.inserted["agent"]
-        now = time.monotonic()
-        if not self.schedule.due(inserted, now):
-            return False
-        self.schedule.mark(inserted, now)
-        self._refresh_in_flight = True
-        self._refresh_got = 0
-        inbox = self.inbox
         self.session.get(
             self.keys.pool_sample,
-            handler=reply_handler(inbox, "pool_reply", "pool_done"),
+            handler=reply_handler(self.inbox, "pool_reply", "pool_done"),
             payload=EpisodeRequest().encode(),
             timeout=5.0,
         )
         self.counters["refresh_requests"] += 1
         return True
 
-    # An attempt that brought no episode (empty pool, pool down) is retried soon, not an interval later.
-    REFRESH_RETRY_S = 1.0
-
     def on_pool_done(self, _: Any) -> None:
-        self._refresh_in_flight = False
-        if self._refresh_got == 0 and self.schedule is not None:
-            self.schedule.retry(time.monotonic(), self.REFRESH_RETRY_S)
+        if self.refresh is not None:
+            self.refresh.finish(time.monotonic())
 
     def on_pool_reply(self, reply: Any) -> None:
         msg = self.reply_message(reply, EpisodeRecord, "refresh")
-        if msg is None:
+        if msg is None or self.refresh is None:
             return
-        need = self._required_provenance
-        if need is not None and msg.provenance != need:
-            self.reject("pool_provenance", WireError(
-                "episode.provenance", f"{msg.provenance or 'unset'!r}: this run admits only pool episodes "
-                f"an authenticated actor sent ({need!r})"))  # fmt: skip
+        try:
+            self.refresh.admit(msg)
+        except WireError as e:
+            self.reject("pool_provenance", e)
             return
-        self._store_episode(msg)
         if self.durable is not None:  # after: an episode the zone refused is never logged
             self.durable.log_record(WAL_EPISODE, payload_bytes(reply.ok))
-        self._refresh_got += 1
         self.counters["refreshes"] += 1
 
     def _store_episode(self, msg: EpisodeRecord) -> None:
         a = self.cfg.actor
-        cols = nstep_episode(msg.obs, msg.action, msg.reward, msg.terminated, a.n_step, a.gamma)
-        stamps = None
-        if self.shard.stamps is not None:  # debug.integrity: the pool episode's rows checked like any
-            rows = int(cols["reward"].shape[0])
-            stamps = episode_stamps(sender_key(msg.sender, msg.incarnation), msg.episode_id, 0, rows)
-        self.shard.add_demo_episode(cols, source=SOURCE_POOL, stamps=stamps)
+        store_pool_episode(self.shard, msg, a.n_step, a.gamma)
 
     def stats(self) -> dict[str, Any]:
         self.apply_pending_priorities()  # what a caller reads is what the tree holds

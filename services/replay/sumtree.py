@@ -12,26 +12,16 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
-from numba import literal_unroll
+
+from services.replay.compiled import jit
 
 FANOUT = 8  # children per node: FANOUT float64 sums fill one 64-byte cache line
 _SHIFT = 3  # log2(FANOUT)
 _LANE = FANOUT - 1
 
 
-def _jit(fn):
-    """njit with an on-disk cache when one can be written; without one (read-only install, no writable
-    cache directory: numba then refuses cache=True at decoration time) it compiles on first use."""
-    # The GIL stays held (no nogil): a call then runs whole before another Python thread touches the tree.
-    try:
-        return numba.njit(cache=True)(fn)
-    except RuntimeError:  # numba: "cannot cache function ...: no locator available"
-        return numba.njit(cache=False)(fn)
-
-
-@_jit
+@jit
 def _valid_updates(idx, val, capacity):  # pragma: no cover - compiled
     """True when every index lies in [0, capacity) and every value is finite and >= 0."""
     for i in range(idx.size):
@@ -41,7 +31,7 @@ def _valid_updates(idx, val, capacity):  # pragma: no cover - compiled
     return True
 
 
-@_jit
+@jit
 def _set_leaf(t, leaf_row, i, v, cur, m):  # pragma: no cover - compiled
     """Write leaf i; queue its parent unless the value is unchanged. Returns the queue length."""
     v = v + 0.0  # -0.0 -> 0.0
@@ -55,7 +45,7 @@ def _set_leaf(t, leaf_row, i, v, cur, m):  # pragma: no cover - compiled
     return m
 
 
-@_jit
+@jit
 def _propagate(t, level_row, cur, m):  # pragma: no cover - compiled
     """Recompute the m queued parents of the leaves (cur) from their children, level by level to the root.
 
@@ -92,7 +82,7 @@ def _propagate(t, level_row, cur, m):  # pragma: no cover - compiled
         level -= 1
 
 
-@_jit
+@jit
 def _apply_updates(t, level_row, idx, val):  # pragma: no cover - compiled
     """leaves[idx] = val in order (so a repeated index keeps its last value), then the parents."""
     cur = np.empty(max(idx.size, 1), dtype=np.int64)
@@ -103,7 +93,7 @@ def _apply_updates(t, level_row, idx, val):  # pragma: no cover - compiled
     _propagate(t, level_row, cur, m)
 
 
-@_jit
+@jit
 def _fill_range(t, level_row, start, stop, value):  # pragma: no cover - compiled
     """leaves[start:stop] = value, then the parents."""
     cur = np.empty(max(stop - start, 1), dtype=np.int64)
@@ -114,7 +104,7 @@ def _fill_range(t, level_row, start, stop, value):  # pragma: no cover - compile
     _propagate(t, level_row, cur, m)
 
 
-@_jit
+@jit
 def _update_live(t, level_row, slot_uid, idx, uid, prio, eps, alpha):  # pragma: no cover - compiled
     """The replay shard's priority update in one pass: where slot_uid[idx] == uid (!= -1), set the leaf to
     (prio + eps) ** alpha, the last duplicate winning. Returns (status, applied, max of prio + eps):
@@ -149,7 +139,7 @@ def _update_live(t, level_row, slot_uid, idx, uid, prio, eps, alpha):  # pragma:
     return 0, applied, pmax
 
 
-@_jit
+@jit
 def _descend_into(t, level_row, prefix, out):  # pragma: no cover - compiled
     """out[i] = the leaf for the finite prefix[i]: pass child j while the prefix left is >= its sum.
 
@@ -203,7 +193,7 @@ def _descend_into(t, level_row, prefix, out):  # pragma: no cover - compiled
         out[i] = node
 
 
-@_jit
+@jit
 def _descend(t, level_row, prefix, out):  # pragma: no cover - compiled
     """find_prefixsum's kernel: False (out untouched) when a prefix is not finite."""
     for i in range(prefix.size):
@@ -213,7 +203,7 @@ def _descend(t, level_row, prefix, out):  # pragma: no cover - compiled
     return True
 
 
-@_jit
+@jit
 def _stratified(t, level_row, u, beta, idx, prob, weight):  # pragma: no cover - compiled
     """Proportional stratified sample: prefix i = (i + u[i]) * total / n, its leaf, P(leaf) = leaf / total
     and the IS weight (leaf / min leaf) ** -beta, i.e. (N P(i))^-beta over its largest possible value."""
@@ -230,18 +220,6 @@ def _stratified(t, level_row, u, beta, idx, prob, weight):  # pragma: no cover -
         leaf = t[leaf_row + (idx[i] >> _SHIFT), idx[i] & _LANE]
         prob[i] = leaf / total
         weight[i] = (leaf / lo) ** (-beta)
-
-
-@_jit
-def _all_finite(arrays):  # pragma: no cover - compiled
-    """True when every element of every array in the tuple is finite."""
-    ok = True
-    for a in literal_unroll(arrays):
-        for v in a.ravel():
-            if not np.isfinite(v):
-                ok = False
-                break
-    return ok
 
 
 class SumTree:

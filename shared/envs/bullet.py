@@ -113,30 +113,3 @@ def safety_stop_reward(d: float, steps_done: int, max_episode_steps: int) -> flo
     """
     remaining = max(int(max_episode_steps) - int(steps_done), 0)
     return -float(d) * (1 + remaining)
-
-
-class TaskStep:
-    """Mixin for the tasks' step ending: safety stop, reward -d (+ R on success), termination, info.
-
-    Needs ``safety_force``, ``success_eps``, ``success_reward``, ``max_episode_steps``, ``_steps``,
-    ``_distance(pos, orn)`` and ``_obs(pos, orn)`` on the env. A safety stop terminates with
-    safety_stop_reward (the rest of the episode's -d charged at once).
-    """
-
-    def _finish_step(self, pos, orn, contact_force: float):
-        safety = contact_force > self.safety_force
-        self._steps += 1
-        d = self._distance(pos, orn)
-        success = (not safety) and d <= self.success_eps
-        reward = -d + (self.success_reward if success else 0.0)
-        if safety:
-            reward = safety_stop_reward(d, self._steps, self.max_episode_steps)
-        terminated = success or safety
-        truncated = (not terminated) and self._steps >= self.max_episode_steps
-        return (
-            self._obs(pos, orn),
-            float(reward),
-            terminated,
-            truncated,
-            step_info(d, success, contact_force, safety),
-        )

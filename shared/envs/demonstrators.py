@@ -1,4 +1,4 @@
-"""Scripted demonstrations for every der task, recorded as ``shared.demos.Demo`` episodes.
+"""Scripted demonstrations for every der task, recorded as ``shared.demos.files.Demo`` episodes.
 
 ``scripted_policy(env, ...)`` picks the task's privileged controller (point-insertion, peg-in-hole,
 lap-joint) with human-like Gaussian action noise and short pauses; ``record(env, policy, seed)`` rolls one
@@ -13,7 +13,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from shared.demos import Demo
+from shared.demos.files import Demo
 from shared.envs import LAP_JOINT_ID, PEG_IN_HOLE_ID, POINT_INSERTION_ID, make_env, resolve_env_id
 from shared.envs.success import SuccessRule
 

@@ -69,26 +69,18 @@ from __future__ import annotations
 import math
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import pybullet as p
-from gymnasium import spaces
 
 from shared.envs.bullet import (
-    TaskStep,
     advance_target,
     check_action,
-    disconnect,
-    observation,
-    resolve_preset,
-    rgb_frame,
-    step_info,
 )
+from shared.envs.bullet_task import BulletTask
 from shared.envs.quat import fix_sign as _fix_sign
 from shared.envs.quat import quat_angle as _quat_angle
 from shared.envs.quat import rotvec_quat as _rotvec_quat
 from shared.envs.quat import yaw_quat
-from shared.envs.randomization import DomainRandomization
 
 TIMBER_WIDTH = 0.034925
 LAP_DEPTH = 0.01746
@@ -100,10 +92,8 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-class LapJointEnv(TaskStep, gym.Env):
+class LapJointEnv(BulletTask):
     """Half-lap timber joint in PyBullet (DIRECT, own client). See the module docstring."""
-
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(
         self,
@@ -140,32 +130,17 @@ class LapJointEnv(TaskStep, gym.Env):
         super().__init__()
         if variant not in (0, 1, 2, 3):
             raise ValueError(f"variant must be 0, 1, 2 or 3, got {variant}")
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        cfg = resolve_preset(
+        self._setup_task(
             PRESETS, preset, sim_steps_per_action=sim_steps_per_action, max_episode_steps=max_episode_steps,
-            max_vel=max_vel, max_rad=max_rad,
+            max_vel=max_vel, max_rad=max_rad, time_step=time_step, solver_iterations=solver_iterations,
+            max_force=max_force, safety_force=safety_force, leash_pos=leash_pos, leash_rad=leash_rad,
+            friction=friction, success_reward=success_reward, success_eps=success_eps,
+            orientation_weight=orientation_weight, domain_randomization=domain_randomization,
+            ft_noise=ft_noise, ft_bias=ft_bias, pose_noise=pose_noise, friction_jitter=friction_jitter,
+            render_mode=render_mode, render_size=render_size,
+            positive={"length": length, "init_height": init_height},
         )  # fmt: skip
-        self.preset = preset
         self.variant = int(variant)
-        self.sim_steps_per_action = cfg["sim_steps_per_action"]
-        self.max_episode_steps = cfg["max_episode_steps"]
-        self.max_vel = cfg["max_vel"]
-        self.max_rad = cfg["max_rad"]
-        for name, value in (
-            ("max_vel", self.max_vel),
-            ("max_rad", self.max_rad),
-            ("time_step", time_step),
-            ("length", length),
-            ("init_height", init_height),
-            ("max_force", max_force),
-            ("safety_force", safety_force),
-            ("success_eps", success_eps),
-        ):
-            if not value > 0:
-                raise ValueError(f"{name} must be > 0, got {value}")
-        self.time_step = float(time_step)
-        self.solver_iterations = int(solver_iterations)
         self.width = TIMBER_WIDTH
         self.depth = LAP_DEPTH
         self.clearance = BASE_CLEARANCE + 0.001 * self.variant
@@ -173,31 +148,13 @@ class LapJointEnv(TaskStep, gym.Env):
         self.init_height = float(init_height)
         self.ground_xy_range = float(ground_xy_range)
         self.ground_yaw_range = (float(ground_yaw_range[0]), float(ground_yaw_range[1]))
-        self.max_force = float(max_force)
-        self.safety_force = float(safety_force)
-        self.leash_pos = float(leash_pos)
-        self.leash_rad = float(leash_rad)
-        self.friction = float(friction)
         self.held_mass = float(held_mass)
-        self.success_reward = float(success_reward)
-        self.success_eps = float(success_eps)
-        self.orientation_weight = float(orientation_weight)
         self.workspace_xy = float(workspace_xy)
         self.workspace_z = (-0.05, self.init_height + 0.1)
-        self.render_mode = render_mode
-        self.render_size = (int(render_size[0]), int(render_size[1]))
-        self.dr = DomainRandomization(domain_randomization, ft_noise, ft_bias, pose_noise, friction_jitter)
         self._episode_friction = self.friction
-
         # Observation bounds: reported forces are clipped to them.
-        self.obs_force = 10.0 * max(self.max_force, self.safety_force)
-        self.obs_torque = self.obs_force * self.length
-        wxy, (zlo, zhi) = self.workspace_xy, self.workspace_z
-        f, t = self.obs_force, self.obs_torque
-        low = np.array([-wxy, -wxy, zlo, -1, -1, -1, 0, -f, -f, -f, -t, -t, -t], dtype=np.float32)
-        high = np.array([wxy, wxy, zhi, 1, 1, 1, 1, f, f, f, t, t, t], dtype=np.float32)
-        self.observation_space = spaces.Box(low=low, high=high, dtype=np.float32)
-        self.action_space = spaces.Box(low=-1.0, high=1.0, shape=(6,), dtype=np.float32)
+        w = self.workspace_xy
+        self._set_spaces(((-w, w), (-w, w), self.workspace_z), torque_arm=self.length)
 
         self._cid = p.connect(p.DIRECT)
         self._ground = self._held = self._constraint = -1
@@ -205,8 +162,6 @@ class LapJointEnv(TaskStep, gym.Env):
         self.goal_yaw = 0.0
         self._target_pos = [0.0, 0.0, self.init_height]
         self._target_orn = (0.0, 0.0, 0.0, 1.0)
-        self._ft = [0.0] * 6
-        self._steps = 0
         self._build(self.goal_pos, self.goal_yaw)
 
     # ------------------------------------------------------------------ scene
@@ -349,14 +304,8 @@ class LapJointEnv(TaskStep, gym.Env):
         pos, orn = self._pose()
         return self._finish_step(pos, orn, contact_force)
 
-    def render(self):
-        if self.render_mode != "rgb_array":
-            return None
-        return rgb_frame(self._cid, self.render_size, (0.18, -0.22, 0.16), (0.0, 0.0, 0.01))
-
-    def close(self) -> None:
-        self._cid = disconnect(getattr(self, "_cid", -1))
-        super().close()
+    def _camera(self):
+        return (0.18, -0.22, 0.16), (0.0, 0.0, 0.01)
 
     # ------------------------------------------------------------------ helpers for tests / scripted
     def held_pose(self) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
@@ -392,14 +341,3 @@ class LapJointEnv(TaskStep, gym.Env):
             _quat_angle(orn, yaw_quat(self.goal_yaw)), _quat_angle(orn, yaw_quat(self.goal_yaw + math.pi))
         )
         return dp + self.orientation_weight * ang
-
-    def _bounds(self) -> tuple:
-        w = self.workspace_xy
-        return ((-w, w), (-w, w), self.workspace_z)
-
-    def _obs(self, pos, orn) -> np.ndarray:
-        pos, orn, ft = self.dr.observe(self.np_random, pos, orn, self._ft)
-        return observation(pos, orn, ft, self._bounds(), self.obs_force, self.obs_torque)
-
-    def _info(self, d: float, success: bool, contact_force: float, safety: bool) -> dict[str, Any]:
-        return step_info(d, success, contact_force, safety)

@@ -70,29 +70,21 @@ from __future__ import annotations
 import math
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import pybullet as p
 import pybullet_data
-from gymnasium import spaces
 
 from shared.envs.bullet import (
-    TaskStep,
     advance_target,
     check_action,
-    disconnect,
-    observation,
-    resolve_preset,
-    rgb_frame,
-    step_info,
 )
+from shared.envs.bullet_task import BulletTask
 from shared.envs.quat import fix_sign as _fix_sign
 from shared.envs.quat import quat_angle as _quat_angle
 from shared.envs.quat import quat_mul as _quat_mul
 from shared.envs.quat import quat_rotvec as _quat_rotvec
 from shared.envs.quat import rotvec_quat as _rotvec_quat
 from shared.envs.quat import yaw_quat
-from shared.envs.randomization import DomainRandomization
 
 PEG_SIZE = (0.03507, 0.03518)
 HOLE_SIZE = (0.03657, 0.03630)
@@ -114,10 +106,8 @@ def _yaw_sym_distance(q) -> float:
     return min(_quat_angle(q, yaw_quat(k * 0.5 * math.pi)) for k in range(4))
 
 
-class PegInHoleEnv(TaskStep, gym.Env):
+class PegInHoleEnv(BulletTask):
     """KUKA iiwa peg-in-hole in PyBullet (DIRECT, its own client). See the module docstring."""
-
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(
         self,
@@ -158,34 +148,18 @@ class PegInHoleEnv(TaskStep, gym.Env):
         camera_distance: float = 0.8,
     ) -> None:
         super().__init__()
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        cfg = resolve_preset(
+        self._setup_task(
             PRESETS, preset, sim_steps_per_action=sim_steps_per_action, max_episode_steps=max_episode_steps,
-            max_vel=max_vel, max_rad=max_rad,
+            max_vel=max_vel, max_rad=max_rad, time_step=time_step, solver_iterations=solver_iterations,
+            max_force=max_force, safety_force=safety_force, leash_pos=leash_pos, leash_rad=leash_rad,
+            friction=friction, success_reward=success_reward, success_eps=success_eps,
+            orientation_weight=orientation_weight, domain_randomization=domain_randomization,
+            ft_noise=ft_noise, ft_bias=ft_bias, pose_noise=pose_noise, friction_jitter=friction_jitter,
+            render_mode=render_mode, render_size=render_size,
+            positive={"peg_length": peg_length, "block_height": block_height, "hole_depth": hole_depth,
+                      "clearance_scale": clearance_scale, "init_height": init_height,
+                      "joint_force": joint_force, "workspace": workspace},
         )  # fmt: skip
-        self.preset = preset
-        self.sim_steps_per_action = cfg["sim_steps_per_action"]
-        self.max_episode_steps = cfg["max_episode_steps"]
-        self.max_vel = cfg["max_vel"]
-        self.max_rad = cfg["max_rad"]
-        for name, value in (
-            ("max_vel", self.max_vel),
-            ("max_rad", self.max_rad),
-            ("time_step", time_step),
-            ("peg_length", peg_length),
-            ("block_height", block_height),
-            ("hole_depth", hole_depth),
-            ("clearance_scale", clearance_scale),
-            ("init_height", init_height),
-            ("max_force", max_force),
-            ("safety_force", safety_force),
-            ("joint_force", joint_force),
-            ("success_eps", success_eps),
-            ("workspace", workspace),
-        ):
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be finite and > 0, got {value}")
         if not 0 < hole_depth < block_height:
             raise ValueError(f"hole_depth must be in (0, block_height={block_height}), got {hole_depth}")
         if not 0 <= chamfer < 0.01:
@@ -195,8 +169,6 @@ class PegInHoleEnv(TaskStep, gym.Env):
             raise ValueError(
                 f"init_yaw_range must be finite (low, high) with low <= high, got {init_yaw_range}"
             )
-        self.time_step = float(time_step)
-        self.solver_iterations = int(solver_iterations)
         self.peg_length = float(peg_length)
         self.block_height = float(block_height)
         self.hole_depth = float(hole_depth)
@@ -209,36 +181,19 @@ class PegInHoleEnv(TaskStep, gym.Env):
         self.hole_xy = (float(hole_xy[0]), float(hole_xy[1]))
         self.init_height = float(init_height)
         self.init_yaw_range = (lo, hi)
-        self.max_force = float(max_force)
-        self.safety_force = float(safety_force)
         self.joint_force = float(joint_force)
         self.ik_damping = float(ik_damping)
-        self.leash_pos = float(leash_pos)
-        self.leash_rad = float(leash_rad)
-        self.friction = float(friction)
         self.peg_mass = float(peg_mass)
-        self.success_reward = float(success_reward)
-        self.success_eps = float(success_eps)
-        self.orientation_weight = float(orientation_weight)
         self.workspace = float(workspace)
-        self.dr = DomainRandomization(domain_randomization, ft_noise, ft_bias, pose_noise, friction_jitter)
         self.ft_noise, self.ft_bias = self.dr.ft_noise, self.dr.ft_bias
         self.pose_noise, self.friction_jitter = self.dr.pose_noise, self.dr.friction_jitter
-        self.render_mode = render_mode
-        self.render_size = (int(render_size[0]), int(render_size[1]))
         self.camera_distance = float(camera_distance)
 
         # Task frame origin (the goal) in world coordinates.
         self.goal_world = (self.hole_xy[0], self.hole_xy[1], self.block_height - self.hole_depth)
-        top = self.hole_depth + self.init_height + 0.06
-        self.z_range = (-0.005, top)
-        self.obs_force = 10.0 * max(self.max_force, self.safety_force)
-        self.obs_torque = self.obs_force * self.peg_length
-        w, f, t = self.workspace, self.obs_force, self.obs_torque
-        low = np.array([-w, -w, self.z_range[0], -1, -1, -1, 0, -f, -f, -f, -t, -t, -t], dtype=np.float32)
-        high = np.array([w, w, self.z_range[1], 1, 1, 1, 1, f, f, f, t, t, t], dtype=np.float32)
-        self.observation_space = spaces.Box(low=low, high=high, dtype=np.float32)
-        self.action_space = spaces.Box(low=-1.0, high=1.0, shape=(6,), dtype=np.float32)
+        self.z_range = (-0.005, self.hole_depth + self.init_height + 0.06)
+        w = self.workspace
+        self._set_spaces(((-w, w), (-w, w), self.z_range), torque_arm=self.peg_length)
 
         self._cid = p.connect(p.DIRECT)
         self._robot = self._peg = self._constraint = -1
@@ -249,8 +204,6 @@ class PegInHoleEnv(TaskStep, gym.Env):
         self._link_to_peg: tuple[Any, Any] = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
         self._target_pos = [0.0, 0.0, 0.0]
         self._target_orn = (0.0, 0.0, 0.0, 1.0)
-        self._ft = [0.0] * 6
-        self._steps = 0
         self._build(0.0, self.friction)
 
     # ------------------------------------------------------------------ scene
@@ -502,16 +455,10 @@ class PegInHoleEnv(TaskStep, gym.Env):
                 normal += fn
         return [fx, fy, fz, tx, ty, tz], normal
 
-    def render(self):
-        if self.render_mode != "rgb_array":
-            return None
+    def _camera(self):
         g, d = self.goal_world, self.camera_distance
         eye = (g[0] + 0.55 * d, g[1] - 0.75 * d, g[2] + 0.6 * d)
-        return rgb_frame(self._cid, self.render_size, eye, (g[0] - 0.08 * d, g[1], g[2] + 0.3 * d))
-
-    def close(self) -> None:
-        self._cid = disconnect(getattr(self, "_cid", -1))
-        super().close()
+        return eye, (g[0] - 0.08 * d, g[1], g[2] + 0.3 * d)
 
     # ------------------------------------------------------------------ helpers for tests / scripted
     def peg_pose(self):
@@ -528,14 +475,3 @@ class PegInHoleEnv(TaskStep, gym.Env):
     def _distance(self, pos, orn) -> float:
         dp = math.sqrt(pos[0] ** 2 + pos[1] ** 2 + pos[2] ** 2)
         return dp + self.orientation_weight * _yaw_sym_distance(orn)
-
-    def _bounds(self) -> tuple:
-        w = self.workspace
-        return ((-w, w), (-w, w), self.z_range)
-
-    def _obs(self, pos, orn) -> np.ndarray:
-        pos, orn, ft = self.dr.observe(self.np_random, pos, orn, self._ft)
-        return observation(pos, orn, ft, self._bounds(), self.obs_force, self.obs_torque)
-
-    def _info(self, d: float, success: bool, contact_force: float, safety: bool) -> dict[str, Any]:
-        return step_info(d, success, contact_force, safety)

@@ -21,10 +21,10 @@ import zenoh
 from services.learner.service import LearnerService
 from services.pool.service import PoolService
 from services.replay.service import ReplayService
-from shared.bus import blocking_publisher, payload_bytes
+from shared.bus.session import blocking_publisher, payload_bytes
 from shared.config import RunConfig
-from shared.keys import Keys
-from shared.messages import (
+from shared.protocol.keys import Keys
+from shared.protocol.messages import (
     Ack,
     EpisodeRecord,
     EpisodeRequest,
@@ -38,11 +38,11 @@ from shared.messages import (
     WeightsRequest,
     decode_message,
 )
-from shared.messages import Stats as StatsMsg
+from shared.protocol.messages import Stats as StatsMsg
+from shared.protocol.transitions import pack_columns
+from shared.protocol.wire import encode_array
 from shared.spec import run_spec
-from shared.transitions import pack_columns
-from shared.wire import encode_array
-from tests.integration.conftest import (
+from tests.support.cluster import (
     client_session,
     make_episode,
     make_fragment,
@@ -51,9 +51,9 @@ from tests.integration.conftest import (
     query_one,
     running,
     stats,
-    wait_for,
     wait_stat,
 )
+from tests.support.waiting import wait_for
 
 pytestmark = pytest.mark.integration
 

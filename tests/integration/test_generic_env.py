@@ -11,7 +11,8 @@ from services.learner.service import LearnerService
 from services.pool.service import PoolService
 from services.replay.service import ReplayService
 from shared.spec import run_spec
-from tests.integration.conftest import client_session, running, wait_for
+from tests.support.cluster import client_session, running
+from tests.support.waiting import wait_for
 
 pytestmark = pytest.mark.integration
 

@@ -17,14 +17,15 @@ from services.actor.worker import ActorWorker
 from services.learner.service import LearnerService
 from services.pool.service import PoolService
 from services.replay.service import ReplayService
-from shared.bus import blocking_publisher
+from shared.bus.session import blocking_publisher
 from shared.config import INTEGRITY_STOP, RunConfig
-from shared.keys import Keys
-from shared.messages import ExperienceFragment
 from shared.nstep import nstep_episode
+from shared.protocol.keys import Keys
+from shared.protocol.messages import ExperienceFragment
+from shared.protocol.stamps import episode_stamps, sender_key
 from shared.spec import run_spec
-from shared.stamps import episode_stamps, sender_key
-from tests.integration.conftest import TEST_INCARNATION, make_episode, running, wait_for
+from tests.support.cluster import TEST_INCARNATION, make_episode, running
+from tests.support.waiting import wait_for
 
 pytestmark = pytest.mark.integration
 
@@ -50,7 +51,12 @@ def worker_threads(cfg: RunConfig, n: int) -> Iterator[list[ActorWorker]]:
 
 def _wait_learner(learner: LearnerService, budget_s: float) -> dict:
     summary = learner.run_dir / "summary.json"
-    wait_for(lambda: learner.finished is not None and summary.is_file(), budget_s, 0.2, "the learner to stop")
+    wait_for(
+        lambda: learner.finished is not None and summary.is_file(),
+        budget_s,
+        "the learner to stop",
+        interval=0.2,
+    )
     time.sleep(0.5)  # the summary is written by the learner's finish(); let it land
     return json.loads(summary.read_text())
 
@@ -108,7 +114,7 @@ def test_a_row_that_is_not_its_episodes_stops_the_run_naming_the_column(make_cfg
             episodes.put(ep.encode())
             return learner.finished is not None
 
-        wait_for(told, 60, 0.5, "the learner to stop")
+        wait_for(told, 60, "the learner to stop", interval=0.5)
         summary = _wait_learner(learner, 10)
         episodes.undeclare()
         inserts.undeclare()

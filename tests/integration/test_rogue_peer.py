@@ -6,10 +6,8 @@ and malformed stats, weights and episode replies are refused and counted, and th
 
 from __future__ import annotations
 
-import contextlib
-import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any
 
 import msgpack
@@ -17,55 +15,26 @@ import numpy as np
 import pytest
 import zenoh
 
-from services.actor.worker import ActorWorker
 from services.learner.service import LearnerService
 from services.pool.service import PoolService
 from services.replay.service import ReplayService
-from shared.bus import AckedSender, LiveSet
+from shared.bus.delivery import AckedSender
+from shared.bus.liveness import LiveSet
 from shared.config import RunConfig
-from shared.keys import Keys
-from shared.messages import Ack, ExperienceFragment, Stats, Weights
 from shared.nets import Actor, actor_state_to_bytes_dict
+from shared.protocol.keys import Keys
+from shared.protocol.messages import Ack, ExperienceFragment, Stats, Weights
+from shared.protocol.wire import WIRE_VERSION
 from shared.spec import run_spec
-from shared.wire import WIRE_VERSION
-from tests.factories import episode_record
-from tests.integration.conftest import (
-    alive,
-    client_session,
-    fragment_columns,
-    running,
-    stats,
-    wait_for,
-    wait_stat,
-)
+from tests.support.cluster import client_session, fragment_columns, running, stats, wait_stat
+from tests.support.factories import episode_record
+from tests.support.waiting import wait_for
+from tests.support.workers import worker_thread
 
 pytestmark = pytest.mark.integration
+
+
 FAKE_INCARNATION = "0000000000000bad"  # a made-up learner incarnation
-
-
-@contextlib.contextmanager
-def worker_thread(cfg: RunConfig, index: int = 0) -> Iterator[tuple[ActorWorker, list[BaseException]]]:
-    """An actor worker (env loop, sender, weights sync) in a thread; stopped and joined on exit."""
-    worker = ActorWorker(cfg, "0", index)
-    stop, errors = threading.Event(), []
-
-    def _run() -> None:
-        try:
-            worker.run(stop)
-        except BaseException as e:  # the test asserts there is none
-            errors.append(e)
-
-    th = threading.Thread(target=_run, name=f"worker-{index}", daemon=True)
-    th.start()
-    try:
-        with client_session(cfg) as session:  # its token comes after its stats queryable
-            wait_for(lambda: errors or alive(session, Keys(cfg.run_id), "worker", worker.sender_id), 20.0)
-        assert not errors, errors
-        yield worker, errors
-    finally:
-        stop.set()
-        th.join(timeout=15)
-        assert not th.is_alive(), "the worker did not stop"
 
 
 def _rogue_queryable(session: zenoh.Session, key: str, payloads: list[bytes]) -> tuple[Any, list[int]]:
@@ -133,7 +102,7 @@ def test_bad_stats_replies_are_refused_and_the_learner_trains_on(make_cfg: Calla
     """A peer answering the learner's stats queries on a shard's and the pool's keys with garbage, another
     kind, bad fields, an instance that is no shard, a shard's stats on another's key and a huge count: each
     reply that reaches the learner is refused (`rejected.stats_reply`; which of a query's replies on one
-    key reach it is up to Zenoh's consolidation, and tests/unit/test_untrusted_input.py has each form),
+    key reach it is up to Zenoh's consolidation, and tests/unit/shared/test_untrusted_input.py has each form),
     and the learner's view of replay sizes stays what the real shards said, so it trains on."""
     cfg = make_cfg("learner.learning_starts=200", "learner.train_batch_size=32")
     spec, keys = run_spec(cfg), Keys(cfg.run_id)
@@ -279,7 +248,7 @@ def test_der_status_lists_only_what_der_declares_and_survives_bad_stats(
 ) -> None:
     """`der status` ignores (and notes) liveliness keys der never declares, and shows a bad stats reply as
     such instead of failing."""
-    from shared.cli import main as der_main
+    from der.cli import main as der_main
 
     cfg = make_cfg()
     spec, keys = run_spec(cfg), Keys(cfg.run_id)

@@ -22,14 +22,14 @@ import zenoh
 from services.learner.service import LearnerService
 from services.pool.service import PoolService
 from services.replay.service import ReplayService
-from shared import certs
-from shared.bus import open_session, zenoh_config
+from shared.bus.session import open_session, zenoh_config
 from shared.config import BusConfig, RunConfig, SecurityConfig
-from shared.keys import Keys
-from shared.messages import Done, PriorityUpdate, SampleBatch, SampleRequest, Weights, WeightsRequest
-from shared.security import PROVENANCE_ACTOR, SecurityError, secure_endpoint
+from shared.protocol.keys import Keys
+from shared.protocol.messages import Done, PriorityUpdate, SampleBatch, SampleRequest, Weights, WeightsRequest
+from shared.security import certs
+from shared.security.session import PROVENANCE_ACTOR, SecurityError, secure_endpoint
 from shared.spec import run_spec
-from tests.integration.conftest import (
+from tests.support.cluster import (
     client_session,
     make_episode,
     make_fragment,
@@ -37,12 +37,12 @@ from tests.integration.conftest import (
     query_one,
     running,
     stats,
-    wait_for,
     wait_stat,
 )
+from tests.support.paths import REPO
+from tests.support.waiting import wait_for
 
 pytestmark = pytest.mark.integration
-REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")

@@ -20,14 +20,15 @@ from services.learner.service import LearnerService
 from services.pool.service import MEMBER_GRACE_S as POOL_GRACE_S
 from services.pool.service import PoolService
 from services.replay.service import ReplayService
-from shared.bus import AckedSender, blocking_publisher
+from shared.bus.delivery import AckedSender
+from shared.bus.session import blocking_publisher
 from shared.config import RunConfig
-from shared.keys import Keys
-from shared.messages import Weights
 from shared.nets import Actor, actor_state_to_bytes_dict
+from shared.protocol.keys import Keys
+from shared.protocol.messages import Weights
 from shared.spec import run_spec
-from tests.integration.conftest import client_session, make_episode, make_metrics, running, stats, wait_stat
-from tests.integration.test_rogue_peer import worker_thread
+from tests.support.cluster import client_session, make_episode, make_metrics, running, stats, wait_stat
+from tests.support.workers import worker_thread
 
 pytestmark = pytest.mark.integration
 

@@ -20,13 +20,15 @@ import zenoh
 from services.learner.service import LearnerService
 from services.pool.service import PoolService
 from services.replay.service import ReplayService
-from shared.bus import AckedSender, LiveSet, blocking_publisher, payload_bytes
+from shared.bus.delivery import AckedSender
+from shared.bus.liveness import LiveSet
+from shared.bus.session import blocking_publisher, payload_bytes
 from shared.config import RunConfig
-from shared.keys import Keys
-from shared.messages import Ack, PriorityUpdate, RunSpec, SampleBatch, SampleRequest, decode_message
+from shared.protocol.keys import Keys
+from shared.protocol.messages import Ack, PriorityUpdate, RunSpec, SampleBatch, SampleRequest, decode_message
+from shared.protocol.transitions import PackedColumns
 from shared.spec import run_spec
-from shared.transitions import PackedColumns
-from tests.integration.conftest import (
+from tests.support.cluster import (
     TEST_INCARNATION,
     alive,
     client_session,
@@ -35,9 +37,9 @@ from tests.integration.conftest import (
     query_one,
     running,
     stats,
-    wait_for,
     wait_stat,
 )
+from tests.support.waiting import wait_for
 
 pytestmark = pytest.mark.integration
 

@@ -8,7 +8,9 @@ import subprocess
 
 import pytest
 
-from tests.system.conftest import REPO, free_port, script, start, wait_for
+from tests.support.paths import REPO
+from tests.support.processes import script, start
+from tests.support.waiting import free_port, wait_for
 
 pytestmark = pytest.mark.system
 

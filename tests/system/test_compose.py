@@ -12,7 +12,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from tests.system.conftest import REPO, script
+from tests.support.paths import REPO
+from tests.support.processes import script
 
 pytestmark = pytest.mark.system
 

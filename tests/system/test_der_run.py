@@ -11,8 +11,10 @@ import subprocess
 import pytest
 import yaml
 
-from shared.provenance import code_provenance, read_code
-from tests.system.conftest import REPO, free_port, script, start, wait_for
+from der.run.provenance import code_provenance, read_code
+from tests.support.paths import REPO
+from tests.support.processes import script, start
+from tests.support.waiting import free_port, wait_for
 
 pytestmark = pytest.mark.system
 

@@ -21,11 +21,21 @@ from typing import Any
 import numpy as np
 import pytest
 
-from shared.bus import Dedup, payload_bytes
+from shared.bus.delivery import Dedup
+from shared.bus.session import payload_bytes
 from shared.config import load_config
-from shared.messages import Ack, CheckpointInfo, CheckpointRequest, Stats, StatsRequest, decode_message
-from shared.persist import StateDir, read_checkpoint
-from tests.system.conftest import REPO, free_port, script, start, terminate, wait_for
+from shared.protocol.messages import (
+    Ack,
+    CheckpointInfo,
+    CheckpointRequest,
+    Stats,
+    StatsRequest,
+    decode_message,
+)
+from shared.service.persist import StateDir, read_checkpoint
+from tests.support.paths import REPO
+from tests.support.processes import script, start, terminate
+from tests.support.waiting import free_port, wait_for
 
 pytestmark = pytest.mark.system
 
@@ -120,8 +130,8 @@ class Client:
     """A Zenoh session of the test: stats and checkpoint queries, and a record of every ack sent."""
 
     def __init__(self, cfg: Any):
-        from shared.bus import open_session
-        from shared.keys import Keys
+        from shared.bus.session import open_session
+        from shared.protocol.keys import Keys
 
         self.keys = Keys(cfg.run_id)
         self.session = open_session(cfg.bus)

@@ -12,7 +12,9 @@ from pathlib import Path
 
 import pytest
 
-from tests.system.conftest import REPO, script, start, wait_for
+from tests.support.paths import REPO
+from tests.support.processes import script, start
+from tests.support.waiting import wait_for
 
 pytestmark = pytest.mark.system
 

@@ -10,9 +10,11 @@ import subprocess
 import numpy as np
 import pytest
 
-from shared.cli import main
-from shared.demos import load
-from tests.system.conftest import REPO, free_port, script
+from der.cli import main
+from shared.demos.files import load
+from tests.support.paths import REPO
+from tests.support.processes import script
+from tests.support.waiting import free_port
 
 pytestmark = pytest.mark.system
 

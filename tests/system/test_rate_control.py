@@ -9,7 +9,9 @@ import subprocess
 
 import pytest
 
-from tests.system.conftest import REPO, free_port, script
+from tests.support.paths import REPO
+from tests.support.processes import script
+from tests.support.waiting import free_port
 
 pytestmark = pytest.mark.system
 

@@ -18,7 +18,9 @@ from pathlib import Path
 
 import pytest
 
-from tests.system.conftest import REPO, free_port, script, terminate, wait_for
+from tests.support.paths import REPO
+from tests.support.processes import script, terminate
+from tests.support.waiting import free_port, wait_for
 
 pytestmark = pytest.mark.system
 

@@ -16,13 +16,15 @@ from typing import Any
 import pytest
 import zenoh
 
-from shared import certs
-from shared.bus import blocking_publisher, open_session, zenoh_config
+from shared.bus.session import blocking_publisher, open_session, zenoh_config
 from shared.config import BusConfig, load_config
-from shared.keys import Keys
-from shared.messages import Done
-from tests.system.conftest import REPO, free_port, script, start, terminate
-from tests.system.test_rogue_peer_run import TARGET, _answer, _attack_until_it_ends, _bad_replies
+from shared.protocol.keys import Keys
+from shared.protocol.messages import Done
+from shared.security import certs
+from tests.support.paths import REPO
+from tests.support.processes import script, start, terminate
+from tests.support.rogue_peer import TARGET, _answer, _attack_until_it_ends, _bad_replies
+from tests.support.waiting import free_port
 
 pytestmark = pytest.mark.system
 

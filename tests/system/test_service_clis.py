@@ -10,7 +10,9 @@ import json
 
 import pytest
 
-from tests.system.conftest import REPO, free_port, script, start, terminate, wait_for
+from tests.support.paths import REPO
+from tests.support.processes import script, start, terminate
+from tests.support.waiting import free_port, wait_for
 
 pytestmark = pytest.mark.system
 

@@ -14,11 +14,14 @@ from pathlib import Path
 
 import pytest
 
-from shared.bus import LiveSet, open_session
-from shared.cli import Launcher, StartFailure
+from der.run.launcher import Launcher, StartFailure
+from shared.bus.liveness import LiveSet
+from shared.bus.session import open_session
 from shared.config import load_config
-from shared.keys import Keys
-from tests.system.conftest import REPO, free_port, script, wait_for
+from shared.protocol.keys import Keys
+from tests.support.paths import REPO
+from tests.support.processes import script
+from tests.support.waiting import free_port, wait_for
 
 pytestmark = pytest.mark.system
 

@@ -1,0 +1,45 @@
+"""Helpers of the whole-run tests: service processes from their CLIs, stopped within a deadline."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from tests.support.paths import REPO
+
+
+def start(args: list[str], log: Path) -> subprocess.Popen:
+    """Start a command with its output in `log`, from the repo root, no stdin."""
+    f = open(log, "wb")  # noqa: SIM115 - the child owns it
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    p = subprocess.Popen(
+        args, cwd=REPO, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env
+    )
+    f.close()
+    return p
+
+
+def script(name: str) -> str:
+    """A console script of this environment (der, der-replay, ...)."""
+    path = Path(sys.executable).parent / name
+    assert path.exists(), f"console script {name} is not installed next to {sys.executable}"
+    return str(path)
+
+
+def terminate(p: subprocess.Popen, within_s: float = 5.0) -> tuple[int, float]:
+    """SIGTERM and wait; returns (exit code, seconds taken). Kills it if it overruns (and says so)."""
+    if p.poll() is not None:
+        return p.returncode, 0.0
+    t0 = time.monotonic()
+    p.send_signal(signal.SIGTERM)
+    try:
+        code = p.wait(timeout=within_s + 5)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.wait()
+        return -9, time.monotonic() - t0
+    return code, time.monotonic() - t0
