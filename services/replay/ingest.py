@@ -4,13 +4,13 @@
 body's dicts and a bytes copy of the rows, then ~20 checks and two numpy views), and its numpy calls release
 the GIL, which the Zenoh callback thread then takes while the shard waits. In `bench/bench_wire.py` a
 shard's main thread spent 28-40 us per fragment with it, and 15-25 us with this path
-(docs/benchmarks.md, eighth pass). Here a burst's payloads are joined into one buffer and a
-compiled parser reads each against the exact bytes `ExperienceFragment.encode_rows` writes (msgpack
-with the keys in field order; any int width msgpack allows), checks every field as the model does
-(ids of their patterns, ints in range, the run's row layout, 1..max_fragment_rows rows, all finite,
-actions, done and discount in range) and
-gives the offsets of its rows in the buffer, which the shard then copies into its ring in one more
-compiled pass (ReplayShard.add_from_buffer).
+(docs/benchmarks.md, the data plane; docs/benchmarks-history.md, eighth pass). Here a burst's
+payloads are joined into one buffer and a compiled parser reads each against the exact bytes
+`ExperienceFragment.encode_rows` writes (the layout both take from shared/protocol/fragment_layout.py;
+any int width msgpack allows), checks every field as the model does (ids of their patterns, ints in
+range, the run's row layout, 1..max_fragment_rows rows, all finite, actions, done and discount in
+range) and gives the offsets of its rows in the buffer, which the shard then copies into its ring in one
+more compiled pass (ReplayShard.add_from_buffer).
 
 A payload that does not have that form is not judged here: the caller hands it to `decode_fragment`,
 which accepts what `decode_message` accepts and raises the WireError naming the field otherwise. So
@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from services.replay.compiled import jit
+from shared.protocol import fragment_layout as layout
 from shared.protocol.messages import RunSpec
 from shared.protocol.transitions import row_width
 from shared.protocol.wire import WIRE_VERSION
@@ -33,21 +34,22 @@ _FIELDS = 8
 PLAIN = 1  # OK: the payload is a plain, valid fragment; 0: not judged here (use decode_fragment)
 
 
-def _key(s: str) -> np.ndarray:
-    """A map key's msgpack bytes (a fixstr: every key here is shorter than 32 bytes)."""
-    b = s.encode()
-    return np.frombuffer(bytes([0xA0 | len(b)]) + b, np.uint8)
+def _key(name: str) -> np.ndarray:
+    """A map key's msgpack bytes (shared/protocol/fragment_layout.py) as the parser matches them."""
+    return np.frombuffer(layout.KEY[name], np.uint8)
 
 
 # The template, in the order encode_rows writes it: an envelope {v, k, b}, then the body's fields.
 _K_V, _K_K, _K_B = _key("v"), _key("k"), _key("b")
-_KIND = _key("experience")  # the kind's value is a fixstr too
+_KIND = np.frombuffer(layout.KIND_BYTES, np.uint8)
 _K_SENDER, _K_INC, _K_SEQ = _key("sender"), _key("incarnation"), _key("seq")
 _K_WORKER, _K_PV, _K_COLUMNS = _key("worker"), _key("policy_version"), _key("columns")
 _K_OBS, _K_DTYPE, _K_SHAPE, _K_DATA = _key("obs_dim"), _key("dtype"), _key("shape"), _key("data")
-_FLOAT32 = _key("float32")
+_FLOAT32 = np.frombuffer(layout.DTYPE_BYTES, np.uint8)
 _TEMPLATE = (_K_V, _K_K, _K_B, _KIND, _K_SENDER, _K_INC, _K_SEQ, _K_WORKER, _K_PV, _K_COLUMNS,
              _K_OBS, _K_DTYPE, _K_SHAPE, _K_DATA, _FLOAT32)  # fmt: skip
+_ENVELOPE_MAP, _BODY_MAP = layout.ENVELOPE_MAP, layout.BODY_MAP
+_COLUMNS_MAP, _SHAPE_ARRAY = layout.COLUMNS_MAP, layout.SHAPE_ARRAY
 
 
 @jit
@@ -187,7 +189,7 @@ def _parse_one(buf, pos, end, version, obs_dim, width, max_rows, t, out):  # pra
     """Fill out (one row) for the payload buf[pos:end]; out[OK] stays 0 unless all of it is plain."""
     k_v, k_k, k_b, kind, k_sender, k_inc, k_seq, k_worker, k_pv, k_columns = t[:10]
     k_obs, k_dtype, k_shape, k_data, f32 = t[10:]
-    if pos >= end or buf[pos] != 0x83:  # the envelope: a map of 3
+    if pos >= end or buf[pos] != _ENVELOPE_MAP:  # the envelope: {v, k, b}
         return
     p = _match(buf, pos + 1, end, k_v)
     v, p = _int(buf, p, end, 0)
@@ -195,7 +197,7 @@ def _parse_one(buf, pos, end, version, obs_dim, width, max_rows, t, out):  # pra
         return
     p = _match(buf, _match(buf, p, end, k_k), end, kind)
     p = _match(buf, p, end, k_b)
-    if p < 0 or p >= end or buf[p] != 0x86:  # the body: a map of the 6 fields
+    if p < 0 or p >= end or buf[p] != _BODY_MAP:  # the body: a map of its fields
         return
     p = _match(buf, p + 1, end, k_sender)
     s0, sn = _str(buf, p, end)
@@ -209,14 +211,14 @@ def _parse_one(buf, pos, end, version, obs_dim, width, max_rows, t, out):  # pra
     _, p = _int(buf, _match(buf, p, end, k_worker), end, 0)
     _, p = _int(buf, _match(buf, p, end, k_pv), end, -1)
     p = _match(buf, p, end, k_columns)
-    if p < 0 or p >= end or buf[p] != 0x84:  # columns: {obs_dim, dtype, shape, data}
+    if p < 0 or p >= end or buf[p] != _COLUMNS_MAP:  # columns: {obs_dim, dtype, shape, data}
         return
     od, p = _int(buf, _match(buf, p + 1, end, k_obs), end, 0)
     if p < 0 or od != obs_dim:
         return
     p = _match(buf, _match(buf, p, end, k_dtype), end, f32)
     p = _match(buf, p, end, k_shape)
-    if p < 0 or p >= end or buf[p] != 0x92:  # shape: [rows, width]
+    if p < 0 or p >= end or buf[p] != _SHAPE_ARRAY:  # shape: [rows, width]
         return
     rows, p = _int(buf, p + 1, end, 1)
     w, p = _int(buf, p, end, 0)

@@ -16,6 +16,7 @@ from typing import Annotated, Any, ClassVar
 import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictInt, ValidationError, ValidationInfo
 
+from shared.protocol import fragment_layout as layout
 from shared.protocol.stamps import NO_STAMP, STAMP_WIDTH
 from shared.protocol.transitions import COLUMNS, PackedColumns, column_shapes, pack_columns, row_width
 from shared.protocol.wire import (
@@ -351,7 +352,7 @@ def peek_sender(payload: bytes) -> tuple[str | None, str | None, int]:
 class ExperienceFragment(Message):
     """A fragment of n-step transitions from one actor worker (raw, unnormalised observations)."""
 
-    KIND: ClassVar[str] = "experience"
+    KIND: ClassVar[str] = layout.KIND
     sender: str = Field(pattern=SENDER_PATTERN)
     incarnation: str = Field(pattern=INCARNATION_PATTERN)
     seq: StrictInt = Field(ge=0, lt=2**63)
@@ -368,9 +369,7 @@ class ExperienceFragment(Message):
         if self.stamps is not None:
             _check_stamps(self.stamps, "experience.stamps", rows)
 
-    _KEYS: ClassVar[frozenset[str]] = frozenset(
-        ("sender", "incarnation", "seq", "worker", "policy_version", "columns")
-    )
+    _KEYS: ClassVar[frozenset[str]] = frozenset(layout.BODY_KEYS)
 
     @classmethod
     def _plain_header(cls, body: dict[str, Any]) -> bool:
@@ -419,19 +418,21 @@ class ExperienceFragment(Message):
         ))  # fmt: skip
 
 
-_K_WORKER, _K_PV = mp_str("worker"), mp_str("policy_version")
-_K_COLUMNS = mp_str("columns") + b"\x84" + mp_str("obs_dim")  # columns: a map of 4, obs_dim first
-_K_DTYPE_SHAPE = mp_str("dtype") + mp_str("float32") + mp_str("shape") + b"\x92"  # shape: an array of 2
-_K_DATA = mp_str("data")
+# The fragment's bytes after its seq, in fragment_layout's order.
+_K_WORKER, _K_PV = layout.KEY["worker"], layout.KEY["policy_version"]
+_K_COLUMNS = layout.KEY["columns"] + bytes([layout.COLUMNS_MAP]) + layout.KEY["obs_dim"]  # obs_dim first
+_K_DTYPE_SHAPE = layout.KEY["dtype"] + layout.DTYPE_BYTES + layout.KEY["shape"] + bytes([layout.SHAPE_ARRAY])
+_K_DATA = layout.KEY["data"]
 
 
 @functools.lru_cache(maxsize=4096)
 def _fragment_head(sender: str, incarnation: str) -> bytes:
-    """An ExperienceFragment's bytes up to its seq: the envelope {v, k, b: a map of 6}, the ids."""
+    """An ExperienceFragment's bytes up to its seq: the envelope {v, k, b: the body's map}, the ids."""
+    k = layout.KEY
     return (
-        b"\x83" + mp_str("v") + mp_int(WIRE_VERSION) + mp_str("k") + mp_str(ExperienceFragment.KIND)
-        + mp_str("b") + b"\x86" + mp_str("sender") + mp_str(sender) + mp_str("incarnation")
-        + mp_str(incarnation) + mp_str("seq")
+        bytes([layout.ENVELOPE_MAP]) + k["v"] + mp_int(WIRE_VERSION) + k["k"] + layout.KIND_BYTES + k["b"]
+        + bytes([layout.BODY_MAP]) + k["sender"] + mp_str(sender) + k["incarnation"] + mp_str(incarnation)
+        + k["seq"]
     )  # fmt: skip
 
 
