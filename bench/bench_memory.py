@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -35,6 +34,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+
+from timing import free_port  # noqa: E402
 
 from services.replay.buffer import ReplayShard  # noqa: E402
 from shared.bus.delivery import AckedSender  # noqa: E402
@@ -49,12 +50,6 @@ OBS, ACT, FRAG = 13, 6, 50
 RAW_BYTES = 4 * (OBS + ACT + 1 + OBS + 1 + 1)  # 140
 MIB = 1024 * 1024
 CONFIG = ROOT / "configs" / "point-insertion.yaml"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def memory(pid: int) -> dict[str, int]:

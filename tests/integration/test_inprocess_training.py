@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import csv
 import json
-import socket
 import threading
 
 import pytest
@@ -21,16 +20,11 @@ from services.pool.service import PoolService
 from services.replay.service import ReplayService
 from shared.config import load_config
 from shared.spec import run_spec
+from tests.support.waiting import free_port
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
 BUDGET_S = 290.0
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.mark.parametrize("algorithm", ["ddpg", "td3", "sac"])
@@ -42,7 +36,7 @@ def test_inprocess_training_reaches_success_with_der(tmp_path, algorithm):
             # Refresh each second once the pool has an episode: a run that reached 0.5 within 20 s, one
             # pool episode in, ended before every shard had inserted another 1,000 transitions.
             "der.refresh_interval_s=1.0",
-            f"bus.hub=tcp/127.0.0.1:{_free_port()}",
+            f"bus.hub=tcp/127.0.0.1:{free_port()}",
             f"out_dir={tmp_path}",
             "run_id=inproc",
             "stop.success_rate=0.5",
