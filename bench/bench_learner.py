@@ -26,7 +26,7 @@ learner_service256_2shard_inlearner: the same learner process against itself wit
 (BareDDPG.step, |TD| from it going back as priorities) in place of DDPG.update, switched by a signal, a
 window of each per round (which comes first alternates): the same core, feeder, shards, slots and loop,
 so the ratio is what the service costs beyond the step. The bare step runs as slowly inside the
-learner as DDPG.update does there (docs/benchmarks.md, seventh pass): the gap to the bare rounds above
+learner as DDPG.update does there (docs/benchmarks.md, the learner): the gap to the bare rounds above
 is in the conditions of the learner's CPU while the data plane runs beside it (on this VM a bare loop
 slowed by 10% when the whole flow ran on the other CPU), not in the learner's code.
 Comment lines (#) give every round, the CPU each process used (from /proc) and the profile.
