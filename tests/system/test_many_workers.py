@@ -1,5 +1,5 @@
 """Many workers learn (issue 33): `der run` of the embedded default with the paper's 30 workers, paced to
-the same 300 env steps/s in all as its 2 workers, reaches 0.5 success within 48,000 env steps (2-worker
+the same 300 env steps/s in all as its 2 workers, reaches 0.5 success within 72,000 env steps (2-worker
 runs need 15,000-30,000 for 0.8) and its critic's mean Q never leaves the range the rewards allow.
 
 Before the fix the random warm-up and the weights' lag were counted per worker: 30 workers took 30,000
@@ -21,7 +21,11 @@ from tests.support.waiting import free_port
 pytestmark = [pytest.mark.system, pytest.mark.slow]
 
 WORKERS, RATE = 30, 10  # x 10 steps/s = the default's 2 x 150
-BUDGET_ENV_STEPS = 48_000  # 30 workers reached 0.5 at 30,000-39,000 in four runs after the fix
+# 30 workers reached 0.5 at 30,000-39,000 in four runs after the fix, and in one of three runs on
+# 2026-12-23 not yet at 48,041 (0.47; its first success at 42,216): 30 processes on 2 cores do not run
+# alike twice. The run stops at 0.5, so only such a run takes longer. The broken runs never found a
+# success by 36,000-43,000 and their critic left its range, which the q_range check below catches.
+BUDGET_ENV_STEPS = 72_000
 
 
 def test_thirty_workers_learn_and_their_critic_stays_in_range(tmp_path):
