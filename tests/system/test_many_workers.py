@@ -21,10 +21,10 @@ from tests.support.waiting import free_port
 pytestmark = [pytest.mark.system, pytest.mark.slow]
 
 WORKERS, RATE = 30, 10  # x 10 steps/s = the default's 2 x 150
-# 30 workers reached 0.5 at 30,000-39,000 in four runs after the fix, and in one of three runs on
-# 2026-12-23 not yet at 48,041 (0.47; its first success at 42,216): 30 processes on 2 cores do not run
-# alike twice. The run stops at 0.5, so only such a run takes longer. The broken runs never found a
-# success by 36,000-43,000 and their critic left its range, which the q_range check below catches.
+# 30 workers reached 0.5 at 30,000-39,000 in four runs after the fix; of four runs on 2026-12-23, one
+# had 0.47 at 48,041 (its first success at 42,216) and one reached 0.5 at 52,913: 30 processes on 2
+# cores do not run alike twice. The run stops at 0.5, so only such a run takes longer. The broken runs
+# never found a success by 36,000-43,000 and their critic left its range (the q_range check below).
 BUDGET_ENV_STEPS = 72_000
 
 
