@@ -9,6 +9,7 @@ scene, its reset and step physics, its distance to the goal and its camera.
 
 from __future__ import annotations
 
+import abc
 import math
 from typing import Any
 
@@ -27,7 +28,7 @@ from shared.envs.bullet import (
 from shared.envs.randomization import DomainRandomization
 
 
-class BulletTask(gym.Env):
+class BulletTask(gym.Env, abc.ABC):
     """Base of the PyBullet tasks. A subclass calls `_setup_task` then `_set_spaces` in its __init__, and
     defines `_distance(pos, orn)` and `_camera()`; its step ends with `_finish_step`."""
 
@@ -109,12 +110,13 @@ class BulletTask(gym.Env):
         self.action_space = spaces.Box(low=-1.0, high=1.0, shape=(6,), dtype=np.float32)
 
     # ------------------------------------------------------------------ what a task defines
+    @abc.abstractmethod
     def _distance(self, pos, orn) -> float:
-        raise NotImplementedError
+        """The distance to the goal that the reward and success use (position plus weighted angle)."""
 
+    @abc.abstractmethod
     def _camera(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
         """(eye, target) of the rendering camera, world frame."""
-        raise NotImplementedError
 
     # ------------------------------------------------------------------ shared
     def _bounds(self) -> tuple:
