@@ -53,6 +53,7 @@ from timing import (
 from shared.bus.delivery import AckedSender
 from shared.bus.session import blocking_publisher, open_session, payload_bytes
 from shared.config import ActorConfig, RunConfig, load_config
+from shared.protocol.fast_codecs import decode_sample_reply, encode_fragment
 from shared.protocol.keys import Keys
 from shared.protocol.messages import (
     Ack,
@@ -62,7 +63,6 @@ from shared.protocol.messages import (
     SampleBatch,
     SampleRequest,
     decode_message,
-    decode_sample_reply,
 )
 from shared.protocol.transitions import pack_columns, random_columns
 
@@ -248,7 +248,7 @@ class OursInsert:
             s.wait_capacity(self.stop)
             seq = s.next_seq()
             # as the workers encode them (the same bytes as ExperienceFragment(...).encode())
-            payload = ExperienceFragment.encode_rows(s.sender_id, s.incarnation, seq, 0, 0, self.cols)
+            payload = encode_fragment(s.sender_id, s.incarnation, seq, 0, 0, self.cols)
             s.send(seq, payload, self.key)
             s.poll()
         if not s.flush(60.0):

@@ -40,6 +40,7 @@ from shared.envs.success import SuccessRule
 from shared.nets import actor_tensors, make_policy
 from shared.normalize import ObsStatsAccumulator, RunningMeanStd
 from shared.nstep import NStepAccumulator
+from shared.protocol.fast_codecs import encode_fragment
 from shared.protocol.keys import Keys
 from shared.protocol.messages import (
     EpisodeMetrics,
@@ -235,7 +236,7 @@ class ActorWorker:
 
     def _encode_fragment(self, seq: int, cols: dict[str, np.ndarray], stamps: np.ndarray | None) -> bytes:
         if stamps is None:
-            return ExperienceFragment.encode_rows(
+            return encode_fragment(
                 self.sender_id, self.sender.incarnation, seq, self.worker_index, self.version, cols
             )
         return ExperienceFragment(

@@ -232,7 +232,7 @@ class ReplayShard:
     def add_rows(self, blocks: list[np.ndarray], stamps: list[np.ndarray | None] | None = None) -> None:
         """`add` of several packed-row blocks in order (a shard's burst of fragments), as one write: one
         copy into the ring (two at its wrap), one priority fill. Each block is (rows, row width) float32,
-        finite: a validated fragment's rows (shared.protocol.messages.decode_fragment), not checked again.
+        finite: a validated fragment's rows (shared.protocol.fast_codecs.decode_fragment), not checked again.
         `stamps`: per block its stamps or None (kept by a stamped shard)."""
         if not blocks:
             return

@@ -1,12 +1,12 @@
 """A shard's insert path for a burst of ExperienceFragments: one compiled pass reads them all.
 
-`shared.protocol.messages.decode_fragment` costs a shard ~6 us of Python per fragment (msgpack builds the
+`shared.protocol.fast_codecs.decode_fragment` costs a shard ~6 us of Python per fragment (msgpack builds the
 body's dicts and a bytes copy of the rows, then ~20 checks and two numpy views), and its numpy calls release
 the GIL, which the Zenoh callback thread then takes while the shard waits. In `bench/bench_wire.py` a
 shard's main thread spent 28-40 us per fragment with it, and 15-25 us with this path
 (docs/benchmarks.md, the data plane; docs/benchmarks-history.md, eighth pass). Here a burst's
 payloads are joined into one buffer and a compiled parser reads each against the exact bytes
-`ExperienceFragment.encode_rows` writes (the layout both take from shared/protocol/fragment_layout.py;
+`encode_fragment` writes (the layout both take from shared/protocol/fragment_layout.py;
 any int width msgpack allows), checks every field as the model does (ids of their patterns, ints in
 range, the run's row layout, 1..max_fragment_rows rows, all finite, actions, done and discount in
 range) and gives the offsets of its rows in the buffer, which the shard then copies into its ring in one
@@ -24,6 +24,7 @@ import numpy as np
 
 from services.replay.compiled import jit
 from shared.protocol import fragment_layout as layout
+from shared.protocol.fast_codecs import encode_fragment
 from shared.protocol.messages import RunSpec
 from shared.protocol.transitions import row_width
 from shared.protocol.wire import WIRE_VERSION
@@ -81,7 +82,7 @@ def _uint(buf, pos, end, nbytes):  # pragma: no cover - compiled
 @jit
 def _int(buf, pos, end, lo):  # pragma: no cover - compiled
     """A msgpack int at pos, any width: (value, next pos), or (0, -1) when it is no int, below lo or
-    >= 2**63 (what _plain_int refuses)."""
+    >= 2**63 (what shared.protocol.fields.plain_int refuses)."""
     if pos < 0 or pos >= end:
         return 0, -1
     t = np.int64(buf[pos])
@@ -135,7 +136,7 @@ def _str(buf, pos, end):  # pragma: no cover - compiled
 
 @jit
 def _sender_ok(buf, start, n):  # pragma: no cover - compiled
-    """[A-Za-z0-9_.-]{1,200}, as shared.protocol.messages._SENDER."""
+    """[A-Za-z0-9_.-]{1,200}, as shared.protocol.fields.SENDER_RE."""
     if n < 1 or n > 200:
         return False
     for i in range(n):
@@ -293,9 +294,8 @@ class FragmentParser:
 
 def warm_up_parser() -> None:
     """Compile (or load from numba's cache) the parser, so a shard's first burst is not slow."""
-    from shared.protocol.messages import ExperienceFragment
     from shared.protocol.transitions import empty_columns
 
     spec = RunSpec(1, 1, max_fragment_rows=2)
-    payload = ExperienceFragment.encode_rows("w", "0" * 16, 1, 0, 0, empty_columns(1, 1, 2))
+    payload = encode_fragment("w", "0" * 16, 1, 0, 0, empty_columns(1, 1, 2))
     FragmentParser(spec, len(payload)).parse([payload])

@@ -18,6 +18,7 @@ from shared.bus.inbox import reply_handler
 from shared.bus.session import payload_bytes
 from shared.config import RunConfig
 from shared.nstep import nstep_episode
+from shared.protocol.fast_codecs import decode_fragment
 from shared.protocol.messages import (
     Empty,
     EpisodeRecord,
@@ -28,7 +29,6 @@ from shared.protocol.messages import (
     RunSpec,
     SampleBatch,
     SampleRequest,
-    decode_fragment,
 )
 from shared.protocol.wire import WireError
 from shared.service.durable import Durability, DurableService

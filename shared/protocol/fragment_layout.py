@@ -1,6 +1,6 @@
 """The bytes of an ExperienceFragment on the wire, defined once.
 
-The workers' writer (`ExperienceFragment.encode_rows` in messages.py) and the shard's compiled reader
+The workers' writer (`encode_fragment` in messages.py) and the shard's compiled reader
 (services/replay/ingest.py) both build from what is here, so the layout cannot drift between them.
 It is msgpack, with the keys in this order:
 

@@ -9,248 +9,40 @@ from __future__ import annotations
 
 import functools
 import math
-import re
-from dataclasses import dataclass
-from typing import Annotated, Any, ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictInt, ValidationError, ValidationInfo
+from pydantic import BaseModel, ConfigDict, Field, StrictInt, ValidationError
 
 from shared.protocol import fragment_layout as layout
-from shared.protocol.stamps import NO_STAMP, STAMP_WIDTH
-from shared.protocol.transitions import COLUMNS, PackedColumns, column_shapes, pack_columns, row_width
+from shared.protocol.fields import (
+    INCARNATION_PATTERN,
+    INCARNATION_RE,
+    SENDER_PATTERN,
+    SENDER_RE,
+    Array,
+    Columns,
+    Packed,
+    RunSpec,
+    check_columns,
+    check_finite,
+    check_shape,
+    check_stamps,
+    construct,
+    encode_packed,
+    plain_int,
+    plain_packed,
+    valid_ids,
+)
 from shared.protocol.wire import (
-    _ARRAY_KEYS,
     DEFAULT_MAX_PAYLOAD_BYTES,
-    WIRE_VERSION,
     WireError,
-    decode_array,
     decode_envelope,
     dtype_name,
     encode,
     encode_array,
-    mp_bin_header,
-    mp_int,
-    mp_str,
     plain_array,
 )
-
-
-def _to_array(v: Any, info: ValidationInfo) -> np.ndarray:
-    if isinstance(v, np.ndarray):
-        return v
-    return decode_array(v, info.field_name or "array")
-
-
-def _to_columns(v: Any, info: ValidationInfo) -> dict[str, np.ndarray]:
-    if not isinstance(v, dict):
-        raise WireError(info.field_name or "columns", "expected a map of arrays")
-    return {str(k): a if isinstance(a, np.ndarray) else decode_array(a, f"columns.{k}") for k, a in v.items()}
-
-
-_PACKED_KEYS = frozenset(("obs_dim", "dtype", "shape", "data"))
-
-
-def encode_packed(columns: dict[str, np.ndarray]) -> dict[str, Any]:
-    """Transition columns on the wire: packed rows (shared.protocol.transitions) plus the obs width that
-    splits them: {obs_dim, dtype, shape: [rows, width], data}."""
-    try:
-        p = pack_columns(columns)
-    except ValueError as e:
-        raise WireError("columns", str(e)) from None
-    return {"obs_dim": p.obs_dim, **encode_array(p.block)}
-
-
-def decode_packed(obj: Any, field: str = "columns") -> PackedColumns:
-    """Inverse of encode_packed (a writable copy); the run-dependent checks are check_columns'."""
-    if not isinstance(obj, dict) or obj.keys() != _PACKED_KEYS:
-        raise WireError(field, "expected packed rows {obs_dim, dtype, shape, data}")
-    obs_dim = obj["obs_dim"]
-    if type(obs_dim) is not int or not 1 <= obs_dim < 2**31:
-        raise WireError(f"{field}.obs_dim", f"{obs_dim!r} is not a positive int")
-    block = decode_array({k: obj[k] for k in ("dtype", "shape", "data")}, field)
-    if block.ndim != 2:
-        raise WireError(field, f"shape {list(block.shape)} is not [rows, width]")
-    if block.shape[1] - 2 * obs_dim - 3 < 1:
-        raise WireError(
-            field, f"row width {block.shape[1]} leaves no action for obs_dim {obs_dim} "
-            "(width = 2 obs_dim + act_dim + 3)",
-        )  # fmt: skip
-    return PackedColumns(block, obs_dim)
-
-
-def _to_packed(v: Any, info: ValidationInfo) -> dict[str, np.ndarray]:
-    if isinstance(v, dict) and all(isinstance(a, np.ndarray) for a in v.values()):
-        return v  # built here from arrays; packed when encoded
-    return decode_packed(v, info.field_name or "columns")
-
-
-Array = Annotated[Any, BeforeValidator(_to_array)]
-Columns = Annotated[dict[str, Any], BeforeValidator(_to_columns)]
-# Transition columns: a dict of the six arrays in Python, packed rows on the wire (encode_packed).
-Packed = Annotated[dict[str, Any], BeforeValidator(_to_packed)]
-SENDER_PATTERN = r"^[A-Za-z0-9_.\-]{1,200}$"
-# A sender's incarnation: 16 hex digits drawn afresh at every start (shared.bus.session.new_incarnation), so
-# sequence numbers that restart at 1 after a restart never collide with the previous life's.
-INCARNATION_PATTERN = r"^[0-9a-f]{16}$"
-# The fast paths' checks of the same patterns: fullmatch, because re's "$" also matches before a final
-# newline (pydantic's patterns do not).
-_SENDER = re.compile(r"[A-Za-z0-9_.\-]{1,200}")
-_INCARNATION = re.compile(r"[0-9a-f]{16}")
-_ID_CACHE_MAX = 4096
-_valid_ids_cache: set[tuple[str, str]] = set()
-
-
-def _valid_ids(sender: Any, incarnation: Any) -> bool:
-    """`sender` and `incarnation` are strings of their patterns (the pairs seen valid are remembered:
-    a shard hears the same few senders all the time, and two regex matches per message add up)."""
-    if type(sender) is not str or type(incarnation) is not str:
-        return False
-    key = (sender, incarnation)
-    if key in _valid_ids_cache:
-        return True
-    if _SENDER.fullmatch(sender) is None or _INCARNATION.fullmatch(incarnation) is None:
-        return False
-    if len(_valid_ids_cache) >= _ID_CACHE_MAX:
-        _valid_ids_cache.clear()
-    _valid_ids_cache.add(key)
-    return True
-
-
-@dataclass(frozen=True)
-class RunSpec:
-    """What a receiver checks messages against: the run's shapes and limits."""
-
-    obs_dim: int
-    act_dim: int
-    max_fragment_rows: int = 10_000
-    max_episode_steps: int = 100_000
-    max_sample_batch: int = 65_536
-
-
-def _check_shape(a: np.ndarray, field: str, shape: tuple[int, ...], dtype: str) -> None:
-    name = dtype_name(a.dtype)
-    if name != dtype:
-        raise WireError(field, f"dtype {name} != expected {dtype}")
-    if tuple(a.shape) != shape:
-        raise WireError(field, f"shape {tuple(a.shape)} != expected {shape}")
-
-
-def _check_finite(a: np.ndarray, field: str) -> None:
-    if a.dtype.kind == "f" and not np.isfinite(a).all():  # the method: np.all() adds ~5 us of Python
-        bad = int(np.size(a) - np.count_nonzero(np.isfinite(a)))
-        raise WireError(field, f"{bad} non-finite values (NaN or inf)")
-
-
-_COLUMN_KEYS = frozenset(COLUMNS)
-
-
-def _plain_packed(obj: Any, copy: bool) -> PackedColumns | None:
-    """Packed rows as PackedColumns (a read-only view of the payload unless `copy`), or None unless
-    plainly well-formed (decode_packed then says what is wrong)."""
-    if type(obj) is not dict or obj.keys() != _PACKED_KEYS:
-        return None
-    obs_dim = obj["obs_dim"]
-    if type(obs_dim) is not int or obs_dim < 1:
-        return None
-    block = plain_array({"dtype": obj["dtype"], "shape": obj["shape"], "data": obj["data"]})
-    if block is None or block.ndim != 2 or block.shape[1] - 2 * obs_dim - 3 < 1:
-        return None
-    return PackedColumns(block.copy() if copy else block, obs_dim)
-
-
-def _construct(cls: type[BaseModel], values: dict[str, Any]) -> Any:
-    """`cls.model_construct(**values)` for values that name every field, at a fifth of its cost (pydantic's
-    own steps: the instance dict, the fields set, no extras or private attributes; no validation)."""
-    m = cls.__new__(cls)
-    object.__setattr__(m, "__dict__", values)
-    fields_set = set(values)
-    for name in getattr(cls, "_OMIT_IF_NONE", ()):  # left at its default, as pydantic would record it
-        if values.get(name) is None:
-            fields_set.discard(name)
-    object.__setattr__(m, "__pydantic_fields_set__", fields_set)
-    object.__setattr__(m, "__pydantic_extra__", None)
-    object.__setattr__(m, "__pydantic_private__", None)
-    return m
-
-
-def _check_stamps(stamps: np.ndarray, field: str, rows: int) -> None:
-    """debug.integrity's row stamps: int64 [rows, 3], each (sender key, episode, step) or all NO_STAMP."""
-    _check_shape(stamps, field, (rows, STAMP_WIDTH), "int64")
-    unstamped = (stamps == NO_STAMP).all(axis=1)
-    if ((stamps < 0).any(axis=1) & ~unstamped).any():
-        raise WireError(field, f"a stamp holds a negative value (only all {NO_STAMP}: not stamped)")
-
-
-def _plain_int(v: Any, lo: int, hi: int) -> bool:
-    return type(v) is int and lo <= v < hi
-
-
-_column_shapes = functools.lru_cache(maxsize=64)(column_shapes)
-
-
-def _raise_first_non_finite(checked: list[tuple[str, np.ndarray]], field: str) -> None:
-    for name, a in checked:
-        _check_finite(a, f"{field}.{name}")
-
-
-def check_columns(columns: dict[str, np.ndarray], spec: RunSpec, field: str = "columns") -> int:
-    """Validate transition columns against the spec; returns the row count.
-
-    Column by column, each one's dtype and shape, then that it is finite; the first failure is raised.
-    The finiteness of all six is checked in one numpy pass once every shape is known to be right (per
-    column it cost ~3 us of call overhead each); which column failed is worked out only on failure, so
-    the error is the one the column-by-column order gives.
-    """
-    if isinstance(columns, PackedColumns):  # packed rows: one shape check and one finiteness pass
-        b = columns.block
-        if (
-            b.dtype == np.float32 and columns.obs_dim == spec.obs_dim
-            and b.shape[1] == row_width(spec.obs_dim, spec.act_dim)
-            and 1 <= b.shape[0] <= spec.max_fragment_rows and np.isfinite(b).all()
-        ):  # fmt: skip
-            _raise_out_of_range(b[:, spec.obs_dim : spec.obs_dim + spec.act_dim], b[:, -2], b[:, -1], field)
-            return int(b.shape[0])
-        # else: column by column below, to name the first column that is wrong
-    if columns.keys() != _COLUMN_KEYS:
-        raise WireError(field, f"keys {sorted(columns)} != expected {sorted(COLUMNS)}")
-    rows = columns["reward"].shape[0] if columns["reward"].ndim == 1 else -1
-    if not 1 <= rows <= spec.max_fragment_rows:
-        raise WireError(f"{field}.reward", f"{rows} rows, allowed 1..{spec.max_fragment_rows}")
-    checked: list[tuple[str, np.ndarray]] = []
-    for name, tail in _column_shapes(spec.obs_dim, spec.act_dim).items():
-        a = columns[name]
-        try:
-            _check_shape(a, f"{field}.{name}", (rows, *tail), "float32")
-        except WireError:
-            _raise_first_non_finite(checked, field)  # an earlier column's NaN comes first
-            raise
-        checked.append((name, a))
-    if not np.isfinite(np.concatenate([a.reshape(-1) for _, a in checked])).all():
-        _raise_first_non_finite(checked, field)
-    _raise_out_of_range(
-        columns["action"], columns["done"].reshape(-1), columns["discount"].reshape(-1), field
-    )
-    return rows
-
-
-def out_of_range(action: np.ndarray, done: np.ndarray, discount: np.ndarray) -> tuple[str, str] | None:
-    """(column, reason) of the first transition column outside what der writes, else None: actions in
-    the policy's units [-1, 1] (shared/actions.py), done 0 or 1, the n-step discount gamma^k in [0, 1].
-    For finite values (NaN passes every comparison here)."""
-    if (np.abs(action) > 1.0).any():
-        return "action", "values outside [-1, 1] (actions are in the policy's units)"
-    if ((done != 0.0) & (done != 1.0)).any():
-        return "done", "values other than 0 and 1"
-    if ((discount < 0.0) | (discount > 1.0)).any():
-        return "discount", "values outside [0, 1]"
-    return None
-
-
-def _raise_out_of_range(action: np.ndarray, done: np.ndarray, discount: np.ndarray, field: str) -> None:
-    bad = out_of_range(action, done, discount)
-    if bad is not None:
-        raise WireError(f"{field}.{bad[0]}", bad[1])
 
 
 class Message(BaseModel):
@@ -341,8 +133,8 @@ def peek_sender(payload: bytes) -> tuple[str | None, str | None, int]:
         isinstance(sender, str)
         and isinstance(inc, str)
         and type(seq) is int
-        and _SENDER.fullmatch(sender)
-        and _INCARNATION.fullmatch(inc)
+        and SENDER_RE.fullmatch(sender)
+        and INCARNATION_RE.fullmatch(inc)
     ):
         return sender, inc, seq
     return None, None, -1
@@ -367,119 +159,28 @@ class ExperienceFragment(Message):
     def check(self, spec: RunSpec) -> None:
         rows = check_columns(self.columns, spec)
         if self.stamps is not None:
-            _check_stamps(self.stamps, "experience.stamps", rows)
+            check_stamps(self.stamps, "experience.stamps", rows)
 
     _KEYS: ClassVar[frozenset[str]] = frozenset(layout.BODY_KEYS)
 
     @classmethod
-    def _plain_header(cls, body: dict[str, Any]) -> bool:
+    def plain_header(cls, body: dict[str, Any]) -> bool:
         """The body has exactly the fields, and every one but `columns` is plainly well-formed."""
         return (
-            body.keys() == cls._KEYS and _valid_ids(body["sender"], body["incarnation"])
-            and _plain_int(body["seq"], 0, 2**63) and _plain_int(body["worker"], 0, 2**63)
-            and _plain_int(body["policy_version"], -1, 2**63)
+            body.keys() == cls._KEYS and valid_ids(body["sender"], body["incarnation"])
+            and plain_int(body["seq"], 0, 2**63) and plain_int(body["worker"], 0, 2**63)
+            and plain_int(body["policy_version"], -1, 2**63)
         )  # fmt: skip
 
     @classmethod
     def from_plain_body(cls, body: dict[str, Any]) -> Message | None:
-        if not cls._plain_header(body):
+        if not cls.plain_header(body):
             return None
-        columns = _plain_packed(body["columns"], copy=False)  # the shard copies it into its rows
+        columns = plain_packed(body["columns"], copy=False)  # the shard copies it into its rows
         if columns is None:
             return None
         values = {k: body[k] for k in ("sender", "incarnation", "seq", "worker", "policy_version")}
-        return _construct(cls, {**values, "columns": columns, "stamps": None})  # in field order
-
-    @classmethod
-    def encode_rows(
-        cls, sender: str, incarnation: str, seq: int, worker: int, policy_version: int,
-        columns: dict[str, np.ndarray],
-    ) -> bytes:  # fmt: skip
-        """`cls(...).encode()`, the same bytes, without building the message: the workers' send path. The
-        scalars are checked as the model checks them (a WireError names the field); the rows are
-        packed (no copy when they are already) and go out without a copy of their own."""
-        if not _valid_ids(sender, incarnation):
-            raise WireError("experience.sender", f"{sender!r} / {incarnation!r} do not match their patterns")
-        for name, v, lo in (("seq", seq, 0), ("worker", worker, 0), ("policy_version", policy_version, -1)):
-            if not _plain_int(v, lo, 2**63):
-                raise WireError(f"experience.{name}", f"{v!r} is not an int in [{lo}, 2**63)")
-        try:
-            p = pack_columns(columns)
-        except ValueError as e:
-            raise WireError("experience.columns", str(e)) from None
-        b = p.block if p.block.flags.c_contiguous else np.ascontiguousarray(p.block)
-        # msgpack's bytes for {v, k, b: {sender, ..., columns: {obs_dim, dtype, shape, data}}}, written by
-        # hand (tests/unit/shared/test_wire.py checks them against msgpack.packb): a third of packb's time.
-        rows, width = b.shape
-        return b"".join((
-            _fragment_head(sender, incarnation), mp_int(seq), _K_WORKER, mp_int(worker), _K_PV,
-            mp_int(policy_version), _K_COLUMNS, mp_int(p.obs_dim), _K_DTYPE_SHAPE, mp_int(rows),
-            mp_int(width), _K_DATA, mp_bin_header(b.nbytes), b.data,
-        ))  # fmt: skip
-
-
-# The fragment's bytes after its seq, in fragment_layout's order.
-_K_WORKER, _K_PV = layout.KEY["worker"], layout.KEY["policy_version"]
-_K_COLUMNS = layout.KEY["columns"] + bytes([layout.COLUMNS_MAP]) + layout.KEY["obs_dim"]  # obs_dim first
-_K_DTYPE_SHAPE = layout.KEY["dtype"] + layout.DTYPE_BYTES + layout.KEY["shape"] + bytes([layout.SHAPE_ARRAY])
-_K_DATA = layout.KEY["data"]
-
-
-@functools.lru_cache(maxsize=4096)
-def _fragment_head(sender: str, incarnation: str) -> bytes:
-    """An ExperienceFragment's bytes up to its seq: the envelope {v, k, b: the body's map}, the ids."""
-    k = layout.KEY
-    return (
-        bytes([layout.ENVELOPE_MAP]) + k["v"] + mp_int(WIRE_VERSION) + k["k"] + layout.KIND_BYTES + k["b"]
-        + bytes([layout.BODY_MAP]) + k["sender"] + mp_str(sender) + k["incarnation"] + mp_str(incarnation)
-        + k["seq"]
-    )  # fmt: skip
-
-
-def _plain_rows(cols: Any, spec: RunSpec, max_rows: int) -> np.ndarray | None:
-    """The fast paths' packed rows: a read-only (rows, width) float32 view of a plainly well-formed block
-    of the run's layout with 1..max_rows rows (not yet checked for finiteness), else None."""
-    if type(cols) is not dict or cols.keys() != _PACKED_KEYS or cols["dtype"] != "float32":
-        return None
-    obs_dim, shape, data = cols["obs_dim"], cols["shape"], cols["data"]
-    width = row_width(spec.obs_dim, spec.act_dim)
-    if (
-        type(obs_dim) is int and obs_dim == spec.obs_dim and type(shape) is list and len(shape) == 2
-        and type(shape[0]) is int and 1 <= shape[0] <= max_rows
-        and type(shape[1]) is int and shape[1] == width
-        and type(data) is bytes and len(data) == 4 * width * shape[0]
-    ):  # fmt: skip
-        return np.frombuffer(data, np.float32).reshape(shape[0], width)
-    return None
-
-
-def _rows_ok(block: np.ndarray, spec: RunSpec) -> bool:
-    """Packed rows (the run's layout) all finite, their actions, done and discount in range."""
-    o, a = spec.obs_dim, spec.act_dim
-    if not np.isfinite(block).all():
-        return False
-    return out_of_range(block[:, o : o + a], block[:, -2], block[:, -1]) is None
-
-
-def decode_fragment(
-    payload: bytes, spec: RunSpec, max_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES
-) -> tuple[str, str, int, np.ndarray, np.ndarray | None]:
-    """An ExperienceFragment's (sender, incarnation, seq, packed rows, stamps or None): a shard's insert
-    path.
-
-    It accepts what `decode_message(payload, (ExperienceFragment,), spec, max_bytes)` accepts, with the
-    same values, without building the message; the rows are a read-only view of the payload, of the
-    run's row layout, finite and in range (out_of_range). Anything not plainly well-formed goes through
-    decode_message, which raises the WireError naming the field (tests/unit/shared/test_wire.py checks that
-    both agree)."""
-    kind, body = decode_envelope(payload, max_bytes)
-    if kind == "experience" and ExperienceFragment._plain_header(body):
-        block = _plain_rows(body["columns"], spec, spec.max_fragment_rows)
-        if block is not None and _rows_ok(block, spec):
-            return body["sender"], body["incarnation"], body["seq"], block, None
-    msg = decode_message(payload, (ExperienceFragment,), spec, max_bytes)
-    assert isinstance(msg, ExperienceFragment)  # noqa: S101 (decode_message checked the kind)
-    return msg.sender, msg.incarnation, msg.seq, pack_columns(msg.columns).block, msg.stamps
+        return construct(cls, {**values, "columns": columns, "stamps": None})  # in field order
 
 
 class Ack(Message):
@@ -500,31 +201,19 @@ class Ack(Message):
     )
 
     @classmethod
-    def encode_fields(
-        cls, receiver: str, incarnation: str, accepted: list[int], rejected: list[tuple[int, str]],
-        deferred: list[int], retry_after_ms: int,
-    ) -> bytes:  # fmt: skip
-        """`cls(...).encode()` without building the model: a shard's or the pool's own acks, of values it
-        made itself (tests/unit/shared/test_wire.py checks the bytes are the same)."""
-        return encode(cls.KIND, {
-            "receiver": receiver, "incarnation": incarnation, "accepted": accepted,
-            "rejected": rejected, "deferred": deferred, "retry_after_ms": retry_after_ms,
-        })  # fmt: skip
-
-    @classmethod
     def from_plain_body(cls, body: dict[str, Any]) -> Message | None:
         if body.keys() != cls._KEYS:
             return None
         receiver, inc, acc, rej, dfr, retry = (body[k] for k in (
             "receiver", "incarnation", "accepted", "rejected", "deferred", "retry_after_ms"))  # fmt: skip
         if not (
-            type(receiver) is str and type(inc) is str and _INCARNATION.fullmatch(inc)
-            and _plain_int(retry, 0, 60_001) and type(acc) is list and type(dfr) is list
+            type(receiver) is str and type(inc) is str and INCARNATION_RE.fullmatch(inc)
+            and plain_int(retry, 0, 60_001) and type(acc) is list and type(dfr) is list
             and type(rej) is list and not rej
             and all(type(x) is int for x in acc) and all(type(x) is int for x in dfr)
         ):  # fmt: skip
             return None  # (a rejection is rare: pydantic reads its (seq, reason) pairs)
-        return _construct(cls, {
+        return construct(cls, {
             "receiver": receiver, "incarnation": inc, "accepted": acc, "rejected": [], "deferred": dfr,
             "retry_after_ms": retry,
         })  # fmt: skip
@@ -558,11 +247,11 @@ class EpisodeRecord(Message):
         steps = self.reward.shape[0] if self.reward.ndim == 1 else -1
         if not 1 <= steps <= spec.max_episode_steps:
             raise WireError("episode.reward", f"{steps} steps, allowed 1..{spec.max_episode_steps}")
-        _check_shape(self.obs, "episode.obs", (steps + 1, spec.obs_dim), "float32")
-        _check_shape(self.action, "episode.action", (steps, spec.act_dim), "float32")
-        _check_shape(self.reward, "episode.reward", (steps,), "float32")
+        check_shape(self.obs, "episode.obs", (steps + 1, spec.obs_dim), "float32")
+        check_shape(self.action, "episode.action", (steps, spec.act_dim), "float32")
+        check_shape(self.reward, "episode.reward", (steps,), "float32")
         for name in ("obs", "action", "reward"):
-            _check_finite(getattr(self, name), f"episode.{name}")
+            check_finite(getattr(self, name), f"episode.{name}")
         if (np.abs(self.action) > 1.0).any():
             raise WireError("episode.action", "values outside [-1, 1] (actions are in the policy's units)")
 
@@ -609,10 +298,10 @@ class EpisodeMetrics(Message):
         if self.worker < 0 or self.policy_version < -1:
             bad = "worker" if self.worker < 0 else "policy_version"
             raise WireError(f"episode_metrics.{bad}", "must be >= 0 (policy_version >= -1)")
-        _check_shape(self.obs_mean, "episode_metrics.obs_mean", (spec.obs_dim,), "float64")
-        _check_shape(self.obs_m2, "episode_metrics.obs_m2", (spec.obs_dim,), "float64")
-        _check_finite(self.obs_mean, "episode_metrics.obs_mean")
-        _check_finite(self.obs_m2, "episode_metrics.obs_m2")
+        check_shape(self.obs_mean, "episode_metrics.obs_mean", (spec.obs_dim,), "float64")
+        check_shape(self.obs_m2, "episode_metrics.obs_m2", (spec.obs_dim,), "float64")
+        check_finite(self.obs_mean, "episode_metrics.obs_mean")
+        check_finite(self.obs_m2, "episode_metrics.obs_m2")
         if not np.isfinite(self.episode_return):
             raise WireError("episode_metrics.episode_return", "not finite")
         if (self.obs_m2 < 0).any():
@@ -630,7 +319,7 @@ class SampleRequest(Message):
     def from_plain_body(cls, body: dict[str, Any]) -> Message | None:
         if body.keys() != {"batch_size"} or type(body["batch_size"]) is not int:
             return None
-        return _construct(cls, {"batch_size": body["batch_size"]})
+        return construct(cls, {"batch_size": body["batch_size"]})
 
     def check(self, spec: RunSpec) -> None:
         if not 1 <= self.batch_size <= spec.max_sample_batch:
@@ -665,7 +354,7 @@ class SampleBatch(Message):
 
     @classmethod
     def from_plain_body(cls, body: dict[str, Any]) -> Message | None:
-        if body.keys() != cls._KEYS or not _plain_int(body["shard_id"], -(2**63), 2**63):
+        if body.keys() != cls._KEYS or not plain_int(body["shard_id"], -(2**63), 2**63):
             return None
         values: dict[str, Any] = {"shard_id": body["shard_id"]}
         for k in ("indices", "uids", "weights", "source"):  # copies: torch and numba want writable arrays
@@ -674,71 +363,26 @@ class SampleBatch(Message):
                 return None
             values[k] = a
         # A writable copy of the rows: the learner hands them to torch, which wants writable memory.
-        values["columns"] = _plain_packed(body["columns"], copy=True)
+        values["columns"] = plain_packed(body["columns"], copy=True)
         values["stamps"] = None
-        return None if values["columns"] is None else _construct(cls, values)
+        return None if values["columns"] is None else construct(cls, values)
 
     @classmethod
     def trusted(cls, stamps: np.ndarray | None = None, **values: Any) -> SampleBatch:
         """A batch built by a shard from its own storage, without validation: the receiver validates."""
         if values.keys() != cls._KEYS:
             raise TypeError(f"SampleBatch.trusted: expected the fields {sorted(cls._KEYS)}")
-        return _construct(cls, {**values, "stamps": stamps})  # type: ignore[no-any-return]
+        return construct(cls, {**values, "stamps": stamps})  # type: ignore[no-any-return]
 
     def check(self, spec: RunSpec) -> None:
         rows = check_columns(self.columns, _batch_spec(spec))
-        _check_shape(self.indices, "sample_batch.indices", (rows,), "int64")
-        _check_shape(self.uids, "sample_batch.uids", (rows,), "int64")
-        _check_shape(self.weights, "sample_batch.weights", (rows,), "float32")
-        _check_shape(self.source, "sample_batch.source", (rows,), "uint8")
-        _check_finite(self.weights, "sample_batch.weights")
+        check_shape(self.indices, "sample_batch.indices", (rows,), "int64")
+        check_shape(self.uids, "sample_batch.uids", (rows,), "int64")
+        check_shape(self.weights, "sample_batch.weights", (rows,), "float32")
+        check_shape(self.source, "sample_batch.source", (rows,), "uint8")
+        check_finite(self.weights, "sample_batch.weights")
         if self.stamps is not None:
-            _check_stamps(self.stamps, "sample_batch.stamps", rows)
-
-
-# A SampleBatch's vectors: name, dtype, item size
-_REPLY_ARRAYS = (
-    ("indices", "int64", 8), ("uids", "int64", 8), ("weights", "float32", 4), ("source", "uint8", 1),
-)  # fmt: skip
-
-
-def _plain_vector(obj: Any, dtype: str, itemsize: int, n: int) -> np.ndarray | None:
-    """A read-only view of a plainly well-formed 1-D array of `n` values of `dtype`, else None."""
-    if type(obj) is not dict or obj.keys() != _ARRAY_KEYS or obj["dtype"] != dtype:
-        return None
-    shape, data = obj["shape"], obj["data"]
-    if type(shape) is not list or len(shape) != 1 or shape[0] != n or type(shape[0]) is not int:
-        return None
-    if type(data) is not bytes or len(data) != n * itemsize:
-        return None
-    return np.frombuffer(data, dtype)
-
-
-def decode_sample_reply(payload: bytes, spec: RunSpec, max_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES) -> Message:
-    """A shard's reply to a sample query (SampleBatch, Empty or ErrorReply): the learner's feeder's path.
-
-    It accepts what `decode_message(payload, (SampleBatch, Empty, ErrorReply), spec, max_bytes)` accepts,
-    with the same values, but a SampleBatch's arrays and rows are read-only views of the payload (the
-    feeder copies them into its slots), not copies. Anything not plainly well-formed goes through
-    decode_message, which raises the WireError naming the field (tests/unit/shared/test_wire.py checks
-    both)."""
-    kind, body = decode_envelope(payload, max_bytes)
-    plain = body.keys() == SampleBatch._KEYS and _plain_int(body.get("shard_id"), -(2**63), 2**63)
-    if kind == "sample_batch" and plain:
-        block = _plain_rows(body["columns"], spec, spec.max_sample_batch)
-        if block is not None:
-            values: dict[str, Any] = {"shard_id": body["shard_id"]}
-            for name, dtype, size in _REPLY_ARRAYS:
-                a = _plain_vector(body[name], dtype, size, block.shape[0])
-                if a is None:
-                    break
-                values[name] = a
-            else:
-                if _rows_ok(block, spec) and np.isfinite(values["weights"]).all():
-                    values["columns"] = PackedColumns(block, spec.obs_dim)
-                    values["stamps"] = None
-                    return _construct(SampleBatch, {k: values[k] for k in SampleBatch.model_fields})
-    return decode_message(payload, (SampleBatch, Empty, ErrorReply), spec, max_bytes)
+            check_stamps(self.stamps, "sample_batch.stamps", rows)
 
 
 class PriorityUpdate(Message):
@@ -754,7 +398,7 @@ class PriorityUpdate(Message):
 
     @classmethod
     def from_plain_body(cls, body: dict[str, Any]) -> Message | None:
-        if body.keys() != cls._KEYS or not _plain_int(body["shard_id"], -(2**63), 2**63):
+        if body.keys() != cls._KEYS or not plain_int(body["shard_id"], -(2**63), 2**63):
             return None
         values: dict[str, Any] = {"shard_id": body["shard_id"]}
         for k in ("indices", "uids", "priorities"):  # copies: numba compiles read-only arrays apart
@@ -762,16 +406,16 @@ class PriorityUpdate(Message):
             if a is None:
                 return None
             values[k] = a
-        return _construct(cls, values)
+        return construct(cls, values)
 
     def check(self, spec: RunSpec) -> None:
         n = self.indices.shape[0] if self.indices.ndim == 1 else -1
         if not 1 <= n <= spec.max_sample_batch:
             raise WireError("priority_update.indices", f"{n} entries, allowed 1..{spec.max_sample_batch}")
-        _check_shape(self.indices, "priority_update.indices", (n,), "int64")
-        _check_shape(self.uids, "priority_update.uids", (n,), "int64")
-        _check_shape(self.priorities, "priority_update.priorities", (n,), "float32")
-        _check_finite(self.priorities, "priority_update.priorities")
+        check_shape(self.indices, "priority_update.indices", (n,), "int64")
+        check_shape(self.uids, "priority_update.uids", (n,), "int64")
+        check_shape(self.priorities, "priority_update.priorities", (n,), "float32")
+        check_finite(self.priorities, "priority_update.priorities")
         if np.any(self.priorities < 0):
             raise WireError("priority_update.priorities", "negative priorities")
 
@@ -807,14 +451,14 @@ class Weights(Message):
         if not math.isfinite(self.obs_clip):
             raise WireError("weights.obs_clip", "not finite")
         for name in ("obs_mean", "obs_m2"):
-            _check_shape(getattr(self, name), f"weights.{name}", (spec.obs_dim,), "float64")
-            _check_finite(getattr(self, name), f"weights.{name}")
+            check_shape(getattr(self, name), f"weights.{name}", (spec.obs_dim,), "float64")
+            check_finite(getattr(self, name), f"weights.{name}")
         if (self.obs_m2 < 0).any():
             raise WireError("weights.obs_m2", "sums of squared deviations must be >= 0")
         for name, a in self.arrays.items():
             if a.dtype.kind != "f":
                 raise WireError(f"weights.arrays.{name}", f"dtype {dtype_name(a.dtype)} is not a float type")
-            _check_finite(a, f"weights.arrays.{name}")
+            check_finite(a, f"weights.arrays.{name}")
 
 
 class NotModified(Message):

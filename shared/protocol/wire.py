@@ -23,7 +23,7 @@ ALLOWED_DTYPES = ("float32", "float64", "int64", "int32", "uint8", "bool")
 # cost more than the rest of a small array's codec (decoding a 50-row fragment took 3x as long with them).
 _DTYPES = {name: np.dtype(name) for name in ALLOWED_DTYPES}
 _NAMES = {dt: name for name, dt in _DTYPES.items()}
-_ARRAY_KEYS = frozenset(("dtype", "shape", "data"))
+ARRAY_KEYS = frozenset(("dtype", "shape", "data"))
 _ENVELOPE_KEYS = frozenset(("v", "k", "b"))
 
 
@@ -53,7 +53,7 @@ def encode_array(a: np.ndarray) -> dict[str, Any]:
 
 def decode_array(obj: Any, field: str) -> np.ndarray:
     """Inverse of encode_array, validating dtype, shape and byte length."""
-    if not isinstance(obj, dict) or obj.keys() != _ARRAY_KEYS:
+    if not isinstance(obj, dict) or obj.keys() != ARRAY_KEYS:
         raise WireError(field, "expected an array {dtype, shape, data}")
     dtype, shape, data = obj["dtype"], obj["shape"], obj["data"]
     if dtype not in ALLOWED_DTYPES:
@@ -79,7 +79,7 @@ def plain_array(obj: Any, copy: bool = False) -> np.ndarray | None:
     """decode_array's fast path: a read-only view of the bytes (a writable copy with `copy`) when `obj`
     is plainly well-formed (exact types, the right byte count), else None and decode_array says what is
     wrong. A view keeps the payload alive."""
-    if type(obj) is not dict or obj.keys() != _ARRAY_KEYS:
+    if type(obj) is not dict or obj.keys() != ARRAY_KEYS:
         return None
     dt = _DTYPES.get(obj["dtype"]) if type(obj["dtype"]) is str else None
     shape, data = obj["shape"], obj["data"]

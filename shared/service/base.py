@@ -21,9 +21,9 @@ import zenoh
 from shared.bus.inbox import Inbox
 from shared.bus.session import blocking_publisher, open_session, payload_bytes
 from shared.config import RunConfig
+from shared.protocol.fast_codecs import encode_ack
 from shared.protocol.keys import Keys
 from shared.protocol.messages import (
-    Ack,
     Empty,
     ErrorReply,
     Message,
@@ -257,7 +257,7 @@ class Service:
                 pubs.pop(next(iter(pubs))).undeclare()  # least recently used
             pub = blocking_publisher(self.session, self.keys.ack(sender, incarnation))
         pubs[(sender, incarnation)] = pub  # re-insert: dicts keep insertion order, so this marks it recent
-        pub.put(Ack.encode_fields(
+        pub.put(encode_ack(
             self._receiver, incarnation, accepted, rejected, deferred or [], retry_after_ms
         ))  # fmt: skip
 

@@ -46,6 +46,7 @@ from shared.bus.liveness import LiveSet
 from shared.bus.session import blocking_publisher, open_session, payload_bytes
 from shared.config import RunConfig
 from shared.normalize import normalize_with
+from shared.protocol.fast_codecs import decode_sample_reply
 from shared.protocol.keys import Keys
 from shared.protocol.messages import (
     Empty,
@@ -56,7 +57,6 @@ from shared.protocol.messages import (
     SampleBatch,
     SampleRequest,
     decode_message,
-    decode_sample_reply,
 )
 from shared.protocol.stamps import sender_key
 from shared.protocol.transitions import pack_columns, row_layout, row_width

@@ -11,13 +11,12 @@ from services.actor.rollout import FragmentBuffer
 from services.learner.feed.integrity import TransitionAudit
 from services.replay.buffer import ReplayShard
 from shared.nstep import NStepAccumulator, nstep_episode
+from shared.protocol.fast_codecs import decode_fragment, decode_sample_reply, encode_fragment
 from shared.protocol.messages import (
     ExperienceFragment,
     RunSpec,
     SampleBatch,
-    decode_fragment,
     decode_message,
-    decode_sample_reply,
 )
 from shared.protocol.stamps import NO_STAMP, episode_stamps, no_stamps, sender_key
 from shared.protocol.transitions import COLUMNS, RowChunks, pack_columns, random_columns, row_layout
@@ -246,7 +245,7 @@ def test_stamps_cross_the_wire_and_leave_unstamped_bytes_as_they_were() -> None:
     cols = random_columns(np.random.default_rng(6), OBS, ACT, 5)
     args = dict(sender="a.w0", incarnation="0" * 16, seq=3, worker=0, policy_version=1, columns=cols)
     plain = ExperienceFragment(**args)
-    assert plain.encode() == ExperienceFragment.encode_rows("a.w0", "0" * 16, 3, 0, 1, cols)
+    assert plain.encode() == encode_fragment("a.w0", "0" * 16, 3, 0, 1, cols)
     assert decode_fragment(plain.encode(), SPEC)[4] is None
     stamps = episode_stamps(9, 2, 10, 5)
     stamped = ExperienceFragment(**args, stamps=stamps).encode()

@@ -11,7 +11,8 @@ from hypothesis import strategies as st
 
 from services.replay.buffer import ReplayShard
 from services.replay.ingest import DATA, OK, PLAIN, ROWS, SEQ, FragmentParser
-from shared.protocol.messages import ExperienceFragment, RunSpec, decode_fragment
+from shared.protocol.fast_codecs import decode_fragment, encode_fragment
+from shared.protocol.messages import RunSpec
 from shared.protocol.transitions import pack_columns, random_columns
 from shared.protocol.wire import WIRE_VERSION, WireError
 
@@ -25,7 +26,7 @@ def _cols(rows: int, seed: int = 0) -> dict[str, np.ndarray]:
 
 
 def _payload(sender="a.w0", inc="0123456789abcdef", seq=11, worker=2, pv=-1, rows=6, seed=0) -> bytes:
-    return ExperienceFragment.encode_rows(sender, inc, seq, worker, pv, _cols(rows, seed))
+    return encode_fragment(sender, inc, seq, worker, pv, _cols(rows, seed))
 
 
 def _rows_of(buf: np.ndarray, row: list[int]) -> np.ndarray:

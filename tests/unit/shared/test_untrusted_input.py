@@ -8,6 +8,7 @@ import pytest
 
 from services.learner.cluster_stats import MAX_COUNT, ClusterStats
 from shared.config import load_config
+from shared.protocol.fast_codecs import decode_fragment, decode_sample_reply
 from shared.protocol.keys import Keys, shard_index
 from shared.protocol.messages import (
     EpisodeMetrics,
@@ -17,9 +18,7 @@ from shared.protocol.messages import (
     SampleBatch,
     Stats,
     Weights,
-    decode_fragment,
     decode_message,
-    decode_sample_reply,
 )
 from shared.protocol.transitions import pack_columns, random_columns
 from shared.protocol.wire import WireError

@@ -8,6 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from shared.protocol.fast_codecs import decode_fragment, decode_sample_reply, encode_ack, encode_fragment
 from shared.protocol.messages import (
     Ack,
     Empty,
@@ -18,9 +19,7 @@ from shared.protocol.messages import (
     SampleBatch,
     SampleRequest,
     WeightsRequest,
-    decode_fragment,
     decode_message,
-    decode_sample_reply,
     peek_sender,
 )
 from shared.protocol.transitions import COLUMNS, PackedColumns, empty_columns, pack_columns, random_columns
@@ -257,7 +256,7 @@ def test_packed_rows_round_trip_as_views_of_one_block() -> None:
     assert np.array_equal(msg.columns.block, p.block)
 
 
-# ---- a fragment's send and insert paths (ExperienceFragment.encode_rows, decode_fragment) -------------
+# ---- a fragment's send and insert paths (encode_fragment, decode_fragment) -------------
 def _finite_fragment(rows: int = 6) -> ExperienceFragment:
     rng = np.random.default_rng(5)
     c = random_columns(rng, 13, 6, rows)
@@ -270,7 +269,7 @@ def _finite_fragment(rows: int = 6) -> ExperienceFragment:
 def test_encode_rows_gives_the_bytes_of_the_encoded_message(packed: bool) -> None:
     msg = _finite_fragment()
     cols = pack_columns(msg.columns) if packed else dict(msg.columns)
-    fast = ExperienceFragment.encode_rows("a.w0", "0123456789abcdef", 11, 2, -1, cols)
+    fast = encode_fragment("a.w0", "0123456789abcdef", 11, 2, -1, cols)
     assert fast == msg.encode()
 
 
@@ -295,7 +294,7 @@ def test_encode_rows_gives_the_models_bytes_for_any_fields(
     msg = ExperienceFragment(
         sender=sender, incarnation=inc, seq=seq, worker=worker, policy_version=pv, columns=c
     )
-    assert ExperienceFragment.encode_rows(sender, inc, seq, worker, pv, c) == msg.encode()
+    assert encode_fragment(sender, inc, seq, worker, pv, c) == msg.encode()
 
 
 @pytest.mark.parametrize(
@@ -311,7 +310,7 @@ def test_encode_rows_gives_the_models_bytes_for_any_fields(
 )
 def test_encode_rows_refuses_what_the_model_refuses(args: tuple, field: str) -> None:
     with pytest.raises(WireError, match=field.replace(".", r"\.")):
-        ExperienceFragment.encode_rows(*args, _finite_fragment().columns)
+        encode_fragment(*args, _finite_fragment().columns)
     with pytest.raises(Exception):  # noqa: B017 (pydantic's ValidationError)
         ExperienceFragment(sender=args[0], incarnation=args[1], seq=args[2], worker=args[3],
                            policy_version=args[4], columns=_finite_fragment().columns)  # fmt: skip
@@ -324,7 +323,7 @@ def test_encode_rows_refuses_what_the_model_refuses(args: tuple, field: str) -> 
 def test_ack_encode_fields_gives_the_models_bytes(accepted, rejected, deferred, retry) -> None:
     msg = Ack(receiver="replay/1", incarnation="0123456789abcdef", accepted=accepted, rejected=rejected,
               deferred=deferred, retry_after_ms=retry)  # fmt: skip
-    fast = Ack.encode_fields("replay/1", "0123456789abcdef", accepted, rejected, deferred, retry)
+    fast = encode_ack("replay/1", "0123456789abcdef", accepted, rejected, deferred, retry)
     assert fast == msg.encode()
     assert decode_message(fast, (Ack,)) == msg
 
