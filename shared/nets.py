@@ -2,7 +2,8 @@
 
 DDPG and TD3 act with a deterministic tanh policy (`Actor`); SAC with a tanh-squashed Gaussian
 (`GaussianActor`), whose deterministic action is tanh of its mean. `make_policy` builds the one an
-algorithm's workers run, so learner, workers and `der render` agree on the weights' names and shapes.
+algorithm's workers run, so learner, workers and `der render` agree on the weights' names and shapes;
+the workers evaluate it in numpy (shared/numpy_policy.py, which defines the layout).
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
+
+from shared.numpy_policy import ALGORITHMS, LOG_STD_MAX, LOG_STD_MIN
 
 
 def _mlp(in_dim: int, hidden: Sequence[int], out_dim: int) -> nn.Sequential:
@@ -45,9 +48,6 @@ class Actor(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return torch.tanh(self.body(obs))
-
-
-LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # SAC's log std clamp (as SB3 and the SAC authors' code)
 
 
 class GaussianActor(nn.Module):
@@ -91,9 +91,6 @@ def squashed_sample(
     log_normal = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2.0 * math.pi)).sum(-1)
     log_det = (2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))).sum(-1)
     return torch.tanh(u), log_normal - log_det
-
-
-ALGORITHMS = ("ddpg", "td3", "sac")
 
 
 def make_policy(algorithm: str, obs_dim: int, act_dim: int, hidden: Sequence[int]) -> nn.Module:

@@ -20,7 +20,6 @@ from collections import Counter
 from typing import Any
 
 import numpy as np
-import torch
 import zenoh
 
 from services.actor.rollout import (
@@ -37,9 +36,9 @@ from shared.bus.session import blocking_publisher, open_session, payload_bytes
 from shared.config import RunConfig
 from shared.envs import make_env
 from shared.envs.success import SuccessRule
-from shared.nets import actor_tensors, make_policy
 from shared.normalize import ObsStatsAccumulator, RunningMeanStd
 from shared.nstep import NStepAccumulator
+from shared.numpy_policy import Layers, NumpyPolicy
 from shared.protocol.fast_codecs import encode_fragment
 from shared.protocol.keys import Keys
 from shared.protocol.messages import (
@@ -112,7 +111,8 @@ class ActorWorker:
         )
         # DDPG and TD3 workers add noise to a deterministic policy; SAC's sample their Gaussian policy.
         self.sampled = cfg.learner.algorithm == "sac"
-        self.policy = make_policy(cfg.learner.algorithm, self.spec.obs_dim, self.spec.act_dim,
+        # The actor net in numpy: the worker's process never imports torch (shared/numpy_policy.py).
+        self.policy = NumpyPolicy(cfg.learner.algorithm, self.spec.obs_dim, self.spec.act_dim,
                                   tuple(cfg.learner.hidden))  # fmt: skip
         self.norm = RunningMeanStd(self.spec.obs_dim, clip=cfg.learner.obs_clip)
         # Shares of actor-wide budgets: N workers explore and lag, in env steps, as one worker would.
@@ -179,7 +179,7 @@ class ActorWorker:
         )  # fmt: skip
         offers: list[Offer] = []
         # What each reply the follower might take loads (at most two are kept, however many came).
-        loads: dict[str, tuple[Offer, RunningMeanStd, dict[str, torch.Tensor]]] = {}
+        loads: dict[str, tuple[Offer, RunningMeanStd, Layers]] = {}
         kept: dict[str, Offer] = {}
         for reply in replies:
             if reply.ok is None:
@@ -198,12 +198,12 @@ class ActorWorker:
                         {"dim": self.spec.obs_dim, "clip": msg.obs_clip, "count": msg.obs_count,
                          "mean": msg.obs_mean, "m2": msg.obs_m2}
                     )  # fmt: skip
-                    tensors = actor_tensors(self.policy, dict(msg.arrays))
+                    layers = self.policy.checked(dict(msg.arrays))
                     offer = Offer(msg.incarnation, msg.version)
                     offers.append(offer)
                     slot = self.follower.keep(offer, kept)
                     if slot is not None:
-                        loads[slot] = (offer, norm, tensors)
+                        loads[slot] = (offer, norm, layers)
             except ValueError as e:  # WireError is a ValueError
                 self.counters["rejected.weights"] += 1
                 if self.counters["rejected.weights"] <= 20:
@@ -212,8 +212,8 @@ class ActorWorker:
         chosen = self.follower.sync(offers)
         if chosen is None:
             return
-        _, norm, tensors = next(v for v in loads.values() if v[0] is chosen)
-        self.policy.load_state_dict(tensors)
+        _, norm, layers = next(v for v in loads.values() if v[0] is chosen)
+        self.policy.load(layers)
         self.norm, self.version = norm, chosen.version
         self.counters["weights_taken"] += 1
         if chosen.incarnation != have_incarnation:
@@ -225,13 +225,12 @@ class ActorWorker:
     def _act(self, obs: np.ndarray) -> np.ndarray:
         if self.steps < self.exploration_steps or self.version < 0:
             return self.np_rng.uniform(-1.0, 1.0, self.spec.act_dim).astype(np.float32)
-        x = torch.from_numpy(self.norm.normalize(obs)[None])
-        with torch.no_grad():
-            if self.sampled:  # a = tanh(mu + sigma * eps), eps from the worker's own seeded generator
-                mu, log_std = (v[0].numpy() for v in self.policy.dist(x))
-                u = mu + np.exp(log_std) * self.np_rng.standard_normal(self.spec.act_dim)
-                return np.tanh(u).astype(np.float32)
-            a = self.policy(x)[0].numpy()
+        x = self.norm.normalize(obs)
+        if self.sampled:  # a = tanh(mu + sigma * eps), eps from the worker's own seeded generator
+            mu, log_std = self.policy.dist(x)
+            u = mu + np.exp(log_std) * self.np_rng.standard_normal(self.spec.act_dim)
+            return np.tanh(u).astype(np.float32)
+        a = self.policy.act(x)
         return np.clip(a + self.noise.sample(), -1.0, 1.0).astype(np.float32)
 
     def _encode_fragment(self, seq: int, cols: dict[str, np.ndarray], stamps: np.ndarray | None) -> bytes:
@@ -288,7 +287,6 @@ class ActorWorker:
 
     # ---- the loop ----------------------------------------------------------------------------------
     def run(self, stop: threading.Event) -> None:
-        torch.set_num_threads(1)
         env = make_env(self.cfg.env.id, **self.cfg.env.kwargs)
         self.session = open_session(self.cfg.bus, "actor", self.cfg.run_id)
         a = self.cfg.actor
@@ -368,6 +366,11 @@ class ActorWorker:
                     rule.reset()
                     self.noise.reset()
                 self.sender.poll()
+                if not self.in_process:
+                    # A worker in a thread (in-process runs and tests) hands the GIL on once a step: its
+                    # numpy policy never releases it, and without this the services in the same
+                    # process would wait out Python's 5 ms switch interval for it after each of theirs.
+                    time.sleep(0)
             rest = frags.flush()
             rest_stamps = stamp_chunks.flush() if stamp_chunks is not None else None
             live_key = self._pick_shard()

@@ -197,7 +197,8 @@ def test_bad_weights_replies_are_refused_and_the_worker_keeps_the_learners(
 
                 w = wait_stat(session, keys, "worker", worker.sender_id, refused_all_took_some, 60.0)
                 assert 0 < w["weights_version"] <= learner.version, (w, learner.version)
-                assert all(np.isfinite(p.detach().numpy()).all() for p in worker.policy.parameters())
+                assert worker.policy.layers is not None
+                assert all(np.isfinite(w).all() and np.isfinite(b).all() for w, b in worker.policy.layers)
             assert not errors, errors
             assert served
             cluster.stop(learner)

@@ -16,6 +16,7 @@ from services.learner.algorithms.sac import SAC, SACConfig
 from services.learner.algorithms.td3 import TD3, TD3Config
 from shared.config import RunConfig
 from shared.nets import GaussianActor, make_policy, squashed_sample
+from shared.numpy_policy import NumpyPolicy
 from tests.support.learner_refs import fixed_batch, huber, l2_of, mlp_numpy
 
 pytestmark = pytest.mark.unit
@@ -247,7 +248,13 @@ def test_the_run_config_builds_each_learner_and_its_workers_policy(algorithm: st
         assert learner.cfg.policy_delay == 3
     if algorithm == "sac":
         assert learner.alpha == pytest.approx(0.3)
-    # The published weights load into the policy the workers build for the same algorithm, and only that.
+    # The published weights load into the policy the workers act with for the same algorithm, and only
+    # that; and into the torch net `der render` and `der evaluate` build.
+    workers = NumpyPolicy(algorithm, OBS, ACT, (16, 16))
+    workers.load(workers.checked(learner.actor_weights()))
+    with pytest.raises(ValueError, match="actor weights"):
+        other_algorithm = "sac" if algorithm != "sac" else "ddpg"
+        NumpyPolicy(other_algorithm, OBS, ACT, (16, 16)).checked(learner.actor_weights())
     policy = make_policy(algorithm, OBS, ACT, (16, 16))
     policy.load_state_dict({k: torch.from_numpy(v) for k, v in learner.actor_weights().items()})
     other = make_policy("sac" if algorithm != "sac" else "ddpg", OBS, ACT, (16, 16))
