@@ -64,7 +64,14 @@ class LearnerService(Service):
         self.resume = resume
         lc = cfg.learner
         torch.set_num_threads(lc.torch_threads)
-        self.algo = make_learner(lc.model_dump(), spec.obs_dim, spec.act_dim, seed=cfg.seed)
+        # The feeder process starts first: its imports and session overlap with building the nets (the
+        # first optimiser imports torch._dynamo, ~3 s); setup() waits for it to be ready.
+        self.feeder: FeederLink | None = FeederLink(cfg, spec, f"learner-{instance}")
+        try:
+            self.algo = make_learner(lc.model_dump(), spec.obs_dim, spec.act_dim, seed=cfg.seed)
+        except BaseException:
+            self._stop_feeder()
+            raise
         self.obs = ObsStats(spec.obs_dim, lc.obs_clip, lc.obs_norm, lc.obs_norm_freeze_steps)
         self.rng = random.Random(cfg.seed + 99)
         self.version = 0
@@ -93,7 +100,6 @@ class LearnerService(Service):
         self.resumed: dict[str, Any] | None = None
         self._elapsed0 = 0.0  # training time of earlier lives (resume)
         self.feed_counts: dict[str, int] = {}  # the feeder's counters, as it last sent them
-        self.feeder: FeederLink | None = None
         self._feeder_failure: str | None = None
         self._want = False
         self._ready: collections.deque[tuple[int, int, int]] = collections.deque()  # (slot, rows, shard)
@@ -175,7 +181,9 @@ class LearnerService(Service):
 
     # ---- the feeder process (feeder_link.py) -------------------------------------------------------
     def _start_feeder(self) -> None:
-        self.feeder = FeederLink(self.cfg, self.spec, f"learner-{self.instance}")
+        """Wait for the feeder process started in __init__, then give it the normaliser."""
+        assert self.feeder is not None  # noqa: S101 (set in __init__, cleared only by close)
+        self.feeder.wait_ready()
         self._send_norm()
 
     def _tell_feeder(self, *msg: Any) -> None:

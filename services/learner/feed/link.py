@@ -12,6 +12,7 @@ import contextlib
 import logging
 import multiprocessing as mp
 import os
+import time
 from collections.abc import Iterator
 from multiprocessing.connection import wait as wait_connections
 from typing import Any
@@ -62,21 +63,29 @@ class FeederLink:
         self._ready, self._returned = RecordReader(ready_in), RecordWriter(returned_out)
         self._open = True  # the control pipe
         self._ready_open = True
+        self._started_at = time.monotonic()
+        self._is_ready = False
+
+    def wait_ready(self) -> None:
+        """Wait for the feeder's first message (it has imported and opened its session); a FeederDied,
+        after stopping it, when it failed or took longer than FEEDER_START_S. The process starts in
+        the constructor, so whatever the learner does between the two overlaps with its start."""
+        if self._is_ready:
+            return
         try:
-            self._wait_ready()
+            if not self._in.poll(max(0.0, FEEDER_START_S - (time.monotonic() - self._started_at))):
+                raise FeederDied(f"the feeder process did not start within {FEEDER_START_S:.0f} s")
+            try:
+                first = self._in.recv()
+            except EOFError:
+                raise FeederDied(f"the feeder process exited at start (code {self.exited()})") from None
+            if first[0] != "ready":
+                raise FeederDied(f"the feeder process failed at start: {first[-1]}")
         except BaseException:
             self.stop()
             raise
-
-    def _wait_ready(self) -> None:
-        if not self._in.poll(FEEDER_START_S):
-            raise FeederDied(f"the feeder process did not start within {FEEDER_START_S:.0f} s")
-        try:
-            first = self._in.recv()
-        except EOFError:
-            raise FeederDied(f"the feeder process exited at start (code {self.exited()})") from None
-        if first[0] != "ready":
-            raise FeederDied(f"the feeder process failed at start: {first[-1]}")
+        self._is_ready = True
+        self.log.info("feeder process ready %.1f s after its start", time.monotonic() - self._started_at)
 
     def send(self, *msg: Any) -> str | None:
         """Send one message; the reason when the pipe is broken (the feeder died), else None."""
