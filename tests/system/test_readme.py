@@ -31,7 +31,7 @@ SHORT = [
     "--set",
     "stop.success_rate=null",
     "--set",
-    "learner.min_iter_time_s=3",
+    "learner.min_iter_time_s=1",
     "--set",
     "learner.learning_starts=300",
 ]
