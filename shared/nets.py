@@ -137,31 +137,3 @@ def actor_state_to_bytes_dict(actor: nn.Module) -> dict[str, np.ndarray]:
         name: np.ascontiguousarray(t.detach().cpu().numpy(), dtype=np.float32).copy()
         for name, t in actor.state_dict().items()
     }
-
-
-def load_actor_arrays(actor: nn.Module, arrays: dict[str, np.ndarray]) -> None:
-    """Load arrays made by actor_state_to_bytes_dict, checking names, shapes and finiteness first."""
-    # Validate everything before touching the module, so a bad message never leaves it half-loaded.
-    actor.load_state_dict(actor_tensors(actor, arrays))
-
-
-def actor_tensors(actor: nn.Module, arrays: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-    """The state dict `arrays` (made by actor_state_to_bytes_dict) load into `actor` as: names, shapes and
-    finiteness checked (a ValueError says what is wrong); `actor` itself is not changed."""
-    own = actor.state_dict()
-    missing = sorted(set(own) - set(arrays))
-    unexpected = sorted(set(arrays) - set(own))
-    if missing or unexpected:
-        raise ValueError(f"actor weights: missing parameters {missing}, unexpected parameters {unexpected}")
-    loaded: dict[str, torch.Tensor] = {}
-    for name, target in own.items():
-        value = np.asarray(arrays[name])
-        if tuple(value.shape) != tuple(target.shape):
-            raise ValueError(
-                f"actor weights: parameter {name!r} has shape {tuple(value.shape)}, "
-                f"expected {tuple(target.shape)}"
-            )
-        if not np.all(np.isfinite(value)):
-            raise ValueError(f"actor weights: parameter {name!r} contains non-finite values")
-        loaded[name] = torch.as_tensor(value.astype(np.float32, copy=True), dtype=target.dtype)
-    return loaded
