@@ -24,14 +24,15 @@ lint: install
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 
-# Every group of tests (tests/unit, tests/integration, tests/system).
-# The unit group is pure CPU work in one process a test, so it runs on every core (pytest-xdist);
-# integration and system tests start Zenoh sessions and whole runs of their own, so they run one at a time.
-# Each call fails on pytest's exit 5 (no tests collected), as on any non-zero exit.
+# Every group of tests (tests/unit, tests/integration, tests/system), both groups at once:
+# integration and system tests start Zenoh sessions and whole runs of their own, so they run one at a time,
+# and the unit group (pure CPU work, on every core with pytest-xdist) runs beside them at the lowest CPU
+# priority, on the CPU their runs leave idle (scripts/run_tests.py; TEST_SERIAL=1: one group after the other).
+# Fails on pytest's exit 5 (no tests collected), as on any non-zero exit.
 TEST_WORKERS ?= auto
+TEST_SERIAL ?=
 test: install lint
-	$(PY) -m pytest -m unit -q -n $(TEST_WORKERS) --durations=15 $(PYTEST_ARGS)
-	$(PY) -m pytest -m "integration or system" -q --durations=25 $(PYTEST_ARGS)
+	$(PY) scripts/run_tests.py --workers $(TEST_WORKERS) $(if $(TEST_SERIAL),--serial) -- $(PYTEST_ARGS)
 
 test-unit: install
 	$(PY) -m pytest -m unit -q -n $(TEST_WORKERS) $(PYTEST_ARGS)
@@ -46,7 +47,9 @@ test-integration: install
 test-system: install
 	$(PY) -m pytest -m system -q $(PYTEST_ARGS)
 
+# The benchmarks' baselines (cpprb, Stable-Baselines3, MuJoCo) are their own extra: tests do not need them.
 bench: install
+	$(PIP) install --quiet -e '.[dev,bench]'
 	$(PY) bench/run_all.py
 
 clean:

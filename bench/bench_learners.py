@@ -377,7 +377,7 @@ def main() -> None:
             import stable_baselines3  # noqa: F401
         except ImportError:
             ap.error(
-                "the SB3 arm needs stable-baselines3: pip install -e '.[dev]' (or stable-baselines3==2.9.0)"
+                "the SB3 arm needs stable-baselines3: pip install -e '.[bench]' (or stable-baselines3==2.9.0)"
             )
     if args.steps:
         for t in TASKS.values():

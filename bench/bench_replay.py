@@ -126,7 +126,7 @@ def main() -> None:
         rb = _cpprb(chunks, zone_rows)
     except ImportError:
         rb = None
-        print("cpprb is not installed (pip install -e '.[dev]' brings cpprb==11.0.0): our figures only")
+        print("cpprb is not installed (pip install -e '.[bench]' brings cpprb==11.0.0): our figures only")
     shard = _ours(chunks, zone_rows)
     del chunks
 

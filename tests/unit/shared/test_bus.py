@@ -115,14 +115,16 @@ def test_inbox_wait_ends_when_a_signal_handler_runs_past_its_deadline() -> None:
     """SIGTERM's handler runs inside a service's wait for messages; the wait must still end on time
     (queue.SimpleQueue.get(timeout) on CPython 3.11 then waits forever: it hung services at shutdown)."""
     box = Inbox()
-    rescue = threading.Timer(3.0, lambda: box.put("rescue", b""))  # ends a wait that would never end
+    # The rescue ends a wait that would never end; the bound leaves room for a machine so busy that this
+    # test waits seconds for a core (`make test` runs the unit group at the lowest CPU priority).
+    rescue = threading.Timer(10.0, lambda: box.put("rescue", b""))
     old = signal.signal(signal.SIGALRM, lambda *_: time.sleep(0.02))  # a handler slower than the wait
     try:
         rescue.start()
         signal.setitimer(signal.ITIMER_REAL, 0.002)
         t0 = time.monotonic()
         assert box.get(0.005) is None
-        assert time.monotonic() - t0 < 1.0
+        assert time.monotonic() - t0 < 5.0
     finally:
         rescue.cancel()
         signal.setitimer(signal.ITIMER_REAL, 0)
