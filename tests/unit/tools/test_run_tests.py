@@ -44,9 +44,9 @@ def test_a_child_started_at_the_lowest_priority_runs_under_sched_idle():
 
 
 def test_a_run_that_collects_no_test_exits_non_zero(tmp_path):
-    # Both groups on one small file with every test deselected: pytest exits 5 in each.
+    # Both groups on one small file with every test deselected (no xdist workers): pytest exits 5 in each.
     out = subprocess.run(
-        [sys.executable, str(_PATH), "--workers", "1", "--unit-log", str(tmp_path / "unit.log"), "--",
+        [sys.executable, str(_PATH), "--workers", "0", "--unit-log", str(tmp_path / "unit.log"), "--",
          "tests/unit/shared/test_wire.py",
          "-k", "no_such_test", "-p", "no:cacheprovider"],
         cwd=REPO, capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL,
@@ -54,4 +54,4 @@ def test_a_run_that_collects_no_test_exits_non_zero(tmp_path):
     assert out.returncode == 5, out.stdout[-2000:] + out.stderr[-2000:]
     assert "the unit group failed (pytest exit 5: no tests collected)" in out.stderr
     assert "the integration and system group failed" in out.stderr
-    assert "no tests ran" in (tmp_path / "unit.log").read_text()  # the unit group's report, kept apart
+    assert "deselected" in (tmp_path / "unit.log").read_text()  # the unit group's report, kept apart
