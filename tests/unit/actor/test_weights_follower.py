@@ -69,7 +69,7 @@ offer_st = st.builds(
 )
 
 
-@settings(max_examples=400, deadline=None)
+@settings(max_examples=400)
 @given(st.lists(st.lists(offer_st, max_size=4), max_size=40), st.integers(1, 4))
 def test_the_follower_decides_as_the_naive_reference(syncs: list[list[Offer]], patience: int) -> None:
     ours, ref = WeightsFollower(patience), NaiveFollower(patience)
@@ -81,7 +81,7 @@ def test_the_follower_decides_as_the_naive_reference(syncs: list[list[Offer]], p
     assert ours.counters["weights_incarnation_switches"] == ref.switches
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=300)
 @given(st.lists(st.lists(offer_st, max_size=4), max_size=40))
 def test_versions_only_grow_within_an_incarnation(syncs: list[list[Offer]]) -> None:
     f = WeightsFollower()
@@ -94,7 +94,7 @@ def test_versions_only_grow_within_an_incarnation(syncs: list[list[Offer]]) -> N
             assert (f.incarnation, f.version) == before
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=300)
 @given(st.lists(st.lists(offer_st, max_size=6), max_size=30))
 def test_what_a_sync_takes_is_one_of_the_offers_keep_kept(syncs: list[list[Offer]]) -> None:
     """The worker holds on to the contents of only the replies `keep` kept (at most two per sync)."""

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, settings
+from hypothesis import settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, precondition, rule
 
@@ -145,7 +145,5 @@ class ShardMachine(RuleBasedStateMachine):
         assert zone["pool_demo"] == sum(m.src[i] == SOURCE_POOL for i in live if i < ZONE)
 
 
-ShardMachine.TestCase.settings = settings(
-    max_examples=30, stateful_step_count=25, deadline=None, suppress_health_check=[HealthCheck.too_slow]
-)
+ShardMachine.TestCase.settings = settings(max_examples=30, stateful_step_count=25)
 test_shard_bookkeeping = ShardMachine.TestCase

@@ -6,7 +6,7 @@ from __future__ import annotations
 import msgpack
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from services.replay.buffer import ReplayShard
@@ -179,7 +179,7 @@ def test_a_payload_over_the_size_limit_is_left_to_decode_fragment() -> None:
         decode_fragment(big, SPEC, len(big) - 1)
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=300)
 @given(st.data())
 def test_a_corrupted_fragment_is_taken_only_as_decode_fragment_takes_it(data: st.DataObject) -> None:
     good = bytearray(_payload(rows=3, seq=data.draw(st.integers(0, 2**63 - 1))))
@@ -195,7 +195,7 @@ def _shard(capacity: int) -> ReplayShard:
     return ReplayShard(capacity=capacity, obs_dim=13, act_dim=6, demo_capacity=0, der_enabled=False, seed=0)
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=60)
 @given(
     st.integers(8, 40), st.lists(st.lists(st.integers(1, 9), min_size=1, max_size=6), min_size=1, max_size=6)
 )

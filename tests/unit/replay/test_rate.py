@@ -34,7 +34,7 @@ def test_a_tolerance_that_could_deadlock_is_refused() -> None:
         RateLimiter(0.0, tolerance=1000, min_size=0, batch=1, fragment=1)
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=100)
 @given(
     spi=st.floats(0.1, 32.0),
     slack=st.floats(1.0, 3.0),

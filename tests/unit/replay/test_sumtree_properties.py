@@ -59,7 +59,7 @@ def _check_against(tree: SumTree, ref: np.ndarray, rng: np.random.Generator) -> 
         np.testing.assert_allclose(weight, expected, rtol=1e-6)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=60)
 @given(data=st.data(), capacity=CAPACITIES, seed=st.integers(0, 2**32 - 1))
 def test_interleaved_updates_match_naive_reference(data: st.DataObject, capacity: int, seed: int) -> None:
     rng = np.random.default_rng(seed)
@@ -78,7 +78,7 @@ def test_interleaved_updates_match_naive_reference(data: st.DataObject, capacity
         _check_against(tree, ref, rng)
 
 
-@settings(max_examples=30, deadline=None)
+@settings(max_examples=30)
 @given(
     capacity=CAPACITIES,
     updates=st.lists(st.tuples(st.integers(0, 10**6), VALUES), min_size=1, max_size=200),

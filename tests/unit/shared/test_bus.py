@@ -147,7 +147,7 @@ class _NaiveWindow:
         return False
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=300)
 @given(
     size=st.integers(1, 40),
     steps=st.lists(

@@ -273,7 +273,7 @@ def test_encode_rows_gives_the_bytes_of_the_encoded_message(packed: bool) -> Non
     assert fast == msg.encode()
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=300)
 @given(st.integers(-(2**63), 2**64 - 1), st.text(max_size=70000), st.integers(0, 70000))
 def test_the_hand_written_msgpack_forms_are_msgpacks_own(v: int, text: str, n: int) -> None:
     assert mp_int(v) == msgpack.packb(v)
@@ -281,7 +281,7 @@ def test_the_hand_written_msgpack_forms_are_msgpacks_own(v: int, text: str, n: i
     assert mp_bin_header(n) + b"x" * n == msgpack.packb(b"x" * n, use_bin_type=True)
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=100)
 @given(
     st.from_regex(r"[A-Za-z0-9_.\-]{1,200}", fullmatch=True), st.from_regex(r"[0-9a-f]{16}", fullmatch=True),
     st.integers(0, 2**63 - 1), st.integers(0, 2**63 - 1), st.integers(-1, 2**63 - 1), st.integers(1, 200),
