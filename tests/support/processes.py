@@ -11,6 +11,12 @@ from pathlib import Path
 
 from tests.support.paths import REPO
 
+# Whole runs that check mechanics (stop rules, restarts, resume, the CLIs), not learning: their learner
+# trains at most 32 samples per env step (learner.max_replay_ratio) instead of flat out (77-132 on 2 cores,
+# docs/experiments.md), so it leaves the cores to the processes under test and to the unit group that
+# `make test` runs beside them. The runs that must learn keep the default.
+MECHANICS = "learner.max_replay_ratio=32"
+
 
 def start(args: list[str], log: Path) -> subprocess.Popen:
     """Start a command with its output in `log`, from the repo root, no stdin."""

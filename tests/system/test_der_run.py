@@ -1,5 +1,6 @@
-"""`der run`, the embedded default: short runs end with a summary; Ctrl-C stops every service cleanly
-and leaves a checkpoint (issue 2)."""
+"""`der run`, the embedded default: Ctrl-C stops every service cleanly and leaves a checkpoint (issue 2);
+the task configs train from their shipped demos. A run that stops on its iteration count, with its
+summary, checkpoint and provenance, is checked where it is resumed (tests/system/test_resume.py)."""
 
 from __future__ import annotations
 
@@ -11,9 +12,8 @@ import subprocess
 import pytest
 import yaml
 
-from der.run.provenance import code_provenance, read_code
 from tests.support.paths import REPO
-from tests.support.processes import script, start
+from tests.support.processes import MECHANICS, script, start
 from tests.support.waiting import free_port, wait_for
 
 pytestmark = pytest.mark.system
@@ -23,34 +23,14 @@ def _args(tmp_path, *extra: str, port: int | None = None) -> list[str]:
     return [
         script("der"), "run", str(REPO / "configs" / "point-insertion.yaml"),
         "--out", str(tmp_path), "--set", f"bus.hub=tcp/127.0.0.1:{port or free_port()}",
-        "--set", "learner.min_iter_time_s=3", "--set", "learner.learning_starts=500", *extra,
+        "--set", "learner.min_iter_time_s=3", "--set", "learner.learning_starts=500", "--set", MECHANICS,
+        *extra,
     ]  # fmt: skip
 
 
 def _run_dir(tmp_path):
     dirs = [d for d in tmp_path.iterdir() if d.is_dir()]
     return dirs[0] if len(dirs) == 1 else None
-
-
-def test_der_run_stops_on_iteration_count(tmp_path):
-    out = subprocess.run(
-        _args(tmp_path, "--set", "stop.iterations=2", "--set", "stop.success_rate=null"),
-        cwd=REPO, capture_output=True, text=True, timeout=180, stdin=subprocess.DEVNULL,
-    )  # fmt: skip
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    assert "reached 2 iterations" in out.stdout
-    run_dir = _run_dir(tmp_path)
-    assert str(run_dir) in out.stdout
-    rows = list(csv.DictReader((run_dir / "progress.csv").read_text().splitlines()))
-    assert [int(r["iteration"]) for r in rows] == [1, 2]
-    assert int(rows[-1]["env_steps"]) > 0
-    summary = json.loads((run_dir / "summary.json").read_text())
-    assert summary["iterations"] == 2
-    assert (run_dir / "checkpoints" / "final.pt").is_file()
-    assert (run_dir / "config.yaml").is_file()
-    code = read_code(run_dir)  # the code that made the run: one entry, this start's
-    assert len(code) == 1 and code[0]["resumed"] is False and code[0]["der"]
-    assert code[0]["commit"] == code_provenance()["commit"] and code[0]["libraries"]["torch"]
 
 
 def test_der_run_ctrl_c_stops_cleanly_with_checkpoint(tmp_path):
@@ -110,7 +90,7 @@ def test_der_run_trains_a_pybullet_task_from_the_shipped_demos(tmp_path, config)
     args = [
         script("der"), "run", str(REPO / "configs" / f"{config}.yaml"), "--out", str(tmp_path),
         "--set", f"bus.hub=tcp/127.0.0.1:{free_port()}", "--set", "learner.min_iter_time_s=5",
-        "--set", "learner.learning_starts=500", "--set", "stop.iterations=2",
+        "--set", "learner.learning_starts=500", "--set", "stop.iterations=2", "--set", MECHANICS,
     ]  # fmt: skip
     out = subprocess.run(
         args, cwd=REPO, capture_output=True, text=True, timeout=240, stdin=subprocess.DEVNULL

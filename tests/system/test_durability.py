@@ -34,7 +34,7 @@ from shared.protocol.messages import (
 )
 from shared.service.persist import StateDir, read_checkpoint
 from tests.support.paths import REPO
-from tests.support.processes import script, start, terminate
+from tests.support.processes import MECHANICS, script, start, terminate
 from tests.support.waiting import free_port, wait_for
 
 pytestmark = pytest.mark.system
@@ -70,7 +70,7 @@ def test_a_killed_worker_restarts_as_a_new_incarnation_and_all_it_sends_is_store
         script("der"), "run", CONFIG, "--out", str(tmp_path), "--set", "run_id=wkill",
         "--set", f"bus.hub=tcp/127.0.0.1:{port}", "--set", "stop.success_rate=null",
         "--set", "stop.time_s=30", "--set", "learner.min_iter_time_s=5",
-        "--set", "learner.learning_starts=500",
+        "--set", "learner.learning_starts=500", "--set", MECHANICS,
     ], tmp_path / "der.log")  # fmt: skip
     run_dir = tmp_path / "wkill"
     actor_log = run_dir / "logs" / "actor-0.log"

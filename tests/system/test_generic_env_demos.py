@@ -13,7 +13,7 @@ import pytest
 from der.cli import main
 from shared.demos.files import load
 from tests.support.paths import REPO
-from tests.support.processes import script
+from tests.support.processes import MECHANICS, script
 from tests.support.waiting import free_port
 
 pytestmark = pytest.mark.system
@@ -55,7 +55,7 @@ def test_policy_demos_of_pendulum_train_and_round_trip_through_minari(tmp_path, 
          "--set", f"bus.hub=tcp/127.0.0.1:{free_port()}", "--set", "replay.structure=all_shots_all",
          "--set", "demos.source=files", "--set", f"demos.path={back_dir}", "--set", "demos.count=3",
          "--set", "stop.iterations=2", "--set", "stop.success_rate=null",
-         "--set", "learner.min_iter_time_s=5", "--set", "learner.learning_starts=500"],
+         "--set", "learner.min_iter_time_s=3", "--set", "learner.learning_starts=500", "--set", MECHANICS],
         cwd=REPO, capture_output=True, text=True, timeout=240, stdin=subprocess.DEVNULL,
     )  # fmt: skip
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]

@@ -1,9 +1,11 @@
 """Issue 7, resume: a learner killed mid-run is resumed by `der run` (versions continue, progress.csv
-keeps every earlier row once), and `der run --resume RUN_DIR` continues a finished run."""
+keeps every earlier row once), and `der run --resume RUN_DIR` continues a run that stopped on its
+iteration count (issue 2: a short run ends with a summary, a checkpoint and its code's provenance)."""
 
 from __future__ import annotations
 
 import csv
+import json
 import os
 import signal
 import subprocess
@@ -12,15 +14,16 @@ from pathlib import Path
 
 import pytest
 
+from der.run.provenance import code_provenance, read_code
 from tests.support.paths import REPO
-from tests.support.processes import script, start, terminate
+from tests.support.processes import MECHANICS, script, start, terminate
 from tests.support.waiting import free_port, wait_for
 
 pytestmark = pytest.mark.system
 
 CONFIG = str(REPO / "configs" / "point-insertion.yaml")
 QUICK = ["--set", "learner.min_iter_time_s=3", "--set", "learner.learning_starts=500",
-         "--set", "stop.success_rate=null"]  # fmt: skip
+         "--set", "stop.success_rate=null", "--set", MECHANICS]  # fmt: skip
 
 
 def _rows(run_dir: Path) -> list[dict[str, str]]:
@@ -82,7 +85,7 @@ def test_a_killed_learner_is_resumed_and_the_run_goes_on(tmp_path: Path) -> None
     assert min(new_versions) > max(old_versions), "a resumed learner reused weights versions"
 
 
-def test_der_run_resume_continues_a_finished_run(tmp_path: Path) -> None:
+def test_a_run_stops_on_its_iteration_count_and_der_run_resume_continues_it(tmp_path: Path) -> None:
     port = free_port()
     first = subprocess.run(
         [script("der"), "run", CONFIG, "--out", str(tmp_path), "--set", "run_id=again",
@@ -91,7 +94,14 @@ def test_der_run_resume_continues_a_finished_run(tmp_path: Path) -> None:
     )  # fmt: skip
     assert first.returncode == 0, first.stdout[-2000:] + first.stderr[-2000:]
     run_dir = tmp_path / "again"
-    assert [r["iteration"] for r in _rows(run_dir)] == ["1", "2"]
+    assert "reached 2 iterations" in first.stdout and str(run_dir) in first.stdout
+    rows = _rows(run_dir)
+    assert [r["iteration"] for r in rows] == ["1", "2"] and int(rows[-1]["env_steps"]) > 0
+    assert json.loads((run_dir / "summary.json").read_text())["iterations"] == 2
+    assert (run_dir / "checkpoints" / "final.pt").is_file() and (run_dir / "config.yaml").is_file()
+    code = read_code(run_dir)  # the code that made the run: one entry, this start's
+    assert len(code) == 1 and code[0]["resumed"] is False and code[0]["der"]
+    assert code[0]["commit"] == code_provenance()["commit"] and code[0]["libraries"]["torch"]
     time.sleep(1)
     second = subprocess.run(
         [script("der"), "run", "--resume", str(run_dir), "--set", "stop.iterations=4"],
@@ -103,6 +113,7 @@ def test_der_run_resume_continues_a_finished_run(tmp_path: Path) -> None:
     _check_rows(rows)
     assert len(rows) == 4
     assert "resumed from final.pt" in (run_dir / "logs" / "learner.log").read_text()
+    assert [c["resumed"] for c in read_code(run_dir)] == [False, True]
     for shard in ("replay-0", "replay-1"):
         assert "restored:" in (run_dir / "logs" / f"{shard}.log").read_text()
     # episodes.csv kept the first life's episodes (up to its checkpoint) and goes on from there.

@@ -11,12 +11,12 @@ import json
 import pytest
 
 from tests.support.paths import REPO
-from tests.support.processes import script, start, terminate
+from tests.support.processes import MECHANICS, script, start, terminate
 from tests.support.waiting import free_port, wait_for
 
 pytestmark = pytest.mark.system
 
-ITERATIONS = 6
+ITERATIONS = 4
 
 
 def test_per_service_clis_train_and_stop_on_sigterm(tmp_path):
@@ -28,8 +28,9 @@ def test_per_service_clis_train_and_stop_on_sigterm(tmp_path):
         "--set", f"out_dir={tmp_path}",
         "--set", "stop.success_rate=null",
         "--set", f"stop.iterations={ITERATIONS}",
-        "--set", "learner.min_iter_time_s=5",
+        "--set", "learner.min_iter_time_s=3",
         "--set", "learner.learning_starts=1000",
+        "--set", MECHANICS,
     ]  # fmt: skip
     procs = {
         "pool": start([script("der-pool"), *common], tmp_path / "pool.log"),
@@ -41,7 +42,7 @@ def test_per_service_clis_train_and_stop_on_sigterm(tmp_path):
     run_dir = tmp_path / "clis"
     try:
         wait_for(
-            lambda: (run_dir / "summary.json").exists(), ITERATIONS * 5 + 120, "the learner's summary.json"
+            lambda: (run_dir / "summary.json").exists(), ITERATIONS * 3 + 120, "the learner's summary.json"
         )
         wait_for(lambda: procs["learner"].poll() is not None, 15, "the learner to exit after its stop rule")
         assert procs["learner"].returncode == 0, (tmp_path / "learner.log").read_text()[-3000:]
