@@ -23,7 +23,7 @@ LEARNING_STARTS = 400
     ("ratio", "steps_per_s", "held_back"),
     [
         (192, None, "inserts_deferred"),  # 3 updates of 64 per step: an unpaced worker is far faster
-        (8, 100.0, "samples_refused"),  # an eighth of an update per step: the learner is far faster
+        (8, 200.0, "samples_refused"),  # an eighth of an update per step: the learner is far faster
     ],
 )
 def test_the_replay_ratio_is_held_by_slowing_the_faster_side(make_cfg, ratio, steps_per_s, held_back):
