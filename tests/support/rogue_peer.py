@@ -29,6 +29,9 @@ from tests.support.processes import terminate
 OBS, ACT, WIDTH = 13, 6, 2 * 13 + 6 + 3  # point-insertion; a packed row's width
 
 TARGET = 0.8
+# The target is checked as each iteration closes: iterations of 5 s (the config's 10) end the run up to 5 s
+# sooner once it is met, each still over about 1,500 env steps (15-30 episodes, min_episodes is 10).
+ITERATION = "learner.min_iter_time_s=5"
 
 
 def _bad_replies(hidden: tuple[int, ...]) -> dict[str, list[bytes]]:

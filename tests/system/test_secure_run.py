@@ -23,7 +23,7 @@ from shared.protocol.messages import Done
 from shared.security import certs
 from tests.support.paths import REPO
 from tests.support.processes import script, start, terminate
-from tests.support.rogue_peer import TARGET, _answer, _attack_until_it_ends, _bad_replies
+from tests.support.rogue_peer import ITERATION, TARGET, _answer, _attack_until_it_ends, _bad_replies
 from tests.support.waiting import free_port
 
 pytestmark = pytest.mark.system
@@ -37,7 +37,7 @@ def test_der_run_with_tls_trains_while_an_outsider_and_an_insider_attack(tmp_pat
     run = start([
         script("der"), "run", str(REPO / "configs" / "point-insertion.yaml"), "--out", str(tmp_path / "runs"),
         "--certs", str(certs_dir), "--set", f"bus.hub={hub}", "--set", f"run_id={run_id}",
-        "--set", f"stop.success_rate={TARGET}", "--set", "stop.time_s=420",
+        "--set", f"stop.success_rate={TARGET}", "--set", "stop.time_s=420", "--set", ITERATION,
     ], tmp_path / "run.log")  # fmt: skip
     time.sleep(3.0)  # `der run` takes the hub
     cfg = load_config(None, [f"run_id={run_id}", f"bus.hub={hub}", f"out_dir={tmp_path / 'runs'}",
