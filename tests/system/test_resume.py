@@ -52,9 +52,14 @@ def _check_rows(rows: list[dict[str, str]]) -> None:
         assert values == sorted(values), f"{key} went backwards: {values}"
 
 
+# Training time over both lives: the learner is killed after its third 3 s iteration (9-12 s in), and
+# the time it is down does not count, so the resumed learner closes at least four more iterations.
+BUDGET_S = 25
+
+
 def test_a_killed_learner_is_resumed_and_the_run_goes_on(tmp_path: Path) -> None:
     run = start([script("der"), "run", CONFIG, "--out", str(tmp_path), "--set", "run_id=lkill",
-                 "--set", f"bus.hub=tcp/127.0.0.1:{free_port()}", "--set", "stop.time_s=40", *QUICK],
+                 "--set", f"bus.hub=tcp/127.0.0.1:{free_port()}", "--set", f"stop.time_s={BUDGET_S}", *QUICK],
                 tmp_path / "der.log")  # fmt: skip
     run_dir = tmp_path / "lkill"
     try:
@@ -70,7 +75,7 @@ def test_a_killed_learner_is_resumed_and_the_run_goes_on(tmp_path: Path) -> None
     assert "learner crashed (exit code -9: killed by SIGKILL); restarting (1/3) from its checkpoint" in out, (
         out
     )
-    assert "time budget 40 s spent" in out
+    assert f"time budget {BUDGET_S} s spent" in out
     learner_log = (run_dir / "logs" / "learner.log").read_text()
     assert "resumed from latest.pt" in learner_log
     rows = _rows(run_dir)
