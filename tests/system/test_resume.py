@@ -24,6 +24,10 @@ pytestmark = pytest.mark.system
 CONFIG = str(REPO / "configs" / "point-insertion.yaml")
 QUICK = ["--set", "learner.min_iter_time_s=3", "--set", "learner.learning_starts=500",
          "--set", "stop.success_rate=null", "--set", MECHANICS]  # fmt: skip
+# The killed-learner run's training time over both lives: the learner is killed after its third 3 s
+# iteration (9-12 s in), and the time it is down does not count, so the resumed learner closes at least
+# four more iterations.
+BUDGET_S = 25
 
 
 def _rows(run_dir: Path) -> list[dict[str, str]]:
@@ -50,11 +54,6 @@ def _check_rows(rows: list[dict[str, str]]) -> None:
     for key in ("weights_version", "env_steps", "learner_updates"):
         values = [int(r[key]) for r in rows]
         assert values == sorted(values), f"{key} went backwards: {values}"
-
-
-# Training time over both lives: the learner is killed after its third 3 s iteration (9-12 s in), and
-# the time it is down does not count, so the resumed learner closes at least four more iterations.
-BUDGET_S = 25
 
 
 def test_a_killed_learner_is_resumed_and_the_run_goes_on(tmp_path: Path) -> None:
