@@ -21,9 +21,10 @@ from typing import Any
 
 import numpy as np
 
-from services.replay.compiled import all_finite, jit
+from services.replay.compiled import all_finite
 from services.replay.sumtree import SumTree
 from services.replay.zone import zone_plan
+from shared.compiled import jit
 from shared.protocol.stamps import NO_STAMP, STAMP_WIDTH
 from shared.protocol.transitions import (
     COLUMNS,

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.replay.compiled import jit
+from shared.compiled import jit
 from shared.protocol import fragment_layout as layout
 from shared.protocol.fast_codecs import encode_fragment
 from shared.protocol.messages import RunSpec

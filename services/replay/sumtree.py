@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from services.replay.compiled import jit
+from shared.compiled import jit
 
 FANOUT = 8  # children per node: FANOUT float64 sums fill one 64-byte cache line
 _SHIFT = 3  # log2(FANOUT)

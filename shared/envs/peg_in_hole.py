@@ -79,6 +79,7 @@ from shared.envs.bullet import (
     check_action,
 )
 from shared.envs.bullet_task import BulletTask
+from shared.envs.ik import dls_step
 from shared.envs.quat import fix_sign as _fix_sign
 from shared.envs.quat import quat_angle as _quat_angle
 from shared.envs.quat import quat_mul as _quat_mul
@@ -94,6 +95,8 @@ FLIP = (0.0, 1.0, 0.0, 0.0)  # 180 degrees about y: the flange's z axis pointing
 # A natural elbow-up configuration near the start pose; the start pose is solved from it and the IK's
 # null space is pulled towards it.
 REST_POSE = (0.0, 0.55, 0.0, -1.45, 0.0, 1.15, 0.0)
+_REST = np.array(REST_POSE)
+_ORIGIN, _ZEROS7 = [0.0, 0.0, 0.0], [0.0] * 7
 
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {"sim_steps_per_action": 1, "max_episode_steps": 4000, "max_vel": 0.01, "max_rad": 0.1},
@@ -286,6 +289,7 @@ class PegInHoleEnv(BulletTask):
             lower.append(float(info[8]))
             upper.append(float(info[9]))
         self._limits = (lower, upper, [u - lo for lo, u in zip(lower, upper, strict=True)])
+        self._limit_arrays = (np.array(lower), np.array(upper))
         self._block = self._build_block(vis)
 
         ph = (*self.peg_half, 0.5 * self.peg_length)
@@ -365,8 +369,8 @@ class PegInHoleEnv(BulletTask):
         """Joint targets one damped least-squares step towards the flange pose (pos, orn), within limits.
 
         dq = J^T (J J^T + lambda^2 I)^-1 [gain * position error, gain * rotation-vector error] plus the
-        null-space pull towards REST_POSE; "flange" is link 7's centre-of-mass frame, the frame that
-        PyBullet's Jacobian and constraint pivots use.
+        null-space pull towards REST_POSE (shared/envs/ik.py, compiled); "flange" is link 7's
+        centre-of-mass frame, the frame that PyBullet's Jacobian and constraint pivots use.
         """
         cid, robot = self._cid, self._robot
         q = [s[0] for s in p.getJointStates(robot, ARM_JOINTS, physicsClientId=cid)]
@@ -374,16 +378,11 @@ class PegInHoleEnv(BulletTask):
         cur_pos, cur_orn = ls[0], ls[1]
         e_rot = _quat_rotvec(_quat_mul(orn, (-cur_orn[0], -cur_orn[1], -cur_orn[2], cur_orn[3])))
         err = np.array([pos[0] - cur_pos[0], pos[1] - cur_pos[1], pos[2] - cur_pos[2], *e_rot]) * gain
-        zeros = [0.0] * 7
-        j_lin, j_ang = p.calculateJacobian(robot, FLANGE_LINK, [0.0, 0.0, 0.0], q, zeros, zeros,
+        j_lin, j_ang = p.calculateJacobian(robot, FLANGE_LINK, _ORIGIN, q, _ZEROS7, _ZEROS7,
                                            physicsClientId=cid)  # fmt: skip
-        jac = np.vstack([np.asarray(j_lin), np.asarray(j_ang)])
-        jjt = jac @ jac.T + (self.ik_damping**2) * np.eye(6)
-        j_pinv = jac.T @ np.linalg.solve(jjt, np.eye(6))
-        qa = np.asarray(q)
-        dq = j_pinv @ err + (np.eye(7) - j_pinv @ jac) @ (0.05 * (np.asarray(REST_POSE) - qa))
-        lower, upper, _ = self._limits
-        return [min(u, max(lo, float(v))) for v, lo, u in zip(qa + dq, lower, upper, strict=True)]
+        lower, upper = self._limit_arrays
+        jac = np.array(j_lin + j_ang)
+        return dls_step(jac, err, np.array(q), _REST, self.ik_damping, 0.05, lower, upper).tolist()
 
     def _peg_pose(self):
         """(tip position in the task frame, orientation) of the peg."""

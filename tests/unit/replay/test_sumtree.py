@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 import pytest
 
-from services.replay import compiled
 from services.replay.sumtree import FANOUT, SumTree
 
 pytestmark = pytest.mark.unit
@@ -143,18 +141,3 @@ def test_wide_tree_layout() -> None:
     tree.update(np.array([FANOUT**3]), np.array([4.0]))  # the lone leaf of the last block
     assert tree.total() == 4.0 and tree.min() == 4.0
     assert tree.find_prefixsum(np.array([0.0, 3.9, 4.0, -1.0])).tolist() == [FANOUT**3] * 4
-
-
-def test_jit_without_a_writable_cache_dir_still_compiles(monkeypatch: pytest.MonkeyPatch) -> None:
-    """A read-only install with no writable cache dir: numba refuses cache=True, jit compiles uncached."""
-    from numba.core import config
-
-    monkeypatch.setattr(config, "CACHE_LOCATOR_CLASSES", "UserProvidedCacheLocator")
-    monkeypatch.setattr(config, "CACHE_DIR", "/dev/null/numba-cache")  # under a file: not even root can
-
-    def triple(x):
-        return 3 * x
-
-    with pytest.raises(RuntimeError, match="cannot cache"):
-        numba.njit(cache=True)(triple)
-    assert compiled.jit(triple)(7) == 21
