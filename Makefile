@@ -11,10 +11,10 @@ PYTEST_ARGS ?=
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	# torch first and pinned: the CPU build on this machine's disk, never a multi-GB CUDA download.
-	# --no-compile: pip would byte-compile every module of every package (torch alone: 37 of its 50 s);
-	# Python compiles the modules a run imports on first import and keeps them in __pycache__.
-	$(PIP) install --quiet --no-compile torch==2.13.0
-	$(PIP) install --quiet --no-compile -e '.[dev]'
+	# pip byte-compiles what it installs (torch alone: 37 of its 50 s). Keep it: with PYTHONDONTWRITEBYTECODE
+	# set (as on this machine kind) Python never writes a .pyc, and every process would compile torch anew.
+	$(PIP) install --quiet torch==2.13.0
+	$(PIP) install --quiet -e '.[dev]'
 	touch $@
 
 install: $(VENV)/.installed
