@@ -10,7 +10,8 @@ import numba
 def jit(fn):
     """njit with an on-disk cache when one can be written; without one (read-only install, no writable
     cache directory: numba then refuses cache=True at decoration time) it compiles on first use."""
-    # The GIL stays held (no nogil): a call then runs whole before another Python thread touches the tree.
+    # The GIL stays held (no nogil): a call runs whole before another Python thread touches its arrays
+    # (the replay shard relies on it for its sum tree).
     try:
         return numba.njit(cache=True)(fn)
     except RuntimeError:  # numba: "cannot cache function ...: no locator available"
