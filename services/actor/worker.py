@@ -160,11 +160,15 @@ class ActorWorker:
     def _resend_key(self, key: str) -> str | None:
         """Where a fragment goes again: the same shard while it is alive (its de-duplication then stores
         it once), another live one only when it has gone (a fragment moved to a second shard while the
-        first still holds it would be stored twice)."""
+        first still holds it would be stored twice); None while no shard is live (held, AckedSender)."""
         live = self.shards.members()
         if any(self.keys.shard_insert(int(m)) == key for m in live):  # members are valid shard indices
             return key
         return self._pick_shard()
+
+    def _pool_resend_key(self, key: str) -> str | None:
+        """An episode goes again to the pool while one is live; none is (a partition): it is held."""
+        return key if self.pools.members() else None
 
     def _sync_weights(self) -> None:
         """Ask for weights; every reply is checked whole before anything changes (a bad one leaves the
@@ -283,7 +287,8 @@ class ActorWorker:
         if success:
             self.successes += 1
             seq = self.sender.next_seq()
-            self.sender.send(seq, rec.model_copy(update={"seq": seq}).encode(), self.keys.pool_episodes)
+            self.sender.send(seq, rec.model_copy(update={"seq": seq}).encode(), self.keys.pool_episodes,
+                             rekey=self._pool_resend_key)  # fmt: skip
 
     # ---- the loop ----------------------------------------------------------------------------------
     def run(self, stop: threading.Event) -> None:
@@ -302,6 +307,7 @@ class ActorWorker:
             self.session, self.sender_id, self.keys, a.ack_timeout_s, self.max_unacked, a.max_attempts
         )
         self.shards = LiveSet.shards(self.session, self.keys, self.cfg.replay.num_shards)
+        self.pools = LiveSet(self.session, self.keys, "pool")
         self.metrics_pub = blocking_publisher(self.session, self.keys.episode_metrics)
         # debug.integrity: rows stamped (sender, episode, step), every episode sent whole to the learner.
         audit = self.cfg.debug.integrity
@@ -390,6 +396,7 @@ class ActorWorker:
             if self.audit_pub is not None:
                 self.audit_pub.undeclare()
             self.shards.close()
+            self.pools.close()
             self.sender.close()
             self.session.close()
             env.close()

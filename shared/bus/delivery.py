@@ -30,6 +30,10 @@ class AckedSender:
     one. A resend goes to the same destination while `rekey(old_key)` says it is still there; only a
     destination that has gone gets the message moved elsewhere. Should a moved message still be acked
     by both (the first receiver was slow, not gone), the second ack is counted as `duplicate_stores`.
+    A resend spends one of `max_attempts` only while the network is known to work (some receiver acked
+    since the message last went out, and `rekey` found a live receiver); otherwise it is `held`: resent
+    as often, no attempt spent. So a partition of any length drops nothing (the window fills and the
+    sender waits), and only a receiver that stays deaf while others answer gets a message dropped.
     Acks come from the network: an ack, deferral or rejection of a pending message counts only when it
     names a service the message was sent to (`Keys.receiver_of` of its key, or of a key it was sent to
     before a move); any other is counted in `bad_acks` and changes nothing.
@@ -65,9 +69,10 @@ class AckedSender:
         self._moved_acked: OrderedDict[int, str] = OrderedDict()
         self._receivers: dict[str, str | None] = {}  # key -> the service that acks what is sent on it
         self._seq = 0
+        self._heard_at = -float("inf")  # when a receiver last acked, deferred or rejected a pending message
         self.counts = {
             "sent": 0, "acked": 0, "rejected": 0, "resent": 0, "moved": 0, "deferred": 0, "dropped": 0,
-            "bad_acks": 0, "duplicate_stores": 0,
+            "bad_acks": 0, "duplicate_stores": 0, "held": 0,
         }  # fmt: skip
         self.ack_key = keys.ack(sender_id, self.incarnation)
         acks = self._acks
@@ -100,7 +105,8 @@ class AckedSender:
         self, seq: int, payload: bytes, key: str, rekey: Callable[[str], str | None] | None = None
     ) -> None:
         """Send now; for a resend, `rekey(key)` returns where it goes (the same key while that receiver
-        is alive, another live one when it is gone, None: keep the key)."""
+        is alive, another live one when it is gone), or None when no receiver is live: the resend then goes
+        to `key` again and spends no attempt (`held`). Without `rekey` a resend always goes to `key`."""
         self._pending[seq] = [payload, key, time.monotonic(), 1, rekey, False, (self._receiver(key),)]
         self._put(key, payload)
         self.counts["sent"] += 1
@@ -133,6 +139,7 @@ class AckedSender:
             if entry is not None:
                 del pending[seq]
                 self.counts["acked"] += 1
+                self._heard_at = time.monotonic()
                 if entry[5]:
                     self._moved_acked[seq] = ack.receiver
                     while len(self._moved_acked) > self.MOVED_MEMORY:
@@ -151,12 +158,14 @@ class AckedSender:
                     entry[3] = max(entry[3] - 1, 0)  # the resend it brings spends no attempt
                     self._pending.move_to_end(seq)
                     self.counts["deferred"] += 1
+                    self._heard_at = time.monotonic()
         for seq, reason in ack.rejected:
             entry = pending.get(seq)
             if entry is not None and not self._from_its_receiver(entry, ack.receiver):
                 self.counts["bad_acks"] += 1
             elif pending.pop(seq, None) is not None:
                 self.counts["rejected"] += 1
+                self._heard_at = time.monotonic()
                 log.warning("%s: message %d rejected by %s: %s", self.sender_id, seq, ack.receiver, reason)
 
     def _apply(self, raw: bytes) -> None:
@@ -185,16 +194,25 @@ class AckedSender:
             if now - sent_at < self._timeout_s:
                 break
             del pending[seq]
-            if attempts >= self._max_attempts:
+            new_key = key if rekey is None else rekey(key)
+            # An attempt is spent only when the network is known to work: some receiver acknowledged
+            # something since this message last went out, and rekey found a live one. In a partition
+            # neither holds, so the message is resent as often, but held (no attempt spent) for as
+            # long as it lasts; only a receiver that others' acks show to be deaf uses up its attempts.
+            spend = new_key is not None and self._heard_at >= sent_at
+            if new_key is None:
+                new_key = key
+            if spend and attempts >= self._max_attempts:
                 self.counts["dropped"] += 1
                 log.warning("%s: message %d dropped after %d attempts", self.sender_id, seq, attempts)
                 continue
-            new_key = (rekey(key) if rekey else None) or key
             if new_key != key:  # the old receiver may still ack it late: it was sent there
                 moved = True
                 self.counts["moved"] += 1
                 receivers = (*receivers, self._receiver(new_key))
-            pending[seq] = [payload, new_key, now, attempts + 1, rekey, moved, receivers]
+            if not spend:
+                self.counts["held"] += 1
+            pending[seq] = [payload, new_key, now, attempts + spend, rekey, moved, receivers]
             self._put(new_key, payload)
             self.counts["resent"] += 1
 

@@ -133,7 +133,9 @@ def test_duplicate_is_stored_once_and_acked(bus: Bus) -> None:
         sub.undeclare()
 
 
-def test_unserved_key_is_resent_then_dropped(bus: Bus) -> None:
+def test_unserved_key_is_resent_and_held_while_no_receiver_answers(bus: Bus) -> None:
+    """Nobody acknowledges anything (a partition, as the sender sees it): resends spend no attempt, so the
+    message is never dropped for the network's absence."""
     sender = _sender(bus, "lonely", timeout_s=0.1, max_attempts=3)
     try:
         seq = sender.next_seq()
@@ -142,15 +144,39 @@ def test_unserved_key_is_resent_then_dropped(bus: Bus) -> None:
             make_fragment("lonely", seq, incarnation=sender.incarnation).encode(),
             bus.keys.shard_insert(1),
         )  # nobody serves shard 1
-        wait_for(lambda: (sender.poll(), sender.counts["dropped"] == 1)[1], 5.0, what="message dropped")
+        wait_for(lambda: (sender.poll(), sender.counts["resent"] >= 6)[1], 5.0, what="6 resends")
         c = sender.counts
-        assert c == {
-            "sent": 1, "acked": 0, "rejected": 0, "resent": 2, "moved": 0, "deferred": 0, "dropped": 1,
-            "bad_acks": 0, "duplicate_stores": 0,
-        }, c  # fmt: skip
-        assert sender.in_flight == 0
+        assert c["dropped"] == 0 and c["held"] == c["resent"] and c["acked"] == 0, c
+        assert sender.in_flight == 1
     finally:
         sender.close()
+
+
+def test_unserved_key_is_dropped_after_its_attempts_while_another_receiver_answers(bus: Bus) -> None:
+    """Acks from shard 0 show the network works: the message to shard 1, which nobody serves, uses up its
+    attempts and is dropped (counted), while shard 0's is stored."""
+    with running(bus.session, bus.cfg, [ReplayService(bus.cfg, bus.spec, 0)]):
+        sender = _sender(bus, "lonely", timeout_s=0.1, max_attempts=3)
+        try:
+            lost = sender.next_seq()
+            sender.send(lost, make_fragment("lonely", lost, incarnation=sender.incarnation).encode(),
+                        bus.keys.shard_insert(1))  # fmt: skip
+
+            def _send_one_to_shard_0() -> bool:
+                seq = sender.next_seq()
+                payload = make_fragment("lonely", seq, incarnation=sender.incarnation).encode()
+                sender.send(seq, payload, bus.keys.shard_insert(0))
+                sender.poll()
+                return sender.counts["dropped"] == 1
+
+            wait_for(_send_one_to_shard_0, 10.0, what="message dropped")
+            assert sender.flush(5.0), sender.counts
+        finally:
+            sender.close()
+        c = sender.counts
+        assert c["acked"] == c["sent"] - 1 and c["dropped"] == 1, c
+        assert c["resent"] - c["held"] == 2, c  # attempts 2 and 3 spent, then dropped
+        assert sender.in_flight == 0
 
 
 def test_resend_goes_to_the_rekeyed_live_shard(bus: Bus) -> None:
@@ -172,6 +198,30 @@ def test_resend_goes_to_the_rekeyed_live_shard(bus: Bus) -> None:
         wait_stat(
             bus.session, bus.keys, "replay", "0", lambda d: d["shard"]["size"] == 5, what="rekeyed rows"
         )
+
+
+def test_a_message_with_no_live_receiver_is_held_and_sent_once_one_is_back(bus: Bus) -> None:
+    """A partition (no shard live, as the worker's rekey sees it) spends no attempts: the message is held
+    (resent, no attempt spent) for as long as it lasts, here 10 timeouts against 2 attempts, then
+    delivered to the shard that is back."""
+    reachable = threading.Event()
+    sender = _sender(bus, "held", timeout_s=0.1, max_attempts=2)
+    try:
+        seq = sender.next_seq()
+        payload = make_fragment("held", seq, rows=4, incarnation=sender.incarnation).encode()
+        sender.send(seq, payload, bus.keys.shard_insert(0),
+                    rekey=lambda key: key if reachable.is_set() else None)  # fmt: skip
+        wait_for(lambda: (sender.poll(), sender.counts["held"] >= 10)[1], 10.0, what="10 holds")
+        c = sender.counts
+        assert c["dropped"] == 0 and c["resent"] == c["held"] and sender.in_flight == 1, c
+        with running(bus.session, bus.cfg, [ReplayService(bus.cfg, bus.spec, 0)]):
+            reachable.set()
+            assert sender.flush(10.0), sender.counts
+            wait_stat(bus.session, bus.keys, "replay", "0", lambda d: d["shard"]["size"] == 4, what="rows")
+    finally:
+        sender.close()
+    c = sender.counts
+    assert c["acked"] == 1 and c["dropped"] == 0, c
 
 
 def _send_all(sender: AckedSender, key: str, n: int, rows: int) -> None:
