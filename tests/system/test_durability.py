@@ -21,7 +21,6 @@ from typing import Any
 import numpy as np
 import pytest
 
-from shared.bus.delivery import Dedup
 from shared.bus.session import payload_bytes
 from shared.config import load_config
 from shared.protocol.messages import (
@@ -32,9 +31,10 @@ from shared.protocol.messages import (
     StatsRequest,
     decode_message,
 )
-from shared.service.persist import StateDir, read_checkpoint
+from shared.service.persist import read_checkpoint
 from tests.support.paths import REPO
 from tests.support.processes import MECHANICS, script, start, terminate
+from tests.support.stored import newest_state, seqs, stored_counts
 from tests.support.waiting import free_port, wait_for
 
 pytestmark = pytest.mark.system
@@ -47,21 +47,6 @@ def _children(pid: int) -> list[int]:
         return sorted(int(x) for x in Path(f"/proc/{pid}/task/{pid}/children").read_text().split())
     except FileNotFoundError:
         return []
-
-
-def _newest_state(run_dir: Path, name: str) -> dict[str, Any]:
-    s = StateDir(run_dir / "state" / name, name)
-    gen, path = max(s.files("ckpt").items())
-    meta, _ = read_checkpoint(path)
-    return meta
-
-
-def _stored(meta: dict[str, Any]) -> dict[tuple[str, str], int]:
-    return Dedup.from_state(meta["dedup"]).stored
-
-
-def _seqs(meta: dict[str, Any]) -> set[tuple[str, str, int]]:
-    return {(s, i, q) for (s, i), seqs in Dedup.from_state(meta["dedup"]).recorded().items() for q in seqs}
 
 
 def test_a_killed_worker_restarts_as_a_new_incarnation_and_all_it_sends_is_stored(tmp_path: Path) -> None:
@@ -101,7 +86,7 @@ def test_a_killed_worker_restarts_as_a_new_incarnation_and_all_it_sends_is_store
     assert counts["dropped"] == counts["rejected"] == counts["duplicate_stores"] == 0, counts
     stored = {"killed": 0, "restarted": 0}
     for name in ("replay-0", "replay-1", "pool-0"):
-        per = _stored(_newest_state(run_dir, name))
+        per = stored_counts(newest_state(run_dir, name))
         stored["killed"] += per.get(("0.w0", killed), 0)
         stored["restarted"] += per.get(("0.w0", restarted), 0)
     assert stored["killed"] > 0, "the worker was killed before it sent anything: the test proves nothing"
@@ -225,7 +210,7 @@ def test_a_killed_shard_restores_all_it_acknowledged_while_training_goes_on(tmp_
         # Nothing it acknowledged is lost, counted exactly: every acked (incarnation, seq) is stored again.
         after = client.query(client.keys.checkpoint("replay", "1"), CheckpointRequest(), CheckpointInfo)
         again, again_arrays = read_checkpoint(Path(after.path))
-        lost = acked_before - {(i, q) for _, i, q in _seqs(again)}
+        lost = acked_before - {(i, q) for _, i, q in seqs(again)}
         assert lost == set(), f"{len(lost)} of {len(acked_before)} acknowledged fragments lost"
         # uids continue: every checkpointed row is still there under its uid, new rows got new ones.
         assert np.isin(arrays["shard.uid"], again_arrays["shard.uid"]).all()
@@ -239,7 +224,7 @@ def test_a_killed_shard_restores_all_it_acknowledged_while_training_goes_on(tmp_
     for name in ("learner", "actor", "replay-0", "replay-1", "pool"):
         assert procs[name].returncode == 0, f"{name}: {procs[name].returncode}"
     # Retries while shard 1 was down went to shard 0; none is stored by both.
-    both = _seqs(_newest_state(run_dir, "replay-0")) & _seqs(_newest_state(run_dir, "replay-1"))
+    both = seqs(newest_state(run_dir, "replay-0")) & seqs(newest_state(run_dir, "replay-1"))
     assert both == set(), f"{len(both)} fragments stored by both shards"
     actor_text = log["actor"].read_text()
     stops = re.findall(r"stopped \(incarnation [0-9a-f]+\): .*?(\{.*\})", actor_text)

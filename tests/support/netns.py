@@ -1,0 +1,152 @@
+"""Hosts for the multi-host tests: Linux network namespaces on one bridge, each its own host with its own
+address, and the faults a network has: a partition (the host's link set down) and its heal.
+
+    with Network() as net:
+        hub = net.host("hub")                  # 10.77.N.1, in namespace der<pid>n<N>-hub
+        p = hub.start([script("der-pool"), ...], log)
+        net.partition(hub); net.heal(hub)
+
+The test process itself stays in the root namespace, which has an address on the bridge too
+(`net.gateway`), so its own Zenoh session reaches every host. Everything is made with `ip` (iproute2)
+and needs root; `close()` (or leaving the `with`) kills what still runs in the namespaces and removes them
+and the bridge, also after a failed test.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import os
+import shutil
+import signal
+import subprocess
+import time
+from pathlib import Path
+from types import TracebackType
+
+from tests.support.processes import start
+
+_counter = itertools.count()
+
+
+class NetnsUnavailable(RuntimeError):
+    """This machine cannot make network namespaces here (not root, or no iproute2)."""
+
+
+def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
+    p = subprocess.run(["ip", *args], capture_output=True, text=True, timeout=30)
+    if check and p.returncode != 0:
+        raise RuntimeError(f"ip {' '.join(args)} failed ({p.returncode}): {p.stderr.strip()}")
+    return p
+
+
+def check_available() -> None:
+    """Raise NetnsUnavailable with the reason when namespaces cannot be made here."""
+    if shutil.which("ip") is None:
+        raise NetnsUnavailable("iproute2's `ip` is not installed")
+    if os.geteuid() != 0:
+        raise NetnsUnavailable("network namespaces need root (run the multihost group as root)")
+
+
+class Host:
+    """One network namespace on the bridge: its name, address, and the processes started in it."""
+
+    def __init__(self, net: Network, name: str, ns: str, addr: str, veth_host: str):
+        self.net = net
+        self.name = name
+        self.ns = ns
+        self.addr = addr
+        self.veth_host = veth_host  # the pair's end on the bridge, in the root namespace
+        self.procs: list[subprocess.Popen] = []
+
+    def endpoint(self, port: int = 0, proto: str = "tcp") -> str:
+        return f"{proto}/{self.addr}:{port}"
+
+    def start(self, args: list[str], log: Path) -> subprocess.Popen:
+        """Start a command in this host's namespace (`ip netns exec` execs it: the pid is the command's)."""
+        p = start(["ip", "netns", "exec", self.ns, *args], log)
+        self.procs.append(p)
+        return p
+
+
+class Network:
+    """A bridge in the root namespace and hosts (namespaces) on it, in subnet 10.77.N.0/24."""
+
+    def __init__(self) -> None:
+        check_available()
+        n = next(_counter)
+        self.tag = f"der{os.getpid() % 100000}n{n}"
+        self.subnet = 10 + (os.getpid() * 7 + n) % 240  # third octet: runs side by side rarely collide
+        self.bridge = f"dbr{os.getpid() % 100000}{n}"[:15]
+        self.gateway = f"10.77.{self.subnet}.254"
+        self.hosts: dict[str, Host] = {}
+        self._closed = False
+        _ip("link", "add", self.bridge, "type", "bridge")
+        try:
+            _ip("addr", "add", f"{self.gateway}/24", "dev", self.bridge)
+            _ip("link", "set", self.bridge, "up")
+        except BaseException:
+            self.close()
+            raise
+
+    def host(self, name: str) -> Host:
+        """A new namespace with one veth pair to the bridge, its loopback up, address 10.77.N.<k>."""
+        k = len(self.hosts) + 1
+        ns = f"{self.tag}-{name}"
+        addr = f"10.77.{self.subnet}.{k}"
+        outer, inner = f"{self.bridge[:11]}h{k}", f"{self.bridge[:11]}c{k}"
+        _ip("netns", "add", ns)
+        host = self.hosts[name] = Host(self, name, ns, addr, outer)
+        _ip("link", "add", outer, "type", "veth", "peer", "name", inner)
+        _ip("link", "set", inner, "netns", ns)
+        _ip("link", "set", outer, "master", self.bridge)
+        _ip("link", "set", outer, "up")
+        _ip("-n", ns, "addr", "add", f"{addr}/24", "dev", inner)
+        _ip("-n", ns, "link", "set", inner, "up")
+        _ip("-n", ns, "link", "set", "lo", "up")
+        return host
+
+    # ---- faults ------------------------------------------------------------------------------------
+    def partition(self, host: Host) -> None:
+        """Cut the host off: its link to the bridge goes down, every packet to or from it is lost."""
+        _ip("link", "set", host.veth_host, "down")
+
+    def heal(self, host: Host) -> None:
+        _ip("link", "set", host.veth_host, "up")
+
+    # ---- teardown ----------------------------------------------------------------------------------
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for host in self.hosts.values():
+            for p in host.procs:
+                if p.poll() is None:
+                    try:
+                        p.send_signal(signal.SIGCONT)  # a stopped process cannot die of SIGKILL's wait
+                        p.kill()
+                    except ProcessLookupError:
+                        pass
+            # Whatever else runs there (a service's spawned workers): killed before the namespace goes.
+            pids = _ip("netns", "pids", host.ns, check=False).stdout.split()
+            for pid in pids:
+                with contextlib.suppress(ProcessLookupError, ValueError):
+                    os.kill(int(pid), signal.SIGKILL)
+            for p in host.procs:
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    p.wait(timeout=10)
+        deadline = time.monotonic() + 10
+        for host in self.hosts.values():
+            while _ip("netns", "pids", host.ns, check=False).stdout.split() and time.monotonic() < deadline:
+                time.sleep(0.1)
+            _ip("netns", "del", host.ns, check=False)
+            _ip("link", "del", host.veth_host, check=False)
+        _ip("link", "del", self.bridge, check=False)
+
+    def __enter__(self) -> Network:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
