@@ -6,7 +6,7 @@ PYTHON ?= python3
 CONFIG ?= configs/point-insertion.yaml
 PYTEST_ARGS ?=
 
-.PHONY: install train test test-unit test-quick test-integration test-system lint bench clean
+.PHONY: install train test test-unit test-quick test-integration test-system test-multihost lint bench clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -48,6 +48,11 @@ test-integration: install
 
 test-system: install
 	$(PY) -m pytest -m system -q $(PYTEST_ARGS)
+
+# Services on separate hosts: network namespaces on a bridge, with partitions and stopped shards (root).
+# Required here: where namespaces cannot be made, the group fails instead of skipping.
+test-multihost: install
+	DER_REQUIRE_MULTIHOST=1 $(PY) -m pytest -m multihost -q $(PYTEST_ARGS)
 
 # The benchmarks' baselines (cpprb, Stable-Baselines3, MuJoCo) are their own extra: tests do not need them.
 bench: install

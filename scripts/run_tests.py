@@ -1,9 +1,10 @@
-"""`make test`: the unit group and the integration + system group, side by side.
+"""`make test`: the unit group and the integration + system + multihost group, side by side.
 
     python scripts/run_tests.py [--workers auto] [--serial] [-- PYTEST_ARGS...]
 
-The integration and system tests run one at a time (they start Zenoh sessions and whole runs of their
-own) and leave part of the CPU idle while runs start, stop and wait; the unit group is pure CPU work. So
+The integration, system and multihost tests run one at a time (they start Zenoh sessions and whole runs
+of their own, the multihost ones across network namespaces) and leave part of the CPU idle while runs
+start, stop and wait; the unit group is pure CPU work. So
 the unit group runs beside them at the lowest CPU priority there is (Linux SCHED_IDLE: it gets a core
 only when no other process wants it; elsewhere nice 19), on every core (pytest-xdist), and the runs of
 the other group keep the CPU they had when they ran alone. The integration group prints as it goes; the
@@ -38,7 +39,7 @@ def lowest_priority() -> None:
 def groups(workers: str, extra: list[str]) -> tuple[list[str], list[str]]:
     py = [sys.executable, "-m", "pytest", "-q"]
     unit = [*py, "-m", "unit", "-n", workers, "--durations=15", *extra]
-    runs = [*py, "-m", "integration or system", "--durations=25", *extra]
+    runs = [*py, "-m", "integration or system or multihost", "--durations=25", *extra]
     return unit, runs
 
 
@@ -57,17 +58,17 @@ def main(argv: list[str] | None = None) -> int:
     if args.serial:
         print("== unit group", flush=True)
         unit_rc = subprocess.call(unit_cmd, cwd=REPO)
-        print("== integration and system group", flush=True)
+        print("== integration, system and multihost group", flush=True)
         runs_rc = subprocess.call(runs_cmd, cwd=REPO)
     else:
         log_path = args.unit_log.resolve()
         log_path.parent.mkdir(parents=True, exist_ok=True)
         print(
-            f"== unit group: running beside the integration and system group at the lowest CPU priority; "
-            f"its report ({_shown(log_path)}) follows theirs",
+            f"== unit group: running beside the integration, system and multihost group at the lowest CPU "
+            f"priority; its report ({_shown(log_path)}) follows theirs",
             flush=True,
         )
-        print("== integration and system group", flush=True)
+        print("== integration, system and multihost group", flush=True)
         with open(log_path, "wb") as log:
             unit = subprocess.Popen(
                 unit_cmd, cwd=REPO, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
@@ -85,10 +86,11 @@ def main(argv: list[str] | None = None) -> int:
                     unit.wait()
         print(f"== unit group ({_shown(log_path)})", flush=True)
         sys.stdout.write(log_path.read_text(errors="replace"))
-        print(f"== the integration and system group ended after {t_runs:.0f} s", flush=True)
+        print(f"== the integration, system and multihost group ended after {t_runs:.0f} s", flush=True)
     total = time.monotonic() - t0
-    print(f"== unit: exit {unit_rc}; integration and system: exit {runs_rc}; {total:.0f} s", flush=True)
-    return overall_status({"unit": unit_rc, "integration and system": runs_rc})
+    print(f"== unit: exit {unit_rc}; integration, system and multihost: exit {runs_rc}; {total:.0f} s",
+          flush=True)  # fmt: skip
+    return overall_status({"unit": unit_rc, "integration, system and multihost": runs_rc})
 
 
 def _shown(path: Path) -> str:

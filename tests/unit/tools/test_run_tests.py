@@ -22,9 +22,9 @@ _spec.loader.exec_module(rt)
 
 def test_the_overall_status_is_the_first_failure_and_no_tests_is_a_failure(capsys):
     assert rt.overall_status({"unit": 0, "integration and system": 0}) == 0
-    assert rt.overall_status({"unit": 0, "integration and system": 5}) == 5
+    assert rt.overall_status({"unit": 0, "integration, system and multihost": 5}) == 5
     assert "no tests collected" in capsys.readouterr().err
-    assert rt.overall_status({"unit": 1, "integration and system": 5}) == 1
+    assert rt.overall_status({"unit": 1, "integration, system and multihost": 5}) == 1
 
 
 def test_both_groups_get_the_extra_arguments_and_only_the_unit_group_runs_on_every_core():
@@ -32,7 +32,7 @@ def test_both_groups_get_the_extra_arguments_and_only_the_unit_group_runs_on_eve
     assert unit[:3] == runs[:3] == [sys.executable, "-m", "pytest"]
     marker = lambda cmd: cmd[cmd.index("-m", 3) + 1]  # noqa: E731 (after `python -m pytest`)
     assert marker(unit) == "unit" and unit[unit.index("-n") + 1] == "3" and unit[-1] == "-x"
-    assert marker(runs) == "integration or system" and "-n" not in runs and runs[-1] == "-x"
+    assert marker(runs) == "integration or system or multihost" and "-n" not in runs and runs[-1] == "-x"
 
 
 @pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="SCHED_IDLE is Linux's")
@@ -53,5 +53,5 @@ def test_a_run_that_collects_no_test_exits_non_zero(tmp_path):
     )  # fmt: skip
     assert out.returncode == 5, out.stdout[-2000:] + out.stderr[-2000:]
     assert "the unit group failed (pytest exit 5: no tests collected)" in out.stderr
-    assert "the integration and system group failed" in out.stderr
+    assert "the integration, system and multihost group failed" in out.stderr
     assert "deselected" in (tmp_path / "unit.log").read_text()  # the unit group's report, kept apart
