@@ -4,6 +4,7 @@ der run CONFIG [--set key=value ...] [--out DIR]   start every service here and 
 der status [--run-id ID]                            live services (liveliness) and their stats
 der config show CONFIG [--set key=value ...]        the resolved config with every default
 der certs init DIR                                  a CA and per-role certificates (--certs DIR turns TLS on)
+der router --listen tcp/0.0.0.0:7447                a Zenoh router the services join as clients (many hosts)
 """
 
 from __future__ import annotations
@@ -75,6 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     from der.evaluate.render import add_render_command
     from der.experiments.cli import add_experiment_command
     from der.results.cli import add_plot_command
+    from der.router import add_router_command
 
     add_certs_commands(sub)
     add_demo_commands(sub)
@@ -82,6 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_experiment_command(sub)
     add_plot_command(sub)
     add_eval_command(sub)
+    add_router_command(sub)
     return p
 
 
