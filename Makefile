@@ -26,14 +26,17 @@ lint: install
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 
-# Every group of tests (tests/unit, tests/integration, tests/system), both groups at once:
-# integration and system tests start Zenoh sessions and whole runs of their own, so they run one at a time,
+# Every group of tests (tests/unit, tests/integration, tests/system, tests/multihost), two groups at once:
+# integration, system and multihost tests start Zenoh sessions and whole runs of their own (the multihost
+# ones across network namespaces, as root: scripts/multihost_deps.sh installs ip and iptables if missing),
+# so they run one at a time,
 # and the unit group (pure CPU work, on every core with pytest-xdist) runs beside them at the lowest CPU
 # priority, on the CPU their runs leave idle (scripts/run_tests.py; TEST_SERIAL=1: one group after the other).
 # Fails on pytest's exit 5 (no tests collected), as on any non-zero exit.
 TEST_WORKERS ?= auto
 TEST_SERIAL ?=
 test: install lint
+	scripts/multihost_deps.sh
 	$(PY) scripts/run_tests.py --workers $(TEST_WORKERS) $(if $(TEST_SERIAL),--serial) -- $(PYTEST_ARGS)
 
 test-unit: install
@@ -52,6 +55,7 @@ test-system: install
 # Services on separate hosts: network namespaces on a bridge, with partitions and stopped shards (root).
 # Required here: where namespaces cannot be made, the group fails instead of skipping.
 test-multihost: install
+	scripts/multihost_deps.sh
 	DER_REQUIRE_MULTIHOST=1 $(PY) -m pytest -m multihost -q $(PYTEST_ARGS)
 
 # The benchmarks' baselines (cpprb, Stable-Baselines3, MuJoCo) are their own extra: tests do not need them.

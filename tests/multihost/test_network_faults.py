@@ -5,6 +5,8 @@
   every fragment and episode they sent is stored, once; training goes on.
 - SIGSTOP of one shard for longer than the lease: the learner keeps training on the other shard, and
   samples from both again after SIGCONT.
+- kill -9 of the learner, then a restart with --resume: its weights versions continue above every one it
+  published, and no worker ever takes an older version than it held.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import json
 import os
 import re
 import signal
+import threading
 import time
 from collections import Counter
 
@@ -34,7 +37,11 @@ MECHANIC_SETS = [
 
 
 def _learner(client: Client) -> dict:
-    return client.stats("learner", "0") or {}
+    # For up to about 30 s after a host is cut off, queries between the hosts still connected time out now
+    # and then (Zenoh's peer mesh; docs/architecture.md): ask again for longer than that before failing.
+    stats = client.stats("learner", "0", within_s=90.0)
+    assert stats is not None, "the learner answered no stats query for 90 s"
+    return stats
 
 
 def _batches(client: Client, shard: str) -> int:
@@ -61,8 +68,9 @@ def test_a_partitioned_actor_host_resends_after_the_heal_and_loses_nothing(net: 
         _wait_training(client, run)
         net.partition(run.actor_host)
         cut = time.monotonic()
-        wait_for(lambda: not client.alive("actor", "0"), LEASE_MS / 1000 * 3 + 5,
-                 "the actor to drop out of the run's view")  # fmt: skip
+        # Seen here with a 2 s lease: 1.7 to 22 s until no service of the run still answers for the actor.
+        wait_for(lambda: not client.alive("actor", "0"), 60, "the actor to drop out of the run's view")
+        print(f"the cut-off actor dropped out of view after {time.monotonic() - cut:.1f} s")
         steps_cut = _learner(client)["env_steps"]
         time.sleep(max(0.0, partition_s - (time.monotonic() - cut)))
         steps_during = _learner(client)["env_steps"] - steps_cut
@@ -106,8 +114,7 @@ def test_a_stopped_shard_is_left_out_while_stopped_and_sampled_again_after(net: 
         _wait_training(client, run)
         os.kill(shard1.pid, signal.SIGSTOP)
         stopped_at = time.monotonic()
-        wait_for(lambda: not client.alive("replay", "1"), LEASE_MS / 1000 * 3 + 5,
-                 "the stopped shard to drop out of the run's view")  # fmt: skip
+        wait_for(lambda: not client.alive("replay", "1"), 60, "the stopped shard to drop out of view")
         at = _learner(client)["updates"]
         time.sleep(4.0)
         trained = _learner(client)["updates"] - at
@@ -124,4 +131,52 @@ def test_a_stopped_shard_is_left_out_while_stopped_and_sampled_again_after(net: 
         net.close()
     assert out_for > LEASE_MS / 1000
     assert trained > 20, f"the learner trained {trained} updates in 4 s while shard 1 was stopped"
+    assert all(c == 0 for c in codes.values()), (codes, run.all_logs())
+
+
+def test_a_killed_learner_resumes_above_its_versions_and_no_worker_takes_an_older_one(
+    net: Network, tmp_path
+) -> None:
+    run = SpreadRun(net, tmp_path, "lkill", MECHANIC_SETS)
+    run.start_all()
+    client = run.client()
+    held: dict[str, list[tuple[str, int]]] = {"0.w0": [], "0.w1": []}  # (incarnation, version) seen
+    watching = threading.Event()
+
+    def _watch() -> None:
+        while not watching.is_set():
+            for w, seen in held.items():
+                s = client.stats("worker", w, within_s=3.0) or {}
+                if s.get("weights_version", -1) >= 0:
+                    seen.append((s["weights_incarnation"], s["weights_version"]))
+            time.sleep(0.2)
+
+    watcher = threading.Thread(target=_watch, daemon=True)
+    try:
+        _wait_training(client, run)
+        first = _learner(client)
+        latest = run.run_dir / "checkpoints" / "latest.pt"
+        wait_for(latest.exists, 60, "the learner's checkpoint of an iteration")
+        watcher.start()
+        wait_for(lambda: all(seen for seen in held.values()), 30, "the workers' weights versions")
+        os.kill(run.procs["learner"].pid, signal.SIGKILL)
+        run.procs["learner"].wait()
+        last_published = max(v for seen in held.values() for _, v in seen)
+        run.start("learner", ["--resume"])
+        resumed = wait_for(lambda: _learner(client).get("resumed") or None, 120, "the resumed learner")
+        new = _learner(client)["weights_incarnation"]
+        wait_for(lambda: all(seen and seen[-1][0] == new for seen in held.values()), 60,
+                 "both workers following the resumed learner")  # fmt: skip
+        watching.set()
+        watcher.join(10)
+        codes = run.stop_all()
+    finally:
+        watching.set()
+        client.close()
+        net.close()
+    assert new != first["weights_incarnation"]
+    assert resumed["weights_version_from"] > last_published, (resumed, last_published)
+    for w, seen in held.items():
+        versions = [v for _, v in seen]
+        assert versions == sorted(versions), f"worker {w} took an older version: {seen}"
     assert all(c == 0 for c in codes.values()), (codes, run.all_logs())

@@ -68,6 +68,22 @@ class Host:
         self.procs.append(p)
         return p
 
+    def drop_incoming(self, share: float) -> None:
+        """Lose `share` of the packets that reach this host from the bridge (loopback untouched)."""
+        if shutil.which("iptables") is None:
+            raise NetnsUnavailable("packet loss needs iptables (apt-get install iptables)")
+        cmd = ["ip", "netns", "exec", self.ns, "iptables", "-A", "INPUT", "!", "-i", "lo", "-m", "statistic",
+               "--mode", "random", "--probability", f"{share:g}", "-j", "DROP"]  # fmt: skip
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=30)
+        if p.returncode != 0:
+            raise RuntimeError(f"iptables in {self.ns} failed: {p.stderr.strip()}")
+
+    def dropped_incoming(self) -> int:
+        """Packets that drop_incoming's rule has dropped so far."""
+        cmd = ["ip", "netns", "exec", self.ns, "iptables", "-L", "INPUT", "-v", "-n", "-x"]
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=30).stdout
+        return sum(int(line.split()[0]) for line in out.splitlines() if "statistic" in line)
+
 
 class Network:
     """A bridge in the root namespace and hosts (namespaces) on it, in subnet 10.77.N.0/24."""

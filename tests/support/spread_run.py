@@ -1,6 +1,7 @@
 """A der run spread over network-namespace hosts (tests/support/netns.py), each service from its own CLI:
 
     hub:      the pool (listening on the run's well-known endpoint, hub:7447) and the learner
+              (with router=True: a `der router` on hub:7447, every service its client)
     shard-K:  replay shard K, one host each
     actors:   one actor service with its workers
 
@@ -12,10 +13,14 @@ role are made with the hosts' addresses in them, and names are checked on connec
 
 from __future__ import annotations
 
+import contextlib
 import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
+
+import zenoh
 
 from shared.bus.session import open_session, payload_bytes
 from shared.config import RunConfig, load_config
@@ -24,19 +29,32 @@ from shared.protocol.messages import Stats, StatsRequest, decode_message
 from tests.support.netns import Host, Network
 from tests.support.paths import REPO
 from tests.support.processes import script, terminate
+from tests.support.waiting import wait_for
 
 CONFIG = str(REPO / "configs" / "point-insertion.yaml")
-HUB_PORT = 7447
+HUB_PORT = 7447  # the pool's, or with a router the router's
+PROXY_PORT = 7448  # the delay proxy in front of the router
 
 
 class SpreadRun:
+    """The hosts and service processes of one run. `router=True`: a `der router` on the hub host, every
+    service a client of it (one link each) instead of a peer of every other; `delay_ms` (with the router)
+    puts a proxy that delays each direction by that much between every client and the router
+    (tests/support/delay_proxy.py); `loss` drops that share of the packets arriving at every host
+    (iptables' statistic match, real packet loss that TCP recovers from)."""
+
     def __init__(self, net: Network, tmp: Path, run_id: str, sets: list[str], shards: int = 2,
-                 tls: bool = False):  # fmt: skip
-        self.net, self.tmp, self.run_id, self.tls = net, tmp, run_id, tls
+                 tls: bool = False, router: bool = False, delay_ms: float = 0.0,
+                 loss: float = 0.0):  # fmt: skip
+        if delay_ms and not router:
+            raise ValueError("the delay proxy sits in front of the router: delay_ms needs router=True")
+        self.net, self.tmp, self.run_id, self.tls, self.router = net, tmp, run_id, tls, router
         self.hub = net.host("hub")
         self.shard_hosts = [net.host(f"shard{k}") for k in range(shards)]
         self.actor_host = net.host("actors")
         self.sets = ["bus.hub=null", f"out_dir={tmp / 'runs'}", f"replay.num_shards={shards}", *sets]
+        if router:
+            self.sets.append("bus.mode=client")
         self.certs = tmp / "certs"
         if tls:
             from shared.security import certs
@@ -48,6 +66,33 @@ class SpreadRun:
         self.hub_endpoint = self.hub.endpoint(HUB_PORT, self.proto)
         self.procs: dict[str, subprocess.Popen] = {}
         self.logs: dict[str, Path] = {}
+        self.connect_endpoint = self.hub_endpoint  # where services connect: the hub, or the delay proxy
+        if router:
+            self._start_router(delay_ms)
+        if loss:
+            for host in net.hosts.values():
+                host.drop_incoming(loss)
+
+    def _start_router(self, delay_ms: float) -> None:
+        self.procs["router"] = self._log_start("router", self.hub, [
+            script("der"), "router", CONFIG, "--listen", self.hub_endpoint,
+            *[x for s in self.sets if s.startswith("bus.lease_ms") for x in ("--set", s)],
+        ])  # fmt: skip
+        wait_for(lambda: "listening" in self.logs["router"].read_text(), 30, "the router to listen")
+        if delay_ms:
+            proxy = self.hub.endpoint(PROXY_PORT)
+            self.procs["proxy"] = self._log_start("proxy", self.hub, [
+                sys.executable, "-m", "tests.support.delay_proxy", "--listen", proxy.split("/", 1)[1],
+                "--to", self.hub_endpoint.split("/", 1)[1], "--delay-ms", str(delay_ms),
+            ])  # fmt: skip
+            wait_for(lambda: "listening" in self.logs["proxy"].read_text(), 30, "the delay proxy to listen")
+            self.connect_endpoint = proxy
+
+    def _log_start(self, name: str, host: Host, args: list[str]) -> subprocess.Popen:
+        n = sum(1 for k in self.logs if k.split("#")[0] == name)
+        log = self.tmp / (f"{name}.log" if n == 0 else f"{name}.{n}.log")
+        self.logs[name if n == 0 else f"{name}#{n}"] = log
+        return host.start(args, log)
 
     @property
     def run_dir(self) -> Path:
@@ -57,6 +102,8 @@ class SpreadRun:
         args = [CONFIG, "--run-id", self.run_id, *[x for s in self.sets for x in ("--set", s)]]
         if self.tls:
             args += ["--certs", str(self.certs)]
+        if self.router:
+            return [*args, "--connect", self.connect_endpoint]
         args += ["--listen", host.endpoint(listen_port, self.proto)]
         if listen_port != HUB_PORT:
             args += ["--connect", self.hub_endpoint]
@@ -75,10 +122,7 @@ class SpreadRun:
             host, cmd, port = self.actor_host, [script("der-actor")], 0
         else:
             raise ValueError(name)
-        n = sum(1 for k in self.logs if k.split("#")[0] == name)
-        log = self.tmp / (f"{name}.log" if n == 0 else f"{name}.{n}.log")
-        self.logs[name if n == 0 else f"{name}#{n}"] = log
-        p = host.start([*cmd, *self._args(host, port), *(extra or [])], log)
+        p = self._log_start(name, host, [*cmd, *self._args(host, port), *(extra or [])])
         self.procs[name] = p
         return p
 
@@ -102,8 +146,8 @@ class SpreadRun:
         if self.tls:
             sets += ["bus.security.tls=true", f"bus.security.certs_dir={self.certs}"]
         cfg = load_config(CONFIG, sets)
-        cfg.bus.listen = [f"{self.proto}/{self.net.gateway}:0"]
-        cfg.bus.connect = [self.hub_endpoint]
+        cfg.bus.listen = [] if self.router else [f"{self.proto}/{self.net.gateway}:0"]
+        cfg.bus.connect = [self.hub_endpoint]  # the router itself, not through the delay proxy
         return cfg
 
     def client(self) -> Client:
@@ -112,7 +156,7 @@ class SpreadRun:
     def stop_all(self) -> dict[str, int]:
         """SIGTERM every service still running (actor first, the pool last); their exit codes."""
         codes = {}
-        order = ["actor", "learner", "replay", "pool"]
+        order = ["actor", "learner", "replay", "pool", "proxy", "router"]
         for name in sorted(self.procs, key=lambda n: order.index(n.split("-")[0])):
             codes[name], _ = terminate(self.procs[name], within_s=15)
         return codes
@@ -143,4 +187,6 @@ class Client:
         return any(r.ok is not None for r in replies)
 
     def close(self) -> None:
-        self.session.close()
+        # Closing waits on every link; one to a host still cut off may time out. Never mask a test's error.
+        with contextlib.suppress(zenoh.ZError):
+            self.session.close()
