@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -46,6 +47,33 @@ def check_available() -> None:
         raise NetnsUnavailable("iproute2's `ip` is not installed")
     if os.geteuid() != 0:
         raise NetnsUnavailable("network namespaces need root (run the multihost group as root)")
+
+
+def _dead(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    return False
+
+
+def sweep_stale() -> None:
+    """Remove the namespaces and bridges of test processes that are gone (killed before their cleanup):
+    their names carry the pid that made them (der<pid>n<k>-<host>, dbr<pid>x<k>)."""
+    for line in _ip("netns", "list", check=False).stdout.splitlines():
+        ns = line.split()[0] if line.split() else ""
+        m = re.match(r"der(\d+)n\d+-", ns)
+        if m and _dead(int(m.group(1))):
+            for pid in _ip("netns", "pids", ns, check=False).stdout.split():
+                with contextlib.suppress(ProcessLookupError, ValueError):
+                    os.kill(int(pid), signal.SIGKILL)
+            _ip("netns", "del", ns, check=False)
+    for line in _ip("-o", "link", "show", "type", "bridge", check=False).stdout.splitlines():
+        m = re.match(r"\d+: (dbr(\d+)x\d+)[:@]", line)
+        if m and _dead(int(m.group(2))):
+            _ip("link", "del", m.group(1), check=False)
 
 
 class Host:
@@ -90,10 +118,12 @@ class Network:
 
     def __init__(self) -> None:
         check_available()
-        n = next(_counter)
-        self.tag = f"der{os.getpid() % 100000}n{n}"
-        self.subnet = 10 + (os.getpid() * 7 + n) % 240  # third octet: runs side by side rarely collide
-        self.bridge = f"dbr{os.getpid() % 100000}{n}"[:15]
+        sweep_stale()
+        n, pid = next(_counter), os.getpid()
+        self.tag = f"der{pid}n{n}"
+        self.subnet = 10 + (pid * 7 + n) % 240  # third octet: runs side by side rarely collide
+        self.bridge = f"dbr{pid}x{n}"
+        self._veth = f"v{pid}x{n}"  # + h<k> (the bridge's end) or c<k> (the host's), 15 characters at most
         self.gateway = f"10.77.{self.subnet}.254"
         self.hosts: dict[str, Host] = {}
         self._closed = False
@@ -110,7 +140,7 @@ class Network:
         k = len(self.hosts) + 1
         ns = f"{self.tag}-{name}"
         addr = f"10.77.{self.subnet}.{k}"
-        outer, inner = f"{self.bridge[:11]}h{k}", f"{self.bridge[:11]}c{k}"
+        outer, inner = f"{self._veth}h{k}", f"{self._veth}c{k}"
         _ip("netns", "add", ns)
         host = self.hosts[name] = Host(self, name, ns, addr, outer)
         _ip("link", "add", outer, "type", "veth", "peer", "name", inner)
