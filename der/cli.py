@@ -60,6 +60,16 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--hub", default="tcp/127.0.0.1:7447", help="Zenoh hub endpoint of the runs")
     st.add_argument("--connect", action="append", default=[], help="extra Zenoh endpoint to connect")
     st.add_argument("--wait", type=float, default=1.0, help="seconds to wait for discovery")
+    st.add_argument(
+        "--expect", action="append", default=[], metavar="ROLE[/INSTANCE]",
+        help="a health check: exit 0 when a service of ROLE (that instance, if given) holds a live token in "
+        "the run, else 1; repeatable, all must be live. Skips the stats (compose.yaml's healthchecks)",
+    )  # fmt: skip
+    st.add_argument(
+        "--as", dest="as_role", default="observer", metavar="ROLE",
+        help="the certificate role the status session shows with --certs (default observer); a container "
+        "that holds only its own role's certificate checks itself with --as ROLE --run-id ID",
+    )  # fmt: skip
     add_security_flags(st)
     st.set_defaults(func=cmd_status)
 

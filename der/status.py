@@ -15,7 +15,7 @@ from shared.config import ConfigError
 def cmd_status(args: argparse.Namespace) -> int:
     from shared.bus.session import open_session, payload_bytes
     from shared.config import BusConfig, SecurityConfig
-    from shared.protocol.keys import Keys, alive_any_run
+    from shared.protocol.keys import ALIVE_ROLES, Keys, alive_any_run
     from shared.protocol.messages import Stats, StatsRequest, decode_message
     from shared.protocol.wire import WireError
     from shared.security.flags import security_overrides
@@ -25,10 +25,26 @@ def cmd_status(args: argparse.Namespace) -> int:
     for item in security_overrides(args):
         key, _, value = item.removeprefix("bus.security.").partition("=")
         sec[key] = value == "true" if value in ("true", "false") else value
+    from shared.security.certs import CERT_ROLES
+
+    role = getattr(args, "as_role", "observer")
+    expect = [tuple(e.split("/", 1)) for e in getattr(args, "expect", [])]
+    bad = [e for e in expect if e[0] not in ALIVE_ROLES or (len(e) == 2 and not e[1])]
+    if role not in CERT_ROLES or bad:
+        what = (
+            f"--as {role!r}: one of {', '.join(CERT_ROLES)}"
+            if bad == []
+            else (f"--expect {'/'.join(bad[0])!r}: ROLE[/INSTANCE] with ROLE one of {', '.join(ALIVE_ROLES)}")
+        )
+        print(f"error: der status: {what}", file=sys.stderr)
+        return 2
+    if role != "observer" and not args.run_id:
+        print(f"error: der status: --as {role} watches one run only: give --run-id", file=sys.stderr)
+        return 2
     try:
         bus = BusConfig(hub=args.hub, connect=args.connect, security=SecurityConfig(**sec))
         # With access control on, the status session's own rules cover every run (der/*/...) or the one asked.
-        session = open_session(bus, "observer", args.run_id or "*")
+        session = open_session(bus, role, args.run_id or "*")
     except (ConfigError, SecurityError, ValueError) as e:
         print(f"error: der status: {e}", file=sys.stderr)
         return 2
@@ -51,6 +67,8 @@ def cmd_status(args: argparse.Namespace) -> int:
                 members.append((parts[1], *parsed))
         if refused:
             print(f"note: ignored {refused} liveliness key(s) der does not declare", file=sys.stderr)
+        if expect:
+            return _expected_live(expect, members)
         if not members:
             hint = "" if bus.security.tls else " (services of a run with TLS on answer only with --certs DIR)"
             print("no live der services found" + (f" for run {args.run_id}" if args.run_id else "") + hint)
@@ -72,6 +90,17 @@ def cmd_status(args: argparse.Namespace) -> int:
         return 0
     finally:
         session.close()
+
+
+def _expected_live(expect: list[tuple[str, ...]], members: list[tuple[str, str, str]]) -> int:
+    """--expect: 0 when every ROLE[/INSTANCE] asked for holds a token, else 1; one line either way."""
+    live = {(role, inst) for _, role, inst in members}
+    missing = [e for e in expect if not any(r == e[0] and (len(e) == 1 or i == e[1]) for r, i in live)]
+    if missing:
+        print("not live: " + ", ".join("/".join(e) for e in missing))
+        return 1
+    print("live: " + ", ".join("/".join(e) for e in expect))
+    return 0
 
 
 def _stats_brief(role: str, d: dict[str, Any]) -> str:

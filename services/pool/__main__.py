@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from shared.service.cli import add_restore_flag, base_parser, service_main
+from shared.service.cli import add_restore_flag, add_until_done_flag, base_parser, service_main
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -13,6 +13,7 @@ def main(argv: list[str] | None = None) -> int:
     )
 
     add_restore_flag(p)
+    add_until_done_flag(p)
 
     def build(cfg, args):
         from services.pool.service import PoolService

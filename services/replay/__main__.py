@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import sys
 
-from shared.service.cli import add_restore_flag, base_parser, service_main
+from shared.service.cli import add_restore_flag, add_until_done_flag, base_parser, service_main
 
 
 def main(argv: list[str] | None = None) -> int:
     p = base_parser("der-replay", "Run one replay shard of a der run (prioritized replay + DER demo zone).")
     p.add_argument("--shard-id", type=int, required=True, help="this shard's index, 0..replay.num_shards-1")
     add_restore_flag(p)
+    add_until_done_flag(p)
 
     def build(cfg, args):
         from services.replay.service import ReplayService

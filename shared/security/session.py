@@ -39,6 +39,7 @@ def _role_rules(base: str) -> dict[str, dict[str, list[str]]]:
     """Per role, per Zenoh message type, the key expressions that role may send. `base` is der/<run>."""
     alive = f"{base}/alive/**"
     any_stats = [f"{base}/*/*/stats"]
+    done = f"{base}/learner/done"  # --until-done: every service may hear the run's end; the learner says it
     watch = {"declare_liveliness_subscriber": [alive], "liveliness_query": [alive]}
     return {
         "actor": {  # the actor service and its workers
@@ -48,7 +49,7 @@ def _role_rules(base: str) -> dict[str, dict[str, list[str]]]:
                 f"{base}/actor/metrics",
                 f"{base}/actor/debug/episodes",
             ],
-            "declare_subscriber": [f"{base}/ack/**"],
+            "declare_subscriber": [f"{base}/ack/**", done],
             "query": [f"{base}/learner/weights"],
             "declare_queryable": [f"{base}/worker/*/stats", f"{base}/actor/*/stats"],
             "reply": [f"{base}/worker/*/stats", f"{base}/actor/*/stats"],
@@ -58,7 +59,7 @@ def _role_rules(base: str) -> dict[str, dict[str, list[str]]]:
         },
         "replay": {
             "put": [f"{base}/ack/**"],
-            "declare_subscriber": [f"{base}/replay/*/insert", f"{base}/replay/*/priorities"],
+            "declare_subscriber": [f"{base}/replay/*/insert", f"{base}/replay/*/priorities", done],
             "query": [f"{base}/pool/sample"],
             "declare_queryable": [
                 f"{base}/replay/*/sample",
@@ -72,7 +73,7 @@ def _role_rules(base: str) -> dict[str, dict[str, list[str]]]:
         },
         "pool": {
             "put": [f"{base}/ack/**"],
-            "declare_subscriber": [f"{base}/pool/episodes"],
+            "declare_subscriber": [f"{base}/pool/episodes", done],
             "declare_queryable": [f"{base}/pool/sample", f"{base}/pool/*/stats", f"{base}/pool/*/checkpoint"],
             "reply": [f"{base}/pool/sample", f"{base}/pool/*/stats", f"{base}/pool/*/checkpoint"],
             "liveliness_token": [f"{base}/alive/pool/*"],

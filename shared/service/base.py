@@ -24,6 +24,7 @@ from shared.config import RunConfig
 from shared.protocol.fast_codecs import encode_ack
 from shared.protocol.keys import Keys
 from shared.protocol.messages import (
+    Done,
     Empty,
     ErrorReply,
     Message,
@@ -59,11 +60,16 @@ class Service:
         # tag -> handler, registered explicitly (subscribe, queryable, handles): grep finds who handles what.
         self._handlers: dict[str, Callable[..., Any]] = {}
         self._batch_handlers: dict[str, Callable[[list[Any]], None]] = {}
+        # --until-done: stop cleanly once the learner announces the run's end (containers, several hosts).
+        self.until_done = False
+        self.run_done: str | None = None  # the learner's reason, once its Done arrived
 
     # ---- lifecycle ---------------------------------------------------------------------------------
     def open(self) -> None:
         self.session = open_session(self.cfg.bus, self.role, self.cfg.run_id)
         self.setup()
+        if self.until_done:
+            self.subscribe(self.keys.done, "done", self.on_done)
         self.queryable(self.keys.stats(self.role, self.instance), "stats", self.on_stats)
         self._token = self.session.liveliness().declare_token(self.keys.alive(self.role, self.instance))
         self.started = True  # from here on a failure is a crash (restartable), not a failed start
@@ -97,7 +103,7 @@ class Service:
             if self.session is None:
                 self.open()
             next_tick = 0.0
-            while not stop.is_set() and not self.should_stop():
+            while not stop.is_set() and not self.should_stop() and self.run_done is None:
                 worked = False
                 now = time.monotonic()
                 if now >= next_tick:
@@ -151,6 +157,14 @@ class Service:
             self.session.close()
             self.session = None
             self.log.info("stopped")
+
+    def on_done(self, payload: bytes) -> None:
+        """The learner ended the run: finish as on a SIGTERM. With access control on, only a learner
+        certificate may publish it (shared/security/session.py)."""
+        msg = decode_message(payload, (Done,), max_bytes=64 * 1024)
+        assert isinstance(msg, Done)
+        self.run_done = msg.reason[:200]
+        self.log.info("the learner ended the run (%s); stopping", self.run_done)
 
     # ---- declarations ------------------------------------------------------------------------------
     def handles(self, tag: str, handler: Callable[..., Any],

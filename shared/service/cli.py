@@ -53,6 +53,14 @@ def add_restore_flag(p: argparse.ArgumentParser) -> None:
     )  # fmt: skip
 
 
+def add_until_done_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--until-done", action="store_true",
+        help="stop cleanly (exit 0) when the learner announces that the run is over (its stop rule met). "
+        "`der run` stops its services itself; use this where nothing else does (compose, several hosts)",
+    )  # fmt: skip
+
+
 def config_from_args(args: argparse.Namespace, generate_run_id: bool = False) -> RunConfig:
     """The run config a command line names: CONFIG, then --certs/--usrpwd, --set, --out and --run-id (each
     where the command has it), then --connect/--listen added to the bus's. Raises ConfigError."""
@@ -144,6 +152,7 @@ def service_main(parser: argparse.ArgumentParser, argv: list[str] | None, role: 
         logging.getLogger(f"der.{role}").exception("failed to start")
         fail(prog, f"failed to start: {type(e).__name__}: {e}")
         return 1
+    service.until_done = bool(getattr(args, "until_done", False))
     try:
         code = serve_until_signal(service)
     except Exception as e:

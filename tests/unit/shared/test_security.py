@@ -92,6 +92,10 @@ CASES = [
     ("pool", "put", f"{R}/replay/0/insert", False),
     ("observer", "query", f"{R}/replay/0/stats", True),
     ("observer", "declare_subscriber", f"{R}/learner/done", True),
+    ("actor", "declare_subscriber", f"{R}/learner/done", True),  # --until-done
+    ("replay", "declare_subscriber", f"{R}/learner/done", True),
+    ("pool", "declare_subscriber", f"{R}/learner/done", True),
+    ("pool", "put", f"{R}/learner/done", False),
     ("observer", "put", f"{R}/learner/done", False),
     ("observer", "declare_subscriber", f"{R}/replay/0/insert", False),
     ("observer", "query", f"{R}/replay/0/sample", False),
@@ -237,6 +241,30 @@ def test_der_certs_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> No
     assert "actor-b.pem" in shown and "role actor" in shown and "NOT signed" not in shown
     assert der_main(["certs", "acl", "--run-id", "r"]) == 0
     assert json.loads(capsys.readouterr().out) == acl_section("r")
+
+
+def test_a_bundle_holds_one_role_and_never_the_ca_key(deployment: Path, tmp_path: Path) -> None:
+    out = tmp_path / "learner"
+    paths = certs.bundle(deployment, "learner", out)
+    assert sorted(p.name for p in out.iterdir()) == ["ca.pem", "learner.key", "learner.pem"]
+    assert paths == certs.role_paths(out, "learner")
+    assert paths.key.read_bytes() == (deployment / "learner.key").read_bytes()
+    assert stat.S_IMODE(paths.key.stat().st_mode) == 0o600
+    certs.check_role_cert(paths, "learner")  # what the service's own check accepts
+    certs.bundle(deployment, "learner", out)  # again: replaces, never refuses
+    with pytest.raises(certs.CertError, match="not 'actor'"):
+        certs.bundle(deployment, "actor", tmp_path / "x", name="learner")  # a learner's files as an actor's
+    with pytest.raises(certs.CertError, match="not found"):
+        certs.bundle(tmp_path / "empty", "pool", tmp_path / "y")
+
+
+def test_der_certs_bundle_cli(deployment: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert der_main(["certs", "bundle", str(deployment), str(tmp_path / "b"), "pool", "actor"]) == 0
+    assert "no CA key" in capsys.readouterr().out
+    assert sorted(p.name for p in (tmp_path / "b").iterdir()) == ["actor", "pool"]
+    assert sorted(p.name for p in (tmp_path / "b" / "pool").iterdir()) == ["ca.pem", "pool.key", "pool.pem"]
+    assert der_main(["certs", "bundle", str(tmp_path / "none"), str(tmp_path / "q"), "pool"]) == 2
+    assert "not found" in capsys.readouterr().err
 
 
 def test_the_checks_name_a_missing_certificate_and_say_what_is_on(deployment: Path, tmp_path: Path) -> None:
