@@ -3,6 +3,7 @@ shared/security/flags.py.
 
 der certs init DIR [--host H ...]        a new CA and one certificate per role, plus a usrpwd file
 der certs issue DIR ROLE [--host H ...]  one more certificate from DIR's CA (another actor host, say)
+der certs bundle DIR OUT ROLE ...       what each role's host needs (CA cert, its cert and key) in OUT/ROLE
 der certs acl CONFIG [--run-id ID]       the access-control rules a run's services enforce, as JSON
 der certs show DIR                       each certificate's role, expiry and whether the CA signed it
 """
@@ -68,6 +69,23 @@ def cmd_issue(args: argparse.Namespace) -> int:
         print(f"error: der certs issue: {e}", file=sys.stderr)
         return 2
     print(f"{args.role}: {p.cert}  {p.key}  (CA {p.ca})")
+    return 0
+
+
+def cmd_bundle(args: argparse.Namespace) -> int:
+    from shared.security.certs import CertError, bundle
+
+    if args.name and len(args.role) > 1:
+        print("error: der certs bundle: --name names the files of one role: give one ROLE", file=sys.stderr)
+        return 2
+    try:
+        for role in args.role:
+            p = bundle(args.dir, role, Path(args.out) / role, name=args.name)
+            print(f"{role}: {p.ca}  {p.cert}  {p.key}")
+    except CertError as e:
+        print(f"error: der certs bundle: {e}", file=sys.stderr)
+        return 2
+    print(f"no CA key in them: {args.out}/ROLE goes to the hosts (or containers) that run ROLE")
     return 0
 
 
@@ -154,6 +172,19 @@ def add_certs_commands(sub: argparse._SubParsersAction) -> None:
     iss.add_argument("--days", type=int, default=DEFAULT_DAYS, help="validity in days")
     iss.add_argument("--force", action="store_true", help="overwrite existing files")
     iss.set_defaults(func=cmd_issue)
+    bun = cs.add_parser(
+        "bundle",
+        help="copy each role's files (CA certificate, its certificate and key) into a folder of its own",
+        description="Copy into OUT/ROLE only what a service of ROLE needs: ca.pem, ROLE.pem and ROLE.key "
+        "(0600), never the CA's key. Give OUT/ROLE to the hosts or containers that run that role "
+        "(compose.yaml does, one volume per role; each service then takes --certs OUT/ROLE). It replaces "
+        "what OUT/ROLE held.",
+    )  # fmt: skip
+    bun.add_argument("dir", help="folder holding the CA and the issued certificates (der certs init)")
+    bun.add_argument("out", help="folder to write OUT/ROLE in (created)")
+    bun.add_argument("role", nargs="+", choices=CERT_ROLES, help="the roles whose files to copy")
+    bun.add_argument("--name", help="file name stem in DIR when it is not the role (der certs issue --name)")
+    bun.set_defaults(func=cmd_bundle)
     acl = cs.add_parser("acl", help="print (or write) the access-control rules of a run, as JSON")
     acl.add_argument("config", nargs="?", help="run config YAML")
     acl.add_argument("--run-id", help="the run's id (the rules name its keys)")

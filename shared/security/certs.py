@@ -191,6 +191,30 @@ def write_usrpwd(certs_dir: str | Path, force: bool = False) -> Path:
     return path
 
 
+def bundle(certs_dir: str | Path, role: str, out_dir: str | Path, name: str | None = None) -> CertPaths:
+    """Copy what one service of `role` needs, and nothing else, into `out_dir`: the CA's certificate and the
+    role's certificate and key (`<name or role>` in `certs_dir`), as `ca.pem`, `<role>.pem`, `<role>.key`
+    (0600). What a host, or a container, that runs only that role gets; never the CA's key. Replaces what
+    `out_dir` held, so running it again after a re-issue brings the copy up to date."""
+    if role not in CERT_ROLES:
+        raise CertError(f"role {role!r} is not one of {', '.join(CERT_ROLES)}")
+    src = Path(certs_dir)
+    stem = name or role
+    paths = CertPaths(ca=src / f"{CA_NAME}.pem", cert=src / f"{stem}.pem", key=src / f"{stem}.key")
+    for p in (paths.ca, paths.cert, paths.key):
+        if not p.is_file():
+            raise CertError(f"{p} not found (der certs init {src} makes it)")
+    if common_name(paths.cert) != role:
+        raise CertError(f"{paths.cert} is a {common_name(paths.cert)!r} certificate, not {role!r}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    dest = role_paths(out, role)
+    _write_public(dest.ca, paths.ca.read_bytes(), force=True)
+    _write_public(dest.cert, paths.cert.read_bytes(), force=True)
+    _write_private(dest.key, paths.key.read_bytes(), force=True)
+    return dest
+
+
 def init(certs_dir: str | Path, hosts: list[str] | None = None, days: int = DEFAULT_DAYS,
          force: bool = False) -> list[CertPaths]:  # fmt: skip
     """A new CA, one certificate per role and a usrpwd file: what one machine (`der run`) needs."""
