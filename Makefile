@@ -6,7 +6,7 @@ PYTHON ?= python3
 CONFIG ?= configs/point-insertion.yaml
 PYTEST_ARGS ?=
 
-.PHONY: install train test test-unit test-quick test-integration test-system test-multihost lint bench clean
+.PHONY: install train test test-unit test-quick test-integration test-system test-multihost test-container lint bench clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -57,6 +57,12 @@ test-system: install
 test-multihost: install
 	scripts/multihost_deps.sh
 	DER_REQUIRE_MULTIHOST=1 $(PY) -m pytest -m multihost -q $(PYTEST_ARGS)
+
+# compose.yaml run by Docker, offline (root): installs docker.io, docker-compose and debootstrap with apt
+# where they are missing, starts dockerd when none answers, builds a Debian base image, a wheelhouse and
+# der's image, then `docker compose up --scale actor=2` trains (tests/container/). Not in `make test`.
+test-container: install
+	DER_REQUIRE_CONTAINER=1 $(PY) -m pytest -m container -q $(PYTEST_ARGS)
 
 # The benchmarks' baselines (cpprb, Stable-Baselines3, MuJoCo) are their own extra: tests do not need them.
 bench: install

@@ -2,7 +2,8 @@
 copy of the repository's configs, demos and examples: training budgets are shortened with --set (one
 short iteration, an own hub port), a teleoperation window runs on SDL's dummy display and is quit at
 once, `der status` looks at a run started for it, and the per-service CLIs of one block run together
-as one run."""
+as one run. (The Docker section's blocks are `bash`, not `sh`: the container group runs its compose
+command, tests/container/.)"""
 
 from __future__ import annotations
 
