@@ -162,6 +162,14 @@ class ActorConfig(Section):
         "ceil(N / W) of its own steps, so the policy a worker acts with lags the learner by the same env "
         "steps whatever W (RLlib's 400 per worker is this default at 2 workers)",
     )
+    weight_sync_s: float | None = Field(
+        30.0,
+        gt=0,
+        le=3600,
+        description="a worker also pulls weights once this many seconds have passed since its last pull, "
+        "whatever its steps: a slow or paced worker (many per core) acts on weights at most this old "
+        "(null: by steps only)",
+    )
     noise_scale: float = Field(
         0.1, ge=0.0, description="OU noise scale before the per-worker 0.4^(1+7i/(N-1))"
     )

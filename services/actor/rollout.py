@@ -33,6 +33,13 @@ def per_worker_steps(total_steps: int, num_workers: int, least: int = 0) -> int:
     return max(-(-int(total_steps) // int(num_workers)), int(least))
 
 
+def weights_due(steps_since: int, seconds_since: float, every_steps: int, every_s: float | None) -> bool:
+    """Whether a worker pulls weights now: after `every_steps` of its own env steps (its share of
+    actor.weight_sync_steps) or, when `every_s` is set, `every_s` seconds (actor.weight_sync_s) since its
+    last pull, whichever comes first."""
+    return steps_since >= every_steps or (every_s is not None and seconds_since >= every_s)
+
+
 class OUNoise:
     """Ornstein-Uhlenbeck noise x += theta * (-x) + sigma * N(0, 1); sample() returns scale * x."""
 

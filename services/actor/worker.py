@@ -28,6 +28,7 @@ from services.actor.rollout import (
     OUNoise,
     per_worker_noise_scale,
     per_worker_steps,
+    weights_due,
 )
 from services.actor.weights_follower import Offer, WeightsFollower
 from shared.bus.delivery import AckedSender
@@ -124,6 +125,8 @@ class ActorWorker:
         self.episodes = 0
         self.successes = 0
         self._last_sync_step = -(10**9)
+        self._last_sync_t = time.monotonic()
+        self._weights_at: float | None = None  # when the weights it acts with were taken
         self.counters: Counter[str] = Counter()  # replies refused, weights taken (its stats query)
         self.audit_pub: Any = None  # debug.integrity's publisher of whole episodes (set in run)
         self._started = time.monotonic()
@@ -136,11 +139,14 @@ class ActorWorker:
         return True
 
     def stats(self) -> dict[str, Any]:
+        taken = self._weights_at
         return {
             **self.counters, **self.follower.counters, **self.sender.counts, "steps": self.steps,
             "episodes": self.episodes, "weights_version": self.version,
             "weights_incarnation": self.follower.incarnation, "rejected_liveliness": self.shards.rejected,
             "uptime_s": round(time.monotonic() - self._started, 3),
+            # Seconds since the weights it acts with were taken (None before its first).
+            "weights_age_s": None if taken is None else round(time.monotonic() - taken, 2),
         }  # fmt: skip
 
     def _on_stats(self, query: Any) -> None:
@@ -174,6 +180,7 @@ class ActorWorker:
         """Ask for weights; every reply is checked whole before anything changes (a bad one leaves the
         policy, the normaliser and the version as they were), then WeightsFollower picks which to take."""
         self._last_sync_step = self.steps
+        self._last_sync_t = time.monotonic()
         have_incarnation, have_version = self.follower.request()
         request = WeightsRequest(have_version=have_version, have_incarnation=have_incarnation)
         # Every reply, not one per key: a peer answering on the learner's key must not hide the learner's.
@@ -219,6 +226,7 @@ class ActorWorker:
         _, norm, layers = next(v for v in loads.values() if v[0] is chosen)
         self.policy.load(layers)
         self.norm, self.version = norm, chosen.version
+        self._weights_at = time.monotonic()
         self.counters["weights_taken"] += 1
         if chosen.incarnation != have_incarnation:
             switched = self.follower.counters["weights_incarnation_switches"] != switches
@@ -339,7 +347,8 @@ class ActorWorker:
                 pace.wait(stop)
                 if self.steps % 200 == 0 and self._orphaned():
                     break
-                if self.steps - self._last_sync_step >= self.sync_every:
+                if weights_due(self.steps - self._last_sync_step, time.monotonic() - self._last_sync_t,
+                               self.sync_every, a.weight_sync_s):  # fmt: skip
                     self._sync_weights()
                 action = self._act(np.asarray(obs, np.float32))
                 next_obs, reward, terminated, truncated, info = env.step(self.actions.to_env(action))

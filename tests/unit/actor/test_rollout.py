@@ -206,3 +206,20 @@ def test_a_workers_share_of_an_actor_budget_keeps_the_total_whatever_the_workers
     assert per_worker_steps(0, 3, least=1) == 1
     with pytest.raises(ValueError, match="num_workers"):
         per_worker_steps(10, 0)
+
+
+def test_weights_are_due_by_steps_or_by_age_whichever_comes_first() -> None:
+    from services.actor.rollout import weights_due
+
+    assert not weights_due(399, 29.9, 400, 30.0)
+    assert weights_due(400, 0.0, 400, 30.0)  # its share of actor.weight_sync_steps
+    assert weights_due(3, 30.0, 400, 30.0)  # a slow worker: actor.weight_sync_s
+    assert not weights_due(3, 1e6, 400, None)  # by steps only
+    # A worker paced at 5 steps/s with a share of 400: by steps every 80 s, by age every 30 s.
+    steps_per_s, share, pulls = 5, 400, 0
+    last_step = last_t = 0
+    for step in range(1, 5 * 300 + 1):
+        t = step / steps_per_s
+        if weights_due(step - last_step, t - last_t, share, 30.0):
+            pulls, last_step, last_t = pulls + 1, step, t
+    assert pulls == 10
