@@ -285,6 +285,8 @@ class LearnerConfig(Section):
 SUCCESS_STOP = "success_rate"
 # How it begins when debug.integrity found a sampled row that does not fit its episode (der run exits 1).
 INTEGRITY_STOP = "data integrity check failed"
+# How it begins when no replay shard was live for stop.no_shard_s (der run exits 1): nothing to train on.
+NO_SHARD_STOP = "no replay shard live"
 
 
 class StopConfig(Section):
@@ -304,6 +306,13 @@ class StopConfig(Section):
     time_s: float | None = Field(None, gt=0.0, description="stop after this many seconds of training")
     env_steps: int | None = Field(
         None, ge=1, description="stop at the first iteration close with this many env steps counted"
+    )
+    no_shard_s: float | None = Field(
+        300.0,
+        gt=0.0,
+        description="end the run (final checkpoint, summary, Done) once no replay shard has been live for "
+        "this many seconds, from the learner's start or the last shard it saw: it has nothing to train on "
+        "(null: wait for shards for ever)",
     )
 
 

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from der.run.launcher import Launcher, StartFailure
-from shared.config import INTEGRITY_STOP, ConfigError, RunConfig, load_config
+from shared.config import INTEGRITY_STOP, NO_SHARD_STOP, ConfigError, RunConfig, load_config
 
 
 def load_run_config(args: argparse.Namespace) -> RunConfig:
@@ -267,6 +267,6 @@ def _print_summary(cfg: RunConfig, interrupted: bool) -> int:
           f"learner updates {s['learner_updates']} ({algorithm}), {s['time_s']} s")  # fmt: skip
     print(f"  success rate: final {s['final_success_rate']:.3f}, best {s['best_success_rate']:.3f}")
     print(f"  run directory: {cfg.run_dir} (progress.csv, summary.json, checkpoints/, logs/)")
-    if str(s["reason"]).startswith(INTEGRITY_STOP):
+    if str(s["reason"]).startswith((INTEGRITY_STOP, NO_SHARD_STOP)):  # the run could not go on
         return 1
     return 130 if interrupted else 0

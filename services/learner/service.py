@@ -33,7 +33,7 @@ from services.learner.tensorboard_log import ScalarLog
 from shared.bus.liveness import LiveSet
 from shared.bus.members import KnownMembers, watch_members
 from shared.bus.session import blocking_publisher, new_incarnation
-from shared.config import INTEGRITY_STOP, RunConfig, config_to_yaml
+from shared.config import INTEGRITY_STOP, NO_SHARD_STOP, RunConfig, config_to_yaml
 from shared.protocol.messages import (
     Done,
     EpisodeMetrics,
@@ -123,6 +123,7 @@ class LearnerService(Service):
             self.episode_log.open()
         self._start_feeder()
         self.shards = LiveSet.shards(self.session, self.keys, self.cfg.replay.num_shards)
+        self._shard_live_at = time.monotonic()  # stop.no_shard_s counts from here, or the last shard seen
         self.declare(self.shards)
         self.declare(watch_members(self.session, self.keys, self.workers))  # before the metrics arrive
         self.subscribe(self.keys.episode_metrics, "metrics", self.on_metrics)
@@ -371,7 +372,9 @@ class LearnerService(Service):
         worked = False
         if now - self._last_poll >= STATS_POLL_S:
             self._last_poll = now
-            self.cluster.poll(self.session, self.inbox, self.shards.members())
+            live = self.shards.members()
+            self.cluster.poll(self.session, self.inbox, live)
+            self._check_shards_live(bool(live), now)
         if not self.training and self.agent_steps() >= self.cfg.learner.learning_starts:
             self.training = True
             self.log.info("learning starts: %d agent env steps (the shards last reported %d transitions, "
@@ -391,6 +394,17 @@ class LearnerService(Service):
             worked = True
         return worked
 
+    def _check_shards_live(self, any_live: bool, now: float) -> None:
+        """stop.no_shard_s: with no shard live for that long there is nothing to train on; end the run as
+        a stop rule does (checkpoint, summary, Done), saying why."""
+        limit = self.cfg.stop.no_shard_s
+        if any_live:
+            self._shard_live_at = now
+        elif limit is not None and now - self._shard_live_at > limit and not self.finished:
+            self.finished = (f"{NO_SHARD_STOP} for {now - self._shard_live_at:.0f} s (stop.no_shard_s="
+                             f"{limit:g}): nothing to train on")  # fmt: skip
+            self.log.error("stopping: %s", self.finished)
+
     def close_iteration(self, now: float) -> None:
         state = {
             "time_s": now - self.t0, "dt": now - self.iter_start, "env_steps": self.env_steps,
@@ -409,8 +423,9 @@ class LearnerService(Service):
         self.checkpoint("latest")  # every iteration: a resumed learner repeats at most one
         if self.iteration % self.cfg.learner.checkpoint_every_iters == 0:
             self.checkpoint(f"iter_{self.iteration:05d}")
-        self.finished = self.iterations.stop_reason(row, now - self.t0)
-        if self.finished:
+        reason = self.iterations.stop_reason(row, now - self.t0)
+        if reason and not self.finished:
+            self.finished = reason
             self.log.info("stopping: %s", self.finished)
 
     # ---- checkpoints and summary -------------------------------------------------------------------

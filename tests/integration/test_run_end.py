@@ -1,17 +1,21 @@
-"""--until-done (compose, several hosts): a service stops cleanly when the learner announces the run's end
-on the bus, after a malformed announcement keeps serving, and a service without the flag never stops; and
-`der status --expect`, compose.yaml's healthcheck, on the same live services."""
+"""How a run ends where nothing stops it from outside (compose, several hosts). --until-done: a service
+stops cleanly when the learner announces the run's end on the bus, after a malformed announcement keeps
+serving, and a service without the flag never stops; `der status --expect`, compose.yaml's healthcheck,
+on the same live services. stop.no_shard_s: a learner left with no live shard ends the run cleanly."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 from collections.abc import Callable
 
 import pytest
 
+from services.learner.service import LearnerService
 from services.pool.service import PoolService
 from services.replay.service import ReplayService
 from shared.bus.session import blocking_publisher
+from shared.config import NO_SHARD_STOP
 from shared.protocol.keys import Keys
 from shared.protocol.messages import Done
 from shared.spec import run_spec
@@ -59,3 +63,22 @@ def test_until_done_stops_on_the_learners_done_and_refuses_a_malformed_one(
         # Without the flag a service keeps serving: `der run` stops its services itself.
         assert threads[other].is_alive() and alive(session, keys, "replay", "1") and other.run_done is None
         pub.undeclare()
+
+
+def test_a_learner_with_no_live_shard_for_no_shard_s_ends_the_run_with_its_checkpoint(
+    make_cfg: Callable, client
+) -> None:
+    cfg = make_cfg("stop.no_shard_s=3")
+    spec = run_spec(cfg)
+    keys = Keys(cfg.run_id)
+    shard, learner = ReplayService(cfg, spec, 0), LearnerService(cfg, spec)
+    with client(cfg) as session, running(session, cfg, [shard, learner]) as cluster:
+        learner_thread = next(th for svc, th, _, _ in cluster._running.values() if svc is learner)
+        wait_for(lambda: learner.shards.members() == ["0"], 15, what="the learner to see shard 0")
+        cluster.stop(shard)
+        # The shard's token goes with its session; then 3 s with none live, seen at a 2 s stats poll.
+        wait_for(lambda: not learner_thread.is_alive(), 30, what="the learner to end the run")
+        assert not alive(session, keys, "learner", "0")
+    summary = json.loads((cfg.run_dir / "summary.json").read_text())
+    assert summary["reason"].startswith(NO_SHARD_STOP) and "stop.no_shard_s=3" in summary["reason"]
+    assert (cfg.run_dir / "checkpoints" / "final.pt").is_file()
