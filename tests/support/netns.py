@@ -59,6 +59,16 @@ def _dead(pid: int) -> bool:
     return False
 
 
+def _forward(bridge: str, op: str) -> None:
+    """Let packets cross the bridge from host to host whatever the FORWARD chain says (`-I` adds the rule,
+    `-D` removes it). Where dockerd runs, it sets FORWARD's policy to DROP and loads br_netfilter, so
+    bridged packets go through that chain: without this no host reaches another (and nothing says so)."""
+    if shutil.which("iptables") is None:
+        return
+    rule = ["FORWARD", "-i", bridge, "-o", bridge, "-j", "ACCEPT"]
+    subprocess.run(["iptables", "-w", op, *rule], capture_output=True, timeout=30, check=op == "-I")
+
+
 def sweep_stale() -> None:
     """Remove the namespaces and bridges of test processes that are gone (killed before their cleanup):
     their names carry the pid that made them (der<pid>n<k>-<host>, dbr<pid>x<k>)."""
@@ -73,6 +83,7 @@ def sweep_stale() -> None:
     for line in _ip("-o", "link", "show", "type", "bridge", check=False).stdout.splitlines():
         m = re.match(r"\d+: (dbr(\d+)x\d+)[:@]", line)
         if m and _dead(int(m.group(2))):
+            _forward(m.group(1), "-D")
             _ip("link", "del", m.group(1), check=False)
 
 
@@ -131,6 +142,7 @@ class Network:
         try:
             _ip("addr", "add", f"{self.gateway}/24", "dev", self.bridge)
             _ip("link", "set", self.bridge, "up")
+            _forward(self.bridge, "-I")
         except BaseException:
             self.close()
             raise
@@ -187,6 +199,7 @@ class Network:
                 time.sleep(0.1)
             _ip("netns", "del", host.ns, check=False)
             _ip("link", "del", host.veth_host, check=False)
+        _forward(self.bridge, "-D")
         _ip("link", "del", self.bridge, check=False)
 
     def __enter__(self) -> Network:
