@@ -22,11 +22,11 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from services.actor.noise_ladder import ladder_noise_scale
 from services.actor.rollout import (
     FragmentBuffer,
     GaussianNoise,
     OUNoise,
-    per_worker_noise_scale,
     per_worker_steps,
     weights_due,
 )
@@ -48,6 +48,8 @@ from shared.protocol.messages import (
     ErrorReply,
     ExperienceFragment,
     NotModified,
+    Slots,
+    SlotsRequest,
     Stats,
     Weights,
     WeightsRequest,
@@ -55,6 +57,7 @@ from shared.protocol.messages import (
 )
 from shared.protocol.stamps import episode_stamps, sender_key
 from shared.protocol.transitions import RowChunks, num_rows
+from shared.protocol.wire import WireError
 from shared.spec import env_info, run_spec
 
 RATE_CONTROLLED_UNACKED = 2  # messages in flight per worker when the shards hold a replay ratio
@@ -104,7 +107,13 @@ class ActorWorker:
         self.rng = random.Random(self.seed)
         self.np_rng = np.random.default_rng(self.seed)
         a = cfg.actor
-        scale = per_worker_noise_scale(a.noise_scale, worker_index, a.workers)
+        # Ape-X's noise ladder over every worker of the run (services/actor/noise_ladder.py): the position
+        # of its global index, once the learner gave its actor's block; its index within the actor until
+        # then (the same for the first actor of a run, whose block starts at 0).
+        self.global_index: int | None = None
+        self._slot_replies: list[bytes] = []  # filled on Zenoh's thread, read by the env loop
+        self._slots_asked_at = -1e9
+        scale = ladder_noise_scale(a.noise_scale, worker_index)
         self.noise = (
             OUNoise(self.spec.act_dim, theta=a.ou_theta, sigma=a.ou_sigma, scale=scale, rng=self.np_rng)
             if a.noise_type == "ou"
@@ -147,6 +156,7 @@ class ActorWorker:
             "uptime_s": round(time.monotonic() - self._started, 3),
             # Seconds since the weights it acts with were taken (None before its first).
             "weights_age_s": None if taken is None else round(time.monotonic() - taken, 2),
+            "global_index": self.global_index, "noise_scale": self.noise.scale,
         }  # fmt: skip
 
     def _on_stats(self, query: Any) -> None:
@@ -175,6 +185,49 @@ class ActorWorker:
     def _pool_resend_key(self, key: str) -> str | None:
         """An episode goes again to the pool while one is live; none is (a partition): it is held."""
         return key if self.pools.members() else None
+
+    # ---- worker slots: its global index ------------------------------------------------------------------
+    SLOTS_ASK_EVERY_S = 2.0
+
+    def _poll_slots(self) -> None:
+        """Take the learner's answer when one came (checked: a Slots for this actor's worker count), else ask
+        again every SLOTS_ASK_EVERY_S. Never waits: the reply arrives on Zenoh's thread."""
+        workers = self.cfg.actor.workers
+        while self._slot_replies:
+            try:
+                msg = decode_message(self._slot_replies.pop(), (Slots, ErrorReply), spec=self.spec)
+                if isinstance(msg, ErrorReply):
+                    raise WireError(f"slots ({msg.field})", f"the learner refused: {msg.reason[:200]}")
+                assert isinstance(msg, Slots)
+                if msg.count != workers:
+                    raise WireError("slots.count", f"{msg.count}: this actor runs {workers} workers")
+            except WireError as e:
+                self.counters["rejected.slots"] += 1
+                if self.counters["rejected.slots"] <= 5:
+                    self.log.warning("refused a worker-slots reply: %s", e)
+                continue
+            self._slot_replies.clear()
+            self._take_index(msg.first + self.worker_index)
+            return
+        now = time.monotonic()
+        if now - self._slots_asked_at < self.SLOTS_ASK_EVERY_S:
+            return
+        self._slots_asked_at = now
+        request = SlotsRequest(actor_id=self.actor_id, workers=workers).encode()
+        every_reply = zenoh.QueryConsolidation(zenoh.ConsolidationMode.NONE)
+        self.session.get(
+            self.keys.worker_slots, handler=self._on_slots_reply, payload=request, timeout=2.0,
+            target=zenoh.QueryTarget.ALL, consolidation=every_reply,
+        )  # fmt: skip
+
+    def _on_slots_reply(self, reply: Any) -> None:
+        if reply.ok is not None and len(self._slot_replies) < 8:  # bounded, whatever peers answer
+            self._slot_replies.append(payload_bytes(reply.ok))
+
+    def _take_index(self, g: int) -> None:
+        self.global_index = g
+        self.noise.scale = ladder_noise_scale(self.cfg.actor.noise_scale, g)
+        self.log.info("worker %d of the run (the learner's slots): noise scale %.4g", g, self.noise.scale)
 
     def _sync_weights(self) -> None:
         """Ask for weights; every reply is checked whole before anything changes (a bad one leaves the
@@ -336,6 +389,7 @@ class ActorWorker:
         )  # fmt: skip
         try:
             while not stop.is_set() and not self.shards.members() and not self._orphaned():
+                self._poll_slots()
                 stop.wait(0.05)
             ep_seed = self.seed * 7919 + self.episodes
             obs, _ = env.reset(seed=ep_seed)
@@ -347,6 +401,8 @@ class ActorWorker:
                 pace.wait(stop)
                 if self.steps % 200 == 0 and self._orphaned():
                     break
+                if self.global_index is None and self.steps % 50 == 0:
+                    self._poll_slots()
                 if weights_due(self.steps - self._last_sync_step, time.monotonic() - self._last_sync_t,
                                self.sync_every, a.weight_sync_s):  # fmt: skip
                     self._sync_weights()

@@ -30,6 +30,8 @@ from services.learner.obs_stats import ObsStats
 from services.learner.progress import EpisodeLog, IterationLog
 from services.learner.q_range import QRangeWatch, q_bound
 from services.learner.tensorboard_log import ScalarLog
+from services.learner.worker_slots import FILE_NAME as SLOTS_FILE
+from services.learner.worker_slots import SlotsError, WorkerSlots
 from shared.bus.liveness import LiveSet
 from shared.bus.members import KnownMembers, watch_members
 from shared.bus.session import blocking_publisher, new_incarnation
@@ -41,6 +43,8 @@ from shared.protocol.messages import (
     NotModified,
     Progress,
     RunSpec,
+    Slots,
+    SlotsRequest,
     Weights,
     WeightsRequest,
 )
@@ -87,6 +91,7 @@ class LearnerService(Service):
         self.q_bound = 0.0
         self.q_watch = QRangeWatch()
         self.shards: LiveSet | None = None  # the live shards, from setup() on
+        self.slots: WorkerSlots | None = None  # the run's global worker indices, from setup() on
         # Workers ever seen holding a token in this run: only their EpisodeMetrics count (issue 8).
         self.workers = KnownMembers(self.keys, "worker")
         self.metrics_gate = MetricsGate(self.workers)
@@ -121,6 +126,11 @@ class LearnerService(Service):
             (self.run_dir / "config.yaml").write_text(config_to_yaml(self.cfg))
             self.iterations.open()
             self.episode_log.open()
+        # Global worker indices (the noise ladder's): a resumed learner keeps every block it handed out.
+        slots_path = self.run_dir / SLOTS_FILE
+        if not self.resume and slots_path.exists():
+            slots_path.unlink()  # a fresh start: the blocks of an earlier run in this folder are not ours
+        self.slots = WorkerSlots(slots_path)
         self._start_feeder()
         self.shards = LiveSet.shards(self.session, self.keys, self.cfg.replay.num_shards)
         self._shard_live_at = time.monotonic()  # stop.no_shard_s counts from here, or the last shard seen
@@ -128,6 +138,7 @@ class LearnerService(Service):
         self.declare(watch_members(self.session, self.keys, self.workers))  # before the metrics arrive
         self.subscribe(self.keys.episode_metrics, "metrics", self.on_metrics)
         self.queryable(self.keys.weights, "weights", self.on_weights)
+        self.queryable(self.keys.worker_slots, "slots", self.on_slots)
         self.handles("stats_reply", self.on_stats_reply)  # ClusterStats.poll's queries (reply_handler)
         self.handles("feed", self.on_feed)  # what the feeder process sends (next_item)
         self.progress_pub = self.declare(blocking_publisher(self.session, self.keys.progress))
@@ -275,6 +286,16 @@ class LearnerService(Service):
         if req.have_incarnation == self.incarnation and req.have_version >= self.version:
             return NotModified(incarnation=self.incarnation, version=self.version)
         return self.weights_bytes
+
+    def on_slots(self, payload: bytes, query: zenoh.Query) -> Message:
+        """A worker asks for its actor's block of global worker indices (services/learner/worker_slots.py)."""
+        req = self.decode(payload, SlotsRequest)
+        try:
+            first, count = self.slots.assign(req.actor_id, req.workers)
+        except SlotsError as e:
+            raise WireError("slots_request.workers", str(e)) from None
+        self.counters["slots_requests"] += 1
+        return Slots(first=first, count=count)
 
     # ---- metrics from actors -----------------------------------------------------------------------
     def on_metrics(self, payload: bytes) -> None:
@@ -474,6 +495,7 @@ class LearnerService(Service):
             **self.feed_counts,
             **super().stats(),
             "iteration": self.iteration,
+            "worker_slots": self.slots.stats() if self.slots is not None else None,
             "updates": self.algo.updates,
             "env_steps": self.env_steps,
             "weights_version": self.version,

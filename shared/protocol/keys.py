@@ -65,6 +65,11 @@ class Keys:
         return f"{self.base}/learner/weights"
 
     @property
+    def worker_slots(self) -> str:
+        """Global worker indices: each worker asks the learner for its actor's block (SlotsRequest)."""
+        return f"{self.base}/learner/slots"
+
+    @property
     def progress(self) -> str:
         return f"{self.base}/learner/progress"
 

@@ -420,6 +420,33 @@ class PriorityUpdate(Message):
             raise WireError("priority_update.priorities", "negative priorities")
 
 
+# ---- worker slots: actors -> learner ------------------------------------------------------------------
+MAX_WORKER_SLOTS = 4096  # global worker indices a run hands out, over every actor it has seen
+MAX_ACTOR_WORKERS = 512  # workers of one actor (actor.workers' bound)
+ACTOR_ID_PATTERN = r"^[A-Za-z0-9_.\-]{1,59}$"  # key-safe; "<actor id>.w<i>" fits a liveliness key
+
+
+class SlotsRequest(Message):
+    """Query to the learner: the block of global worker indices of actor `actor_id`, which runs `workers`
+    workers. The same actor id gets the same block again (a restarted actor keeps its indices)."""
+
+    KIND: ClassVar[str] = "slots_request"
+    actor_id: str = Field(pattern=ACTOR_ID_PATTERN)
+    workers: StrictInt = Field(ge=1, le=MAX_ACTOR_WORKERS)
+
+
+class Slots(Message):
+    """The learner's answer: that actor's workers are the run's workers first .. first + count - 1."""
+
+    KIND: ClassVar[str] = "slots"
+    first: StrictInt = Field(ge=0, lt=MAX_WORKER_SLOTS)
+    count: StrictInt = Field(ge=1, le=MAX_ACTOR_WORKERS)
+
+    def check(self, spec: RunSpec) -> None:
+        if self.first + self.count > MAX_WORKER_SLOTS:
+            raise WireError("slots.first", f"block {self.first}+{self.count} past {MAX_WORKER_SLOTS} slots")
+
+
 # ---- weights: learner -> actors ----------------------------------------------------------------------
 class WeightsRequest(Message):
     """Query to the learner: weights newer than `have_version` of the learner incarnation

@@ -39,6 +39,7 @@ def _role_rules(base: str) -> dict[str, dict[str, list[str]]]:
     """Per role, per Zenoh message type, the key expressions that role may send. `base` is der/<run>."""
     alive = f"{base}/alive/**"
     any_stats = [f"{base}/*/*/stats"]
+    answers = [f"{base}/learner/weights", f"{base}/learner/slots", f"{base}/learner/*/stats"]  # the learner's
     done = f"{base}/learner/done"  # --until-done: every service may hear the run's end; the learner says it
     watch = {"declare_liveliness_subscriber": [alive], "liveliness_query": [alive]}
     return {
@@ -50,7 +51,7 @@ def _role_rules(base: str) -> dict[str, dict[str, list[str]]]:
                 f"{base}/actor/debug/episodes",
             ],
             "declare_subscriber": [f"{base}/ack/**", done],
-            "query": [f"{base}/learner/weights"],
+            "query": [f"{base}/learner/weights", f"{base}/learner/slots"],
             "declare_queryable": [f"{base}/worker/*/stats", f"{base}/actor/*/stats"],
             "reply": [f"{base}/worker/*/stats", f"{base}/actor/*/stats"],
             "liveliness_token": [f"{base}/alive/actor/*", f"{base}/alive/worker/*"],
@@ -84,8 +85,8 @@ def _role_rules(base: str) -> dict[str, dict[str, list[str]]]:
             "put": [f"{base}/replay/*/priorities", f"{base}/learner/progress", f"{base}/learner/done"],
             "declare_subscriber": [f"{base}/actor/metrics", f"{base}/actor/debug/episodes"],
             "query": [f"{base}/replay/*/sample", *any_stats],
-            "declare_queryable": [f"{base}/learner/weights", f"{base}/learner/*/stats"],
-            "reply": [f"{base}/learner/weights", f"{base}/learner/*/stats"],
+            "declare_queryable": answers,
+            "reply": answers,
             "liveliness_token": [f"{base}/alive/learner/*"],
             "reply#alive": [f"{base}/alive/learner/*"],
             **watch,

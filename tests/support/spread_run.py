@@ -126,6 +126,14 @@ class SpreadRun:
         self.procs[name] = p
         return p
 
+    def start_actor(self, actor_id: str, extra: list[str] | None = None) -> subprocess.Popen:
+        """One more actor, on a host of its own made now (the run's actors joining mid-run)."""
+        host = self.net.host(f"act-{actor_id}")
+        args = [script("der-actor"), *self._args(host), "--actor-id", actor_id, *(extra or [])]
+        p = self._log_start(f"actor-{actor_id}", host, args)
+        self.procs[f"actor-{actor_id}"] = p
+        return p
+
     def start_all(self, actor_extra: list[str] | None = None) -> None:
         self.start("pool")
         for k in range(len(self.shard_hosts)):

@@ -93,6 +93,10 @@ CASES = [
     ("observer", "query", f"{R}/replay/0/stats", True),
     ("observer", "declare_subscriber", f"{R}/learner/done", True),
     ("actor", "declare_subscriber", f"{R}/learner/done", True),  # --until-done
+    ("actor", "query", f"{R}/learner/slots", True),  # its workers' global indices
+    ("actor", "reply", f"{R}/learner/slots", False),  # only the learner hands them out
+    ("learner", "reply", f"{R}/learner/slots", True),
+    ("replay", "reply", f"{R}/learner/slots", False),
     ("replay", "declare_subscriber", f"{R}/learner/done", True),
     ("pool", "declare_subscriber", f"{R}/learner/done", True),
     ("pool", "put", f"{R}/learner/done", False),
