@@ -14,6 +14,7 @@ from pathlib import Path
 
 from der.run.provenance import record_code
 from shared.config import RunConfig, config_to_yaml
+from shared.service.base import SUPERVISOR_ENV
 
 SERVICE_STOP_S = 6.0
 
@@ -117,11 +118,19 @@ class Launcher:
     def _spawn(self, name: str, restore: bool = False) -> None:
         log = open(self.log_path(name), "ab")  # noqa: SIM115 - owned by the child
         self.log_offset[name] = log.tell()
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        # The service stops by itself if this process dies (SIGKILL): shared/service/base.py, SUPERVISOR_ENV.
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", SUPERVISOR_ENV: str(os.getpid())}
         flag = "--resume" if name == "learner" else "--restore"
         cmd = [*self.commands[name], *([flag] if restore else [])]
+        # A session of its own: Ctrl-C in a terminal signals the foreground process group, which then holds
+        # `der run` alone, and it stops the services in their order (stop()) instead of all at once.
         self.procs[name] = subprocess.Popen(
-            cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env
+            cmd,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=env,
+            start_new_session=True,
         )
         log.close()
         self.started[name] = False

@@ -9,12 +9,14 @@ import threading
 import time
 from typing import Any
 
+from services.actor.stop_flag import StopFlag
 from services.actor.worker import ActorWorker, worker_process_main
 from shared.config import RunConfig
 from shared.protocol.messages import RunSpec
 from shared.service.base import Service
 
 RESTART_BACKOFF_S = 1.0
+KILL_GRACE_S = 3.0  # after a worker's SIGTERM, before its SIGKILL
 
 
 class ActorService(Service):
@@ -26,8 +28,7 @@ class ActorService(Service):
         self.use_threads = use_threads
         self.log_level = log_level
         self._ctx = mp.get_context("spawn")  # ZENOH.md: never fork once a session exists
-        # One stop event per worker life: a worker killed while inside the event's lock (it checks the event
-        # every step) would leave a shared one locked for good, and stopping the others would hang.
+        # One stop flag per worker life, never waiting on the worker (services/actor/stop_flag.py).
         self._stops: dict[int, Any] = {}
         self._workers: dict[int, Any] = {}
         self._started_at: dict[int, float] = {}
@@ -35,7 +36,7 @@ class ActorService(Service):
         self._last_check = 0.0
 
     def _start_worker(self, i: int) -> None:
-        stop = self._stops[i] = threading.Event() if self.use_threads else self._ctx.Event()
+        stop = self._stops[i] = threading.Event() if self.use_threads else StopFlag(self._ctx)
         if self.use_threads:
             w = threading.Thread(
                 target=ActorWorker(self.cfg, self.instance, i).run, args=(stop,),
@@ -81,11 +82,17 @@ class ActorService(Service):
         deadline = time.monotonic() + 4.0 + 0.2 * len(self._workers)
         for w in self._workers.values():
             w.join(timeout=max(0.1, deadline - time.monotonic()))
-        for i, w in self._workers.items():
-            if w.is_alive() and not self.use_threads:
-                self.log.warning("worker %d did not stop in time; terminating", i)
-                w.terminate()
-                w.join(timeout=1.0)
+        late = [(i, w) for i, w in self._workers.items() if w.is_alive() and not self.use_threads]
+        for i, w in late:
+            self.log.warning("worker %d did not stop in time; terminating", i)
+            w.terminate()  # its SIGTERM handler sets its stop event: a last chance to flush and close
+        grace = time.monotonic() + KILL_GRACE_S
+        for i, w in late:
+            w.join(timeout=max(0.1, grace - time.monotonic()))
+            if w.is_alive():  # stuck (in a native call, say): killed, so the actor never hangs on it
+                self.log.warning("worker %d still running %.0f s after SIGTERM; killing it", i, KILL_GRACE_S)
+                w.kill()
+                w.join(timeout=5.0)
 
     def stats(self) -> dict[str, Any]:
         return {

@@ -476,10 +476,8 @@ def worker_process_main(cfg_json: str, actor_id: str, worker_index: int, stop: A
 
     setup_logging(log_level)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides; it sets `stop`
-    # set() from another thread: the handler runs on the main thread, which may be inside stop.wait(),
-    # and a multiprocessing Event's set() waits for every waiter to wake, that thread too: called from
-    # the handler, it waited for itself for good (an orphaned worker ignored SIGTERM that way).
-    signal.signal(signal.SIGTERM, lambda *_: threading.Thread(target=stop.set, daemon=True).start())
+    # A SIGTERM stops this worker alone, cleanly: its stop flag's set() is one store (stop_flag.py).
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
     cfg = RunConfig.model_validate_json(cfg_json)
     # Workers are paced and the learner is the bottleneck: on a host they share, they yield the CPU to it.
     # 30 workers at nice 0 took two thirds of 2 cores and left the learner 29 updates/s (23 trained

@@ -10,6 +10,7 @@ keeps serving.
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections import Counter
@@ -36,6 +37,11 @@ from shared.protocol.messages import (
 )
 from shared.protocol.wire import WireError
 
+# Set by `der run` to its pid: a service it started stops by itself once that process is gone (killed
+# with SIGKILL, say), instead of running on with nothing left to stop it.
+SUPERVISOR_ENV = "DER_SUPERVISOR_PID"
+SUPERVISOR_CHECK_S = 1.0
+
 
 class Service:
     """Base of the four services; subclasses set `role`, implement `setup`, handlers and `tick`."""
@@ -60,6 +66,9 @@ class Service:
         # tag -> handler, registered explicitly (subscribe, queryable, handles): grep finds who handles what.
         self._handlers: dict[str, Callable[..., Any]] = {}
         self._batch_handlers: dict[str, Callable[[list[Any]], None]] = {}
+        supervisor = os.environ.get(SUPERVISOR_ENV, "")
+        self._supervisor = int(supervisor) if supervisor.isdigit() else None
+        self._next_supervisor_check = 0.0
         # --until-done: stop cleanly once the learner announces the run's end (containers, several hosts).
         self.until_done = False
         self.run_done: str | None = None  # the learner's reason, once its Done arrived
@@ -106,6 +115,11 @@ class Service:
             while not stop.is_set() and not self.should_stop() and self.run_done is None:
                 worked = False
                 now = time.monotonic()
+                if self._supervisor is not None and now >= self._next_supervisor_check:
+                    self._next_supervisor_check = now + SUPERVISOR_CHECK_S
+                    if os.getppid() != self._supervisor:
+                        self.log.warning("der run (pid %d) is gone; stopping", self._supervisor)
+                        break
                 if now >= next_tick:
                     worked = self.tick()
                     next_tick = now + self.TICK_EVERY_S
