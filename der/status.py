@@ -126,6 +126,6 @@ def _stats_brief(role: str, d: dict[str, Any]) -> str:
     if role == "worker":
         return (
             f"steps {get('steps')}  episodes {get('episodes')}  sent {get('sent')}  acked {get('acked')}"
-            f"  weights v{get('weights_version')}"
+            f"  weights v{get('weights_version')}  noise {get('noise_scale')}  rss {get('rss_mib')} MiB"
         )
     return ""

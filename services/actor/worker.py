@@ -58,6 +58,7 @@ from shared.protocol.messages import (
 from shared.protocol.stamps import episode_stamps, sender_key
 from shared.protocol.transitions import RowChunks, num_rows
 from shared.protocol.wire import WireError
+from shared.service.resources import resident_mib
 from shared.spec import env_info, run_spec
 
 RATE_CONTROLLED_UNACKED = 2  # messages in flight per worker when the shards hold a replay ratio
@@ -157,6 +158,8 @@ class ActorWorker:
             # Seconds since the weights it acts with were taken (None before its first).
             "weights_age_s": None if taken is None else round(time.monotonic() - taken, 2),
             "global_index": self.global_index, "noise_scale": self.noise.scale,
+            # Its own process's resident memory (in-process, thread workers: the actor's, shared).
+            "rss_mib": resident_mib(),
         }  # fmt: skip
 
     def _on_stats(self, query: Any) -> None:

@@ -36,6 +36,7 @@ from shared.protocol.messages import (
     peek_sender,
 )
 from shared.protocol.wire import WireError
+from shared.service.resources import resident_mib
 
 # Set by `der run` to its pid: a service it started stops by itself once that process is gone (killed
 # with SIGKILL, say), instead of running on with nothing left to stop it.
@@ -317,4 +318,5 @@ class Service:
         data["inbox_dropped"] = self.inbox.dropped
         data["inbox"] = self.inbox.stats()
         data["uptime_s"] = round(time.monotonic() - self.started_at, 3)
+        data["rss_mib"] = resident_mib()  # this service's process (an actor's workers report their own)
         return data
