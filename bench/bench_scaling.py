@@ -37,15 +37,18 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from soak import proc_children  # noqa: E402
 from timing import bench_line, proc_cpu_s  # noqa: E402
 
 from tests.support.netns import Network  # noqa: E402
+from tests.support.processes import worker_pids  # noqa: E402
 from tests.support.spread_run import SpreadRun  # noqa: E402
 from tests.support.stored import newest_state, stored_counts  # noqa: E402
 from tests.support.waiting import wait_for  # noqa: E402
 
 SAMPLE_S = 15.0
-WARMUP_S = 60.0  # memory is compared from the first sample after this (buffers and caches filling)
+SOAK_CAPACITY = 40_000  # replay.capacity_total of the soak: 300 env steps/s fill it in about 2 minutes
+WARMUP_S = 180.0  # memory is compared from the first sample after this (the shards are full by then)
 
 RATE = 10  # env steps/s of each worker: 30 x 10 = 300, the embedded default's 2 x 150
 SETS = [
@@ -54,22 +57,13 @@ SETS = [
 ]  # fmt: skip
 
 
-def _children(pid: int) -> list[int]:
-    out: list[int] = []
-    try:
-        for task in Path(f"/proc/{pid}/task").iterdir():
-            try:
-                out += [int(x) for x in (task / "children").read_text().split()]
-            except OSError:
-                continue
-    except OSError:
-        return []
-    return out
-
-
 def _tree_cpu(pid: int) -> float:
     """CPU seconds of a process and its children (an actor and its workers, the learner and its feeder)."""
-    return proc_cpu_s(pid) + sum(proc_cpu_s(c) for c in _children(pid))
+    return proc_cpu_s(pid) + sum(proc_cpu_s(c) for c in proc_children(pid))
+
+
+def _worker_stats(client, n: int) -> list[dict]:
+    return [client.stats("worker", f"0.w{i}", within_s=5.0) or {} for i in range(n)]
 
 
 def measure(n: int, window_s: float, tmp: Path) -> dict:
@@ -85,19 +79,27 @@ def measure(n: int, window_s: float, tmp: Path) -> dict:
             started_s = time.monotonic() - t_start
             procs = {name: p.pid for name, p in run.procs.items()}
             cpu0 = {name: _tree_cpu(pid) for name, pid in procs.items()}
+            # Env steps by the workers' own counts (exact; the learner counts them per finished episode),
+            # asked in the same order both times: worker i's interval is the time between the rounds' starts.
+            a0 = time.monotonic()
+            w0 = _worker_stats(client, n)
             s0, t0 = client.stats("learner", "0"), time.monotonic()
             time.sleep(window_s)
             s1, t1 = client.stats("learner", "0"), time.monotonic()
             cpu1 = {name: _tree_cpu(pid) for name, pid in procs.items()}
+            a1 = time.monotonic()
+            workers = _worker_stats(client, n)
             dt = t1 - t0
-            workers = [client.stats("worker", f"0.w{i}", within_s=5.0) or {} for i in range(n)]
             for name, p in run.procs.items():
                 if p.poll() is not None:
                     raise RuntimeError(f"{name} exited ({p.returncode}):\n{run.log_tail(name)}")
             return {
                 "workers": n,
                 "start_to_training_s": round(started_s, 1),
-                "env_steps_per_s": (s1["env_steps"] - s0["env_steps"]) / dt,
+                "env_steps_per_s": (
+                    sum(w.get("steps", 0) for w in workers) - sum(w.get("steps", 0) for w in w0)
+                )
+                / (a1 - a0),
                 "updates_per_s": (s1["updates"] - s0["updates"]) / dt,
                 "cpu_share": {name: round((cpu1[name] - cpu0[name]) / dt, 3) for name in procs},
                 "sent": sum(w.get("sent", 0) for w in workers),
@@ -110,14 +112,18 @@ def measure(n: int, window_s: float, tmp: Path) -> dict:
             run.stop_all()
 
 
-def _rss_mib(pid: int) -> float | None:
+def _rss_parts(pid: int) -> dict[str, float] | None:
+    """VmRSS and its anonymous, file-backed and shared-memory parts (MiB), from /proc/<pid>/status."""
     try:
-        line = next(
-            ln for ln in Path(f"/proc/{pid}/status").read_text().splitlines() if ln.startswith("VmRSS:")
-        )
-    except (OSError, StopIteration):
+        lines = Path(f"/proc/{pid}/status").read_text().splitlines()
+    except OSError:
         return None
-    return int(line.split()[1]) / 1024
+    parts = {}
+    for ln in lines:
+        key = ln.split(":")[0]
+        if key in ("VmRSS", "RssAnon", "RssFile", "RssShmem"):
+            parts[key] = int(ln.split()[1]) / 1024
+    return parts if "VmRSS" in parts else None
 
 
 def _live(client, role: str) -> int:
@@ -129,10 +135,12 @@ def _live(client, role: str) -> int:
 def soak(n: int, seconds: float, tmp: Path) -> list[str]:
     """n workers for `seconds`; returns the bench lines (memory, stored vs acknowledged, live set)."""
     with Network() as net:
-        run = SpreadRun(net, tmp / "soak", "soak", [*SETS, f"actor.workers={n}"])
+        # A small replay, so the shards are full well before the end (their rings fill as pages are touched).
+        sets = [*SETS, f"actor.workers={n}", f"replay.capacity_total={SOAK_CAPACITY}"]
+        run = SpreadRun(net, tmp / "soak", "soak", sets)
         run.tmp.mkdir(parents=True, exist_ok=True)
         client = None
-        samples: dict[str, list[tuple[float, float]]] = {}
+        samples: dict[str, list[tuple[float, dict[str, float]]]] = {}
         views: list[tuple[int, int]] = []  # (workers the learner knows live, shards live), each sample
         try:
             run.start_all()
@@ -141,9 +149,9 @@ def soak(n: int, seconds: float, tmp: Path) -> list[str]:
             t0 = time.monotonic()
             while (now := time.monotonic()) - t0 < seconds:
                 pids = {name: p.pid for name, p in run.procs.items()}
-                pids.update({f"worker-{k}": c for k, c in enumerate(sorted(_children(pids["actor"])))})
+                pids.update({f"worker-{k}": c for k, c in enumerate(worker_pids(pids["actor"]))})
                 for name, pid in pids.items():
-                    if (rss := _rss_mib(pid)) is not None:
+                    if (rss := _rss_parts(pid)) is not None:
                         samples.setdefault(name, []).append((now - t0, rss))
                 learner = client.stats("learner", "0") or {}
                 views.append((_live(client, "worker"), _live(client, "replay")))
@@ -176,7 +184,11 @@ def soak(n: int, seconds: float, tmp: Path) -> list[str]:
             if name.startswith("worker-") and name != "worker-0":
                 continue  # one worker stands for all (each is its own process; the medians are alike)
             label = "worker" if name == "worker-0" else name
-            lines.append(bench_line(f"soak_rss_{label}", after[-1], after[0], "MiB", 1))
+            first, last = after[0], after[-1]
+            kinds = ("VmRSS", "RssAnon", "RssFile", "RssShmem")
+            parts = ", ".join(f"{k} {first.get(k, 0):.1f} -> {last.get(k, 0):.1f} MiB" for k in kinds)
+            lines.append(f"  {label}: {parts}")
+            lines.append(bench_line(f"soak_rss_{label}", last["VmRSS"], first["VmRSS"], "MiB", 1))
         kept = sum(stored.get(k, 0) for k in acked)
         lines.append(bench_line("soak_stored_vs_acked", kept, sum(acked.values()), "messages"))
         lines.append(bench_line("soak_workers_live", min(v[0] for v in views), n, "workers"))
@@ -207,6 +219,7 @@ def plot(rows: list[dict], out: Path) -> None:
     b.set(xlabel="actor workers", ylabel="learner updates/s", title="learner updates (2 shared cores)")
     for ax in (a, b):
         ax.grid(alpha=0.3)
+        ax.set_ylim(bottom=0)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)

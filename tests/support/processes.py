@@ -49,3 +49,26 @@ def terminate(p: subprocess.Popen, within_s: float = 5.0) -> tuple[int, float]:
         p.wait()
         return -9, time.monotonic() - t0
     return code, time.monotonic() - t0
+
+
+def worker_pids(actor_pid: int) -> list[int]:
+    """An actor service's worker processes, by pid: its spawned children, not multiprocessing's resource
+    tracker (Linux /proc)."""
+    children: set[int] = set()
+    try:
+        for task in Path(f"/proc/{actor_pid}/task").iterdir():
+            try:
+                children.update(int(x) for x in (task / "children").read_text().split())
+            except OSError:
+                continue
+    except OSError:
+        return []
+    out = []
+    for child in sorted(children):
+        try:
+            cmdline = Path(f"/proc/{child}/cmdline").read_bytes()
+        except OSError:
+            continue
+        if b"spawn_main" in cmdline and b"resource_tracker" not in cmdline:
+            out.append(child)
+    return out

@@ -14,28 +14,10 @@ from pathlib import Path
 import pytest
 
 from tests.support.paths import REPO
-from tests.support.processes import script, start
+from tests.support.processes import script, start, worker_pids
 from tests.support.waiting import free_port, wait_for
 
 pytestmark = pytest.mark.system
-
-
-def _children(pid: int) -> list[int]:
-    out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(pid)], capture_output=True, text=True)
-    return [int(x) for x in out.stdout.split()]
-
-
-def _workers(pid: int) -> list[int]:
-    """The actor's worker processes: its spawned children, not multiprocessing's resource tracker."""
-    out = []
-    for child in _children(pid):
-        try:
-            cmdline = Path(f"/proc/{child}/cmdline").read_bytes()
-        except OSError:
-            continue
-        if b"spawn_main" in cmdline and b"resource_tracker" not in cmdline:
-            out.append(child)
-    return out
 
 
 def _start_actor(tmp_path):
@@ -44,6 +26,13 @@ def _start_actor(tmp_path):
          "--workers", "2", "--set", f"bus.hub=tcp/127.0.0.1:{free_port()}", "--set", f"out_dir={tmp_path}"],
         tmp_path / "actor.log",
     )  # fmt: skip
+
+
+def _both_workers(actor: subprocess.Popen, log: Path) -> list[int]:
+    """The actor's two worker pids, once both have started."""
+    started = lambda: len(worker_pids(actor.pid)) == 2 and "worker 1 started" in log.read_text()  # noqa: E731
+    wait_for(started, 60, "both workers to start")
+    return worker_pids(actor.pid)
 
 
 def _alive(pid: int) -> bool:
@@ -64,9 +53,9 @@ def test_workers_exit_when_their_actor_is_killed(tmp_path):
     try:
         log = tmp_path / "actor.log"
         wait_for(
-            lambda: len(_children(actor.pid)) >= 2 and "worker 1 started" in log.read_text(), 60, "workers"
+            lambda: len(worker_pids(actor.pid)) == 2 and "worker 1 started" in log.read_text(), 60, "workers"
         )
-        workers = _children(actor.pid)
+        workers = worker_pids(actor.pid)
         actor.send_signal(signal.SIGKILL)
         actor.wait(timeout=10)
         wait_for(lambda: not any(_alive(w) for w in workers), 20, "the orphaned workers to exit")
@@ -80,14 +69,11 @@ def test_a_sigterm_to_one_worker_stops_it_alone_and_the_actor_restarts_it(tmp_pa
     actor = _start_actor(tmp_path)
     log = tmp_path / "actor.log"
     try:
-        wait_for(
-            lambda: len(_workers(actor.pid)) == 2 and "worker 1 started" in log.read_text(), 60, "workers"
-        )
-        target, sibling = _workers(actor.pid)
+        target, sibling = _both_workers(actor, log)
         os.kill(target, signal.SIGTERM)
         wait_for(lambda: not _alive(target), 20, "the signalled worker to stop")
-        wait_for(lambda: len(_workers(actor.pid)) == 2, 30, "the actor to start it again")
-        assert _alive(sibling) and sibling in _workers(actor.pid)  # the sibling never stopped
+        wait_for(lambda: len(worker_pids(actor.pid)) == 2, 30, "the actor to start it again")
+        assert _alive(sibling) and sibling in worker_pids(actor.pid)  # the sibling never stopped
         text = log.read_text()
         assert "died (exit code 0); restarting" in text  # it stopped cleanly, then came back
         assert text.count(" stopped (incarnation") == 1  # one worker's clean stop, not both
@@ -104,10 +90,7 @@ def test_a_worker_that_ignores_its_sigterm_is_killed_after_the_grace_period(tmp_
     actor = _start_actor(tmp_path)
     log = tmp_path / "actor.log"
     try:
-        wait_for(
-            lambda: len(_workers(actor.pid)) == 2 and "worker 1 started" in log.read_text(), 60, "workers"
-        )
-        stuck, other = _workers(actor.pid)
+        stuck, other = _both_workers(actor, log)
         os.kill(stuck, signal.SIGSTOP)  # a stopped process takes no signal but SIGKILL
         actor.send_signal(signal.SIGTERM)
         code = actor.wait(timeout=40)
