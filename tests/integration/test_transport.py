@@ -644,17 +644,19 @@ def _catches_sigterm(pid: int) -> bool:
 def test_a_worker_process_stops_on_sigterm_while_it_waits_on_its_stop_event(
     make_cfg: Callable[..., RunConfig],
 ) -> None:
-    """With no shard alive a worker waits in stop.wait(); SIGTERM's handler sets that same event. Set
-    from the handler itself, the multiprocessing Event waited for its own waiter and never returned."""
+    """With no shard alive a worker waits in stop.wait(); SIGTERM's handler sets that same stop flag, the
+    one the actor gives it (services/actor/stop_flag.py). A multiprocessing Event set from the handler
+    waited for its own waiter and never returned; the flag's set() is a store."""
     import multiprocessing as mp
     import os
     import signal
 
+    from services.actor.stop_flag import StopFlag
     from services.actor.worker import worker_process_main
 
     cfg = make_cfg()
     ctx = mp.get_context("spawn")
-    stop = ctx.Event()
+    stop = StopFlag(ctx)
     proc = ctx.Process(
         target=worker_process_main, args=(cfg.model_dump_json(), "0", 0, stop, "WARNING", os.getpid())
     )
