@@ -45,17 +45,9 @@ def _alive(pid: int) -> bool:
 
 
 def test_workers_exit_when_their_actor_is_killed(tmp_path):
-    actor = start(
-        [script("der-actor"), str(REPO / "configs" / "point-insertion.yaml"), "--run-id", "orphans",
-         "--workers", "2", "--set", f"bus.hub=tcp/127.0.0.1:{free_port()}", "--set", f"out_dir={tmp_path}"],
-        tmp_path / "actor.log",
-    )  # fmt: skip
+    actor = _start_actor(tmp_path)
     try:
-        log = tmp_path / "actor.log"
-        wait_for(
-            lambda: len(worker_pids(actor.pid)) == 2 and "worker 1 started" in log.read_text(), 60, "workers"
-        )
-        workers = worker_pids(actor.pid)
+        workers = _both_workers(actor, tmp_path / "actor.log")
         actor.send_signal(signal.SIGKILL)
         actor.wait(timeout=10)
         wait_for(lambda: not any(_alive(w) for w in workers), 20, "the orphaned workers to exit")
