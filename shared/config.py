@@ -188,6 +188,21 @@ class ActorConfig(Section):
     max_steps_per_s: float | None = Field(
         None, gt=0.0, description="cap on each worker's env steps per second (leave CPU to the learner)"
     )
+    envs_per_process: int = Field(
+        1,
+        ge=1,
+        le=64,
+        description="workers one worker process runs, each in a thread with its own env, noise, index and "
+        "Zenoh session: paced workers (a few percent of a core each) share one interpreter's memory "
+        "instead of paying for one each. A process that loses one of them (a crash) is restarted whole; "
+        "1: a process a worker",
+    )
+    start_method: Literal["spawn", "forkserver"] = Field(
+        "spawn",
+        description="how worker processes start: spawn (each a fresh interpreter that imports numpy, "
+        "PyBullet and Zenoh itself) or forkserver (forked from one clean process that imported them once, "
+        "before any Zenoh session: the workers share those pages)",
+    )
     nice: int = Field(
         19,
         ge=0,

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import multiprocessing as mp
 import os
 import random
 import threading
@@ -90,12 +91,16 @@ class ActorWorker:
     """The env loop of one worker; `run(stop)` until stopped, then flush and close."""
 
     def __init__(self, cfg: RunConfig, actor_id: str, worker_index: int, in_process: bool = False,
-                 parent_pid: int | None = None):  # fmt: skip
+                 parent_pid: int | None = None, shares_process: bool | None = None,
+                 process_workers: int = 1):  # fmt: skip
         self.cfg = cfg
         self.actor_id = actor_id
         self.worker_index = worker_index
         self.sender_id = f"{actor_id}.w{worker_index}"
-        self.in_process = in_process  # a spawned worker process (watches its parent) rather than a thread
+        self.in_process = in_process  # in a worker process (watches its actor) rather than the actor's
+        # A thread beside other Python threads (the actor's services, or its worker process's siblings).
+        self.shares_process = (not in_process) if shares_process is None else shares_process
+        self.process_workers = process_workers  # workers in its process (actor.envs_per_process)
         # The actor's pid as the actor gave it: read here, getppid() would already be 1 (init) when the
         # actor died while this process was still starting, and the orphan would never notice.
         self._parent_pid = os.getppid() if parent_pid is None else parent_pid
@@ -143,7 +148,15 @@ class ActorWorker:
 
     def _orphaned(self) -> bool:
         """True when the actor service died without stopping us (kill -9): never live on as an orphan."""
-        if not self.in_process or os.getppid() == self._parent_pid:
+        if not self.in_process:
+            return False
+        # Forked by a forkserver (actor.start_method), a worker's parent is that server, not the actor:
+        # multiprocessing's parent sentinel, a pipe the actor holds open, says whether the actor lives.
+        parent = mp.parent_process()
+        if parent is not None and parent.pid == self._parent_pid:
+            if parent.is_alive():
+                return False
+        elif os.getppid() == self._parent_pid:
             return False
         self.log.warning("actor service %d is gone; worker %d stops", self._parent_pid, self.worker_index)
         return True
@@ -158,8 +171,8 @@ class ActorWorker:
             # Seconds since the weights it acts with were taken (None before its first).
             "weights_age_s": None if taken is None else round(time.monotonic() - taken, 2),
             "global_index": self.global_index, "noise_scale": self.noise.scale,
-            # Its own process's resident memory (in-process, thread workers: the actor's, shared).
-            "rss_mib": resident_mib(),
+            # Its process's resident memory (thread workers: the actor's), shared by process_workers.
+            "rss_mib": resident_mib(), "process_workers": self.process_workers,
         }  # fmt: skip
 
     def _on_stats(self, query: Any) -> None:
@@ -440,10 +453,10 @@ class ActorWorker:
                     rule.reset()
                     self.noise.reset()
                 self.sender.poll()
-                if not self.in_process:
-                    # A worker in a thread (in-process runs and tests) hands the GIL on once a step: its
-                    # numpy policy never releases it, and without this the services in the same
-                    # process would wait out Python's 5 ms switch interval for it after each of theirs.
+                if self.shares_process:
+                    # A worker in a thread (in-process runs and tests, a process of several workers)
+                    # hands the GIL on once a step: its numpy policy never releases it, and without this
+                    # the other threads would wait out Python's 5 ms switch interval after each of its.
                     time.sleep(0)
             rest = frags.flush()
             rest_stamps = stamp_chunks.flush() if stamp_chunks is not None else None
@@ -470,16 +483,17 @@ class ActorWorker:
             env.close()
 
 
-def worker_process_main(cfg_json: str, actor_id: str, worker_index: int, stop: Any, log_level: str,
+def worker_process_main(cfg_json: str, actor_id: str, worker_indices: list[int], stop: Any, log_level: str,
                         parent_pid: int | None = None) -> None:  # fmt: skip
-    """Entry point of a spawned worker process."""
+    """Entry point of a worker process: one worker, or several in threads (actor.envs_per_process)."""
     import signal
+    import sys
 
     from shared.service.cli import setup_logging
 
     setup_logging(log_level)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides; it sets `stop`
-    # A SIGTERM stops this worker alone, cleanly: its stop flag's set() is one store (stop_flag.py).
+    # A SIGTERM stops this process's workers alone, cleanly: its stop flag's set() is one store.
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     cfg = RunConfig.model_validate_json(cfg_json)
     # Workers are paced and the learner is the bottleneck: on a host they share, they yield the CPU to it.
@@ -487,7 +501,44 @@ def worker_process_main(cfg_json: str, actor_id: str, worker_index: int, stop: A
     # samples per env step, against about 100 with 2 workers); at nice 19 it kept 110 (issue 33).
     if cfg.actor.nice:
         os.nice(cfg.actor.nice)
-    ActorWorker(cfg, actor_id, worker_index, in_process=True, parent_pid=parent_pid).run(stop)
+    if len(worker_indices) == 1:
+        ActorWorker(cfg, actor_id, worker_indices[0], in_process=True, parent_pid=parent_pid).run(stop)
+        return
+    sys.exit(run_worker_group(cfg, actor_id, worker_indices, stop, parent_pid))
 
 
-__all__ = ["ActorWorker", "worker_process_main"]
+def run_worker_group(cfg: RunConfig, actor_id: str, worker_indices: list[int], stop: Any,
+                     parent_pid: int | None) -> int:  # fmt: skip
+    """Several workers in threads of this process until `stop`; 0 when every one stopped because asked.
+    One that ends on its own (an error, its actor gone) stops the others and the process exits 1, so the
+    actor restarts the group whole rather than running on with a worker missing."""
+    log = logging.getLogger(f"der.actor.{actor_id}.group")
+    failed: list[int] = []
+
+    def one(i: int) -> None:
+        try:
+            ActorWorker(cfg, actor_id, i, in_process=True, parent_pid=parent_pid, shares_process=True,
+                        process_workers=len(worker_indices)).run(stop)  # fmt: skip
+        except BaseException:
+            log.exception("worker %d failed", i)
+            failed.append(i)
+        else:
+            if not stop.is_set():
+                failed.append(i)
+        finally:
+            if failed:
+                stop.set()
+
+    threads = [
+        threading.Thread(target=one, args=(i,), name=f"worker-{i}", daemon=True) for i in worker_indices
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    if failed:
+        log.warning("worker(s) %s ended on their own; the process's other workers stopped with them", failed)
+    return 1 if failed else 0
+
+
+__all__ = ["ActorWorker", "run_worker_group", "worker_process_main"]

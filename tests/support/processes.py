@@ -51,24 +51,30 @@ def terminate(p: subprocess.Popen, within_s: float = 5.0) -> tuple[int, float]:
     return code, time.monotonic() - t0
 
 
-def worker_pids(actor_pid: int) -> list[int]:
-    """An actor service's worker processes, by pid: its spawned children, not multiprocessing's resource
-    tracker (Linux /proc)."""
+def _children(pid: int) -> list[int]:
     children: set[int] = set()
     try:
-        for task in Path(f"/proc/{actor_pid}/task").iterdir():
+        for task in Path(f"/proc/{pid}/task").iterdir():
             try:
                 children.update(int(x) for x in (task / "children").read_text().split())
             except OSError:
                 continue
     except OSError:
         return []
+    return sorted(children)
+
+
+def worker_pids(actor_pid: int) -> list[int]:
+    """An actor service's worker processes, by pid: its spawned children, or the children of its
+    forkserver (actor.start_method=forkserver), never multiprocessing's resource tracker (Linux /proc)."""
     out = []
-    for child in sorted(children):
+    for child in _children(actor_pid):
         try:
             cmdline = Path(f"/proc/{child}/cmdline").read_bytes()
         except OSError:
             continue
-        if b"spawn_main" in cmdline and b"resource_tracker" not in cmdline:
+        if b"forkserver import main" in cmdline:
+            out += _children(child)
+        elif b"spawn_main" in cmdline and b"resource_tracker" not in cmdline:
             out.append(child)
-    return out
+    return sorted(out)

@@ -1,12 +1,14 @@
 """An actor service's worker processes: killed with SIGKILL, the actor cannot stop its workers, so they
 notice and exit on their own; a SIGTERM to one worker stops that worker alone (cleanly) and the actor
 starts it again, its sibling untouched; a worker that does not stop after its SIGTERM is killed after a
-grace period, so the actor itself always ends."""
+grace period, so the actor itself always ends. Workers forked by a forkserver (actor.start_method) and
+processes of several workers (actor.envs_per_process) keep the same rules."""
 
 from __future__ import annotations
 
 import contextlib
 import os
+import re
 import signal
 import subprocess
 from pathlib import Path
@@ -20,10 +22,11 @@ from tests.support.waiting import free_port, wait_for
 pytestmark = pytest.mark.system
 
 
-def _start_actor(tmp_path):
+def _start_actor(tmp_path, *sets: str):
     return start(
         [script("der-actor"), str(REPO / "configs" / "point-insertion.yaml"), "--run-id", "workers",
-         "--workers", "2", "--set", f"bus.hub=tcp/127.0.0.1:{free_port()}", "--set", f"out_dir={tmp_path}"],
+         "--workers", "2", "--set", f"bus.hub=tcp/127.0.0.1:{free_port()}", "--set", f"out_dir={tmp_path}",
+         *(a for kv in sets for a in ("--set", kv))],
         tmp_path / "actor.log",
     )  # fmt: skip
 
@@ -44,8 +47,9 @@ def _alive(pid: int) -> bool:
     return bool(stat.strip()) and not stat.startswith("Z")
 
 
-def test_workers_exit_when_their_actor_is_killed(tmp_path):
-    actor = _start_actor(tmp_path)
+@pytest.mark.parametrize("method", ["spawn", "forkserver"])
+def test_workers_exit_when_their_actor_is_killed(tmp_path, method):
+    actor = _start_actor(tmp_path, f"actor.start_method={method}")
     try:
         workers = _both_workers(actor, tmp_path / "actor.log")
         actor.send_signal(signal.SIGKILL)
@@ -96,3 +100,33 @@ def test_a_worker_that_ignores_its_sigterm_is_killed_after_the_grace_period(tmp_
     assert code == 0, text[-3000:]
     assert "did not stop in time; terminating" in text and "after SIGTERM; killing it" in text, text[-3000:]
     assert not _alive(stuck) and not _alive(other)
+
+
+def test_a_process_of_several_workers_runs_them_all_and_is_restarted_whole(tmp_path):
+    """actor.envs_per_process=2 with 4 workers: two processes, every worker started once in them; a
+    SIGKILL of one process stops its two workers, the actor starts that process again (both come back)
+    and the other process is untouched; the actor then stops cleanly."""
+    log = tmp_path / "actor.log"
+    actor = start(
+        [script("der-actor"), str(REPO / "configs" / "point-insertion.yaml"), "--run-id", "groups",
+         "--workers", "4", "--set", "actor.envs_per_process=2",
+         "--set", f"bus.hub=tcp/127.0.0.1:{free_port()}", "--set", f"out_dir={tmp_path}"],
+        log,
+    )  # fmt: skip
+    try:
+        every = lambda: all(f"worker {i} started" in log.read_text() for i in range(4))  # noqa: E731
+        wait_for(lambda: len(worker_pids(actor.pid)) == 2 and every(), 60, "two processes of two workers")
+        first, second = worker_pids(actor.pid)
+        assert log.read_text().count(" started (incarnation") == 4
+        os.kill(first, signal.SIGKILL)
+        restarted = lambda: (len(pids := worker_pids(actor.pid)) == 2 and first not in pids  # noqa: E731
+                             and log.read_text().count(" started (incarnation") == 6)  # fmt: skip
+        wait_for(restarted, 60, "the actor to start the killed process and its two workers again")
+        assert second in worker_pids(actor.pid)
+        assert re.search(r"process of workers (0-1|2-3) died \(exit code -9\); restarting", log.read_text())
+    finally:
+        if actor.poll() is None:
+            actor.send_signal(signal.SIGTERM)
+            actor.wait(timeout=30)
+    assert actor.returncode == 0, log.read_text()[-3000:]
+    assert log.read_text().count(" stopped (incarnation") == 4  # the four live workers, each cleanly

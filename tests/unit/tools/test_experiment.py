@@ -154,6 +154,10 @@ def test_the_shipped_grids_resolve_every_run(path: Path) -> None:
     if "study" in path.name:  # DER on throughout: its refresh interval and the shard count vary
         assert {r.params["der.refresh_interval"] for r in g.runs} == {250, 1000, 4000}
         assert {r.params["replay.num_shards"] for r in g.runs} == {1, 2, 4}
+    elif path.name == "many-workers.yaml":  # 2 workers against 30, the same env steps/s, seeds alternating
+        assert [(r.params["actor.workers"], r.params["actor.max_steps_per_s"]) for r in g.runs[:2]] == [
+            (2, 150), (30, 10)]  # fmt: skip
+        assert [r.params["seed"] for r in g.runs] == [s for s in range(10) for _ in range(2)]
     else:  # the paper's question: DER on against off
         assert {r.params["der.enabled"] for r in g.runs} == {True, False}
 
