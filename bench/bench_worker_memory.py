@@ -11,7 +11,10 @@ the actor service: the workers, and for forkserver the server they are forked fr
 each of a process of several workers divided by its workers. The arms: spawn, one worker a process (the
 baseline: each a fresh interpreter that imports numpy, PyBullet and Zenoh itself), forkserver, one a
 process (forked from a server that imported them once), and spawn with GROUP workers a process
-(`actor.envs_per_process`, each worker a thread with its own env and session), all in one run.
+(`actor.envs_per_process`, each worker a thread with its own env and session), the same with 2 MiB
+shared-memory pools (`bus.shm_pool_mib`, 16 by default: every receiver on the host maps its senders'
+pools), all in one run. For each it also sums the PSS of every process of the run (der run, the
+services and the workers).
 
     .venv/bin/python bench/bench_worker_memory.py [--sizes 8,30] [--group 5] [--settle 20]
 """
@@ -81,14 +84,15 @@ def _helpers(actor: int) -> set[int]:
     }
 
 
-def measure(method: str, k: int, n: int, settle_s: float, tmp: Path) -> dict[str, float]:
-    """Memory of n workers started by `method`, k to a process (actor.envs_per_process)."""
+def measure(method: str, k: int, n: int, settle_s: float, tmp: Path, pool_mib: int = 16) -> dict[str, float]:
+    """Memory of n workers started by `method`, k to a process (actor.envs_per_process), every session
+    with a `pool_mib` shared-memory pool (bus.shm_pool_mib)."""
     procs_expected = -(-n // k)
     cmd = [
         str(ROOT / ".venv" / "bin" / "der"), "run", str(ROOT / "configs" / "point-insertion.yaml"),
         "--out", str(tmp), "--set", f"bus.hub=tcp/127.0.0.1:{_port()}", "--set", f"actor.workers={n}",
         "--set", f"actor.max_steps_per_s={RATE}", "--set", f"actor.start_method={method}",
-        "--set", f"actor.envs_per_process={k}",
+        "--set", f"actor.envs_per_process={k}", "--set", f"bus.shm_pool_mib={pool_mib}",
         "--set", "stop.success_rate=null", "--set", "stop.time_s=600",
     ]  # fmt: skip
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
@@ -112,11 +116,13 @@ def measure(method: str, k: int, n: int, settle_s: float, tmp: Path) -> dict[str
         if len(workers) != procs_expected:
             raise RuntimeError(f"{method} x {n}: {len(workers)} worker processes, expected {procs_expected}")
         total_pss = sum(w["pss"] for w in workers) + sum(o["pss"] for o in others)
+        run_pss = sum(r["pss"] for p in [proc.pid, *descendants(proc.pid)] if (r := rollup(p)) is not None)
         return {
             "pss_per_worker": total_pss / n,  # the forkserver's share spread over the workers it serves
             "uss_per_worker": statistics.median(w["uss"] for w in workers) / k,
             "rss_per_worker": statistics.median(w["rss"] for w in workers) / k,
             "helpers_pss": sum(o["pss"] for o in others),
+            "run_pss": run_pss,  # every process of the run: der run, the services, the workers
         }
     finally:
         os.killpg(proc.pid, 2)
@@ -134,21 +140,22 @@ def main() -> int:
     ap.add_argument("--settle", type=float, default=SETTLE_S, help="seconds the workers step before reading")
     args = ap.parse_args()
     sizes = [int(x) for x in args.sizes.split(",")]
-    arms = [("spawn", 1), ("forkserver", 1), ("spawn", args.group)]
-    results: dict[tuple[str, int, int], dict[str, float]] = {}
+    arms = [("spawn", 1, 16), ("forkserver", 1, 16), ("spawn", args.group, 16), ("spawn", args.group, 2)]
+    results: dict[tuple[str, int, int, int], dict[str, float]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         for n in sizes:
-            for method, k in arms:
-                r = results[(method, k, n)] = measure(method, k, n, args.settle, Path(tmp))
-                print(f"{n:>2} workers, {method:>10}, {k} a process: a worker's PSS "
-                      f"{r['pss_per_worker']:6.1f} MiB "
-                      f"(helpers {r['helpers_pss']:.1f} MiB in all), USS {r['uss_per_worker']:6.1f} MiB, "
-                      f"RSS {r['rss_per_worker']:6.1f} MiB", flush=True)  # fmt: skip
+            for method, k, pool in arms:
+                r = results[(method, k, pool, n)] = measure(method, k, n, args.settle, Path(tmp), pool)
+                print(f"{n:>2} workers, {method:>10}, {k} a process, {pool:>2} MiB pools: a worker's PSS "
+                      f"{r['pss_per_worker']:6.1f} MiB (helpers {r['helpers_pss']:.1f} MiB in all), USS "
+                      f"{r['uss_per_worker']:6.1f} MiB, RSS {r['rss_per_worker']:6.1f} MiB; the whole run's "
+                      f"PSS {r['run_pss']:7.1f} MiB", flush=True)  # fmt: skip
     for n in sizes:
-        base = results[("spawn", 1, n)]
-        for method, k in arms[1:]:
-            ours, name = results[(method, k, n)], f"{method}" if k == 1 else f"{k}_per_process"
-            for key in ("pss_per_worker", "uss_per_worker"):
+        base = results[("spawn", 1, 16, n)]
+        for method, k, pool in arms[1:]:
+            ours = results[(method, k, pool, n)]
+            name = (method if k == 1 else f"{k}_per_process") + ("" if pool == 16 else f"_pool{pool}")
+            for key in ("pss_per_worker", "uss_per_worker", "run_pss"):
                 print(f"bench worker_{key}_{name}_{n}w: ours={ours[key]:.1f} baseline={base[key]:.1f} "
                       f"ratio={ours[key] / base[key]:.3f} unit=MiB")  # fmt: skip
     return 0

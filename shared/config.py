@@ -381,6 +381,19 @@ class BusConfig(Section):
     connect: list[str] = Field(default_factory=list, description="extra Zenoh connect endpoints")
     multicast: bool = Field(False, description="Zenoh multicast scouting (off: explicit endpoints only)")
     lease_ms: int = Field(3000, ge=500, description="Zenoh link lease; a silent peer is dropped after it")
+    shared_memory: bool = Field(
+        True,
+        description="Zenoh's shared-memory transport between processes on one host (messages over 3 KB; "
+        "false: every message through the socket)",
+    )
+    shm_pool_mib: int = Field(
+        16,
+        ge=1,
+        le=4096,
+        description="each session's shared-memory pool (Zenoh's transport_optimization/pool_size, allocated "
+        "when first used): every receiver on the host maps the pools of its senders, so many workers on one "
+        "machine want a smaller one",
+    )
     max_payload_bytes: int = Field(64 * 1024 * 1024, ge=1024, description="largest message a service accepts")
     inbox_max_bytes: int = Field(
         256 * 1024 * 1024, ge=1024,

@@ -38,6 +38,8 @@ def zenoh_config(
     c.insert_json5("connect/endpoints", json.dumps(connect))
     c.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast))
     c.insert_json5("transport/link/tx/lease", str(bus.lease_ms))
+    c.insert_json5("transport/shared_memory/enabled", json.dumps(bus.shared_memory))
+    c.insert_json5("transport/shared_memory/transport_optimization/pool_size", str(bus.shm_pool_mib * 2**20))
     # Zenoh accepts messages up to 1 GiB by default. Refuse at the session what no service would accept:
     # max_message_size for the network links, and the low-pass filter, which alone also covers shared
     # memory between processes on one host (ZENOH.md). Zenoh drops those silently, so the session's limit

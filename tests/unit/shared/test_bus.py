@@ -210,3 +210,17 @@ def test_dedup_lists_what_it_recorded_within_its_window() -> None:
         d.seen("w0", "i0", seq)
     d.seen("w1", "i1", 3)
     assert d.recorded() == {("w0", "i0"): [7, 9], ("w1", "i1"): [3]}  # 5..9 is w0's window
+
+
+def test_the_session_config_carries_the_shared_memory_settings() -> None:
+    import json
+
+    from shared.bus.session import zenoh_config
+    from shared.config import BusConfig
+
+    shm = json.loads(zenoh_config(BusConfig(shm_pool_mib=4), [], []).get_json("transport/shared_memory"))
+    assert shm["enabled"] is True and shm["transport_optimization"]["pool_size"] == 4 * 2**20
+    off = json.loads(zenoh_config(BusConfig(shared_memory=False), [], []).get_json("transport/shared_memory"))
+    assert off["enabled"] is False
+    with pytest.raises(ValueError, match="shm_pool_mib"):
+        BusConfig(shm_pool_mib=0)
