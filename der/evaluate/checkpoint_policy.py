@@ -43,7 +43,9 @@ def load_checkpoint_policy(path: str) -> CheckpointPolicy:
     from shared.normalize import RunningMeanStd
 
     try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        # Tensors and plain data only: a checkpoint is a file from anywhere, and unpickling one with
+        # weights_only=False runs whatever code it names (issue 36).
+        state = torch.load(path, map_location="cpu", weights_only=True)
         learner, norm_state = state.get("learner", state.get("ddpg")), state["normalizer"]
         obs_dim, act_dim = int(learner["obs_dim"]), int(learner["act_dim"])
     except Exception as e:  # torch.load raises pickle, zip, OS and runtime errors alike

@@ -95,3 +95,22 @@ def test_eval_renders_a_pybullet_episode_and_refuses_bad_requests(tmp_path: Path
                 "normalizer": RunningMeanStd(13).to_dict()}, bad)  # fmt: skip
     assert main(["eval", str(bad)]) == 2
     assert "--config" in capsys.readouterr().err
+
+
+class _Payload:
+    """Unpickled, it would create a file: what a hostile checkpoint could run."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path.touch, (self.marker,))
+
+
+def test_a_checkpoint_that_would_run_code_when_unpickled_is_refused_and_runs_nothing(tmp_path: Path) -> None:
+    marker = tmp_path / "ran"
+    path = tmp_path / "hostile.pt"
+    torch.save({"learner": {"obs_dim": 3, "act_dim": 1}, "normalizer": _Payload(marker)}, path)
+    with pytest.raises(ValueError, match="not a der learner checkpoint"):
+        load_checkpoint_policy(str(path))
+    assert not marker.exists()
