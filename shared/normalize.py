@@ -38,12 +38,31 @@ def _count(name: str, x: Any) -> int:
     return value
 
 
-def checked_moments(dim: int, count: Any, mean: Any, m2: Any) -> tuple[int, np.ndarray, np.ndarray]:
-    """A (count, mean, m2) summary from elsewhere as arrays, or ValueError naming the bad field."""
+# The largest |observation| a summary may describe: finite is not plausible. A worker's mean of 1e300
+# passed a finite check, its merge overflowed the running m2 to inf, and the run trained on zeros from
+# then on (issue 36). Robot tasks' forces, torques and positions sit many orders below this.
+OBS_MAX_ABS = 1e6
+MAX_COUNT = 2**53  # counts beyond float64's exact integers (about 9e15 observations) are not real
+
+
+def checked_moments(dim: int, count: Any, mean: Any, m2: Any,
+                    max_abs: float = OBS_MAX_ABS) -> tuple[int, np.ndarray, np.ndarray]:  # fmt: skip
+    """A (count, mean, m2) summary from elsewhere as arrays, or ValueError naming the bad field and the
+    limit: a mean beyond +-max_abs, or a variance (m2 / count) beyond max_abs^2, is implausible."""
     count = _count("count", count)
+    if count > MAX_COUNT:
+        raise ValueError(f"count: {count:.3g} is beyond the plausible {MAX_COUNT}")
     mean, m2 = _vector("mean", mean, dim), _vector("m2", m2, dim)
     if np.any(m2 < 0):
         raise ValueError("m2: sums of squared deviations must be >= 0")
+    if count == 0 and (np.any(mean != 0) or np.any(m2 != 0)):
+        raise ValueError("mean, m2: a summary of 0 observations must be all zeros")
+    if np.any(np.abs(mean) > max_abs):
+        i = int(np.argmax(np.abs(mean)))
+        raise ValueError(f"mean[{i}]: {mean[i]:.3g} is beyond the plausible +-{max_abs:g}")
+    if count > 0 and np.any(m2 / count > max_abs**2):
+        i = int(np.argmax(m2))
+        raise ValueError(f"m2[{i}]: a variance of {m2[i] / count:.3g} is beyond the plausible {max_abs**2:g}")
     return count, mean, m2
 
 
@@ -102,11 +121,16 @@ class RunningMeanStd:
         self._fold(batch_moments(_as_batch("batch", batch, self.dim)))
 
     def merge(self, count: int, mean: np.ndarray, m2: np.ndarray) -> None:
-        """Fold in a summary from elsewhere (e.g. a worker's ObsStatsAccumulator.take())."""
+        """Fold in a summary from elsewhere (e.g. a worker's ObsStatsAccumulator.take()); ValueError, and
+        the statistics unchanged, for one that is implausible or would leave them non-finite."""
         self._fold(checked_moments(self.dim, count, mean, m2))
 
     def _fold(self, other: tuple[int, np.ndarray, np.ndarray]) -> None:
-        self.count, self.mean, self.m2 = merge_moments((self.count, self.mean, self.m2), other)
+        with np.errstate(over="ignore", invalid="ignore"):
+            count, mean, m2 = merge_moments((self.count, self.mean, self.m2), other)
+        if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(m2))):
+            raise ValueError("mean, m2: folding them in would leave the normaliser non-finite; refused")
+        self.count, self.mean, self.m2 = count, mean, m2
 
     def normalize(self, x: np.ndarray) -> np.ndarray:
         """(x - mean) / sqrt(var + eps), clipped to +-clip, as float32; any leading shape [..., dim]."""

@@ -331,8 +331,10 @@ class LearnerService(Service):
         if m.obs_count > 0:
             try:  # folded in (the feeder gets them at the next tick) or, off or frozen, checked and dropped
                 self.obs.take(self.env_steps, m.obs_count, m.obs_mean, m.obs_m2)
-            except ValueError as e:
-                raise WireError("episode_metrics.obs_m2", str(e)) from None
+            except ValueError as e:  # named by the field the check names first (mean, m2 or count)
+                field = str(e).split("[", 1)[0].split(":", 1)[0].split(",", 1)[0]
+                raise WireError(f"episode_metrics.obs_{field if field in ('mean', 'count') else 'm2'}",
+                                str(e)) from None  # fmt: skip
         self.env_steps += m.length
         self.episodes += 1
         self.iterations.add_episode(m.episode_return, m.length, m.success)

@@ -25,6 +25,7 @@ import numpy as np
 from shared.compiled import jit
 from shared.protocol import fragment_layout as layout
 from shared.protocol.fast_codecs import encode_fragment
+from shared.protocol.fields import VALUE_MAX_ABS
 from shared.protocol.messages import RunSpec
 from shared.protocol.transitions import row_width
 from shared.protocol.wire import WIRE_VERSION
@@ -170,12 +171,16 @@ def _rows_finite(buf, start, count):  # pragma: no cover - compiled
 
 @jit
 def _rows_in_range(buf, start, rows, width, obs_dim):  # pragma: no cover - compiled
-    """shared.protocol.messages.out_of_range finds nothing in the rows at buf[start:]: actions in [-1, 1],
-    done 0 or 1, discount in [0, 1] (a row is [obs, action, reward, next_obs, done, discount])."""
+    """shared.protocol.fields.out_of_range finds nothing in the rows at buf[start:]: actions in [-1, 1],
+    done 0 or 1, discount in [0, 1], obs, reward and next_obs within +-VALUE_MAX_ABS (a row is [obs,
+    action, reward, next_obs, done, discount])."""
     v = buf[start : start + 4 * width * rows].view(np.float32)
     a1 = width - obs_dim - 3  # the action's end: obs_dim + act_dim
     for r in range(rows):
         row = r * width
+        for c in range(width - 2):
+            if v[row + c] < -VALUE_MAX_ABS or v[row + c] > VALUE_MAX_ABS:
+                return False
         for c in range(obs_dim, a1):
             if v[row + c] < -1.0 or v[row + c] > 1.0:
                 return False

@@ -19,7 +19,15 @@ from typing import Any
 import numpy as np
 
 from shared.protocol import fragment_layout as layout
-from shared.protocol.fields import PACKED_KEYS, RunSpec, construct, out_of_range, plain_int, valid_ids
+from shared.protocol.fields import (
+    PACKED_KEYS,
+    VALUE_MAX_ABS,
+    RunSpec,
+    construct,
+    out_of_range,
+    plain_int,
+    valid_ids,
+)
 from shared.protocol.messages import (
     Ack,
     Empty,
@@ -105,10 +113,10 @@ def _plain_rows(cols: Any, spec: RunSpec, max_rows: int) -> np.ndarray | None:
 
 
 def _rows_ok(block: np.ndarray, spec: RunSpec) -> bool:
-    """Packed rows (the run's layout) all finite, their actions, done and discount in range."""
+    """Packed rows (the run's layout) all finite and plausible, their actions, done and discount in range."""
     o, a = spec.obs_dim, spec.act_dim
-    if not np.isfinite(block).all():
-        return False
+    if not np.isfinite(block).all() or float(np.abs(block).max()) > VALUE_MAX_ABS:
+        return False  # the slow path names the column
     return out_of_range(block[:, o : o + a], block[:, -2], block[:, -1]) is None
 
 

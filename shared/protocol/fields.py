@@ -193,7 +193,13 @@ def check_columns(columns: dict[str, np.ndarray], spec: RunSpec, field: str = "c
             and b.shape[1] == row_width(spec.obs_dim, spec.act_dim)
             and 1 <= b.shape[0] <= spec.max_fragment_rows and np.isfinite(b).all()
         ):  # fmt: skip
-            _raise_out_of_range(b[:, spec.obs_dim : spec.obs_dim + spec.act_dim], b[:, -2], b[:, -1], field)
+            o, a = spec.obs_dim, spec.act_dim
+            values = (
+                ("obs", b[:, :o]),
+                ("reward", b[:, o + a]),
+                ("next_obs", b[:, o + a + 1 : o + a + 1 + o]),
+            )
+            _raise_out_of_range(b[:, o : o + a], b[:, -2], b[:, -1], field, values)
             return int(b.shape[0])
         # else: column by column below, to name the first column that is wrong
     if columns.keys() != _COLUMN_KEYS:
@@ -212,16 +218,28 @@ def check_columns(columns: dict[str, np.ndarray], spec: RunSpec, field: str = "c
         checked.append((name, a))
     if not np.isfinite(np.concatenate([a.reshape(-1) for _, a in checked])).all():
         _raise_first_non_finite(checked, field)
+    values = tuple((k, columns[k]) for k in ("obs", "reward", "next_obs"))
     _raise_out_of_range(
-        columns["action"], columns["done"].reshape(-1), columns["discount"].reshape(-1), field
+        columns["action"], columns["done"].reshape(-1), columns["discount"].reshape(-1), field, values
     )
     return rows
 
 
-def out_of_range(action: np.ndarray, done: np.ndarray, discount: np.ndarray) -> tuple[str, str] | None:
+# The largest |value| of an observation, a next observation or an n-step reward that a receiver takes:
+# finite is not plausible. Rows with rewards near float32's 3.4e38 were stored, and their |TD| gave them
+# the top priority (issue 36). Robot tasks' forces, torques, positions and rewards sit far below it.
+VALUE_MAX_ABS = 1e6
+
+
+def out_of_range(action: np.ndarray, done: np.ndarray, discount: np.ndarray,
+                 values: tuple[tuple[str, np.ndarray], ...] = ()) -> tuple[str, str] | None:  # fmt: skip
     """(column, reason) of the first transition column outside what der writes, else None: actions in
-    the policy's units [-1, 1] (shared/actions.py), done 0 or 1, the n-step discount gamma^k in [0, 1].
-    For finite values (NaN passes every comparison here)."""
+    the policy's units [-1, 1] (shared/actions.py), done 0 or 1, the n-step discount gamma^k in [0, 1],
+    and each of `values` (obs, reward, next_obs) within +-VALUE_MAX_ABS. For finite values (NaN passes
+    every comparison here)."""
+    for name, a in values:
+        if a.size and float(np.abs(a).max()) > VALUE_MAX_ABS:
+            return name, f"values beyond the plausible +-{VALUE_MAX_ABS:g}"
     if (np.abs(action) > 1.0).any():
         return "action", "values outside [-1, 1] (actions are in the policy's units)"
     if ((done != 0.0) & (done != 1.0)).any():
@@ -231,7 +249,8 @@ def out_of_range(action: np.ndarray, done: np.ndarray, discount: np.ndarray) -> 
     return None
 
 
-def _raise_out_of_range(action: np.ndarray, done: np.ndarray, discount: np.ndarray, field: str) -> None:
-    bad = out_of_range(action, done, discount)
+def _raise_out_of_range(action: np.ndarray, done: np.ndarray, discount: np.ndarray, field: str,
+                        values: tuple[tuple[str, np.ndarray], ...] = ()) -> None:  # fmt: skip
+    bad = out_of_range(action, done, discount, values)
     if bad is not None:
         raise WireError(f"{field}.{bad[0]}", bad[1])

@@ -20,6 +20,7 @@ from shared.protocol.fields import (
     INCARNATION_RE,
     SENDER_PATTERN,
     SENDER_RE,
+    VALUE_MAX_ABS,
     Array,
     Columns,
     Packed,
@@ -252,6 +253,9 @@ class EpisodeRecord(Message):
         check_shape(self.reward, "episode.reward", (steps,), "float32")
         for name in ("obs", "action", "reward"):
             check_finite(getattr(self, name), f"episode.{name}")
+        for name in ("obs", "reward"):
+            if float(np.abs(getattr(self, name)).max()) > VALUE_MAX_ABS:
+                raise WireError(f"episode.{name}", f"values beyond the plausible +-{VALUE_MAX_ABS:g}")
         if (np.abs(self.action) > 1.0).any():
             raise WireError("episode.action", "values outside [-1, 1] (actions are in the policy's units)")
 
@@ -304,6 +308,11 @@ class EpisodeMetrics(Message):
         check_finite(self.obs_m2, "episode_metrics.obs_m2")
         if not np.isfinite(self.episode_return):
             raise WireError("episode_metrics.episode_return", "not finite")
+        if abs(self.episode_return) > VALUE_MAX_ABS * max(self.length, 1):
+            raise WireError("episode_metrics.episode_return",
+                            f"beyond the plausible +-{VALUE_MAX_ABS:g} a step")  # fmt: skip
+        if float(np.abs(self.obs_mean).max()) > VALUE_MAX_ABS:
+            raise WireError("episode_metrics.obs_mean", f"values beyond the plausible +-{VALUE_MAX_ABS:g}")
         if (self.obs_m2 < 0).any():
             raise WireError("episode_metrics.obs_m2", "sums of squared deviations must be >= 0")
 

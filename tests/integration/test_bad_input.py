@@ -258,6 +258,11 @@ METRICS_CASES: dict[str, tuple[Callable[[], bytes], tuple[str, ...]]] = {
     "nan": (lambda: poisoned(make_metrics(), "obs_m2", np.nan).encode(), ("episode_metrics.obs_m2",)),
     "inf_return": (lambda: make_metrics(episode_return=np.inf).encode(), ("episode_metrics.episode_return",)),
     "negative_m2": (lambda: poisoned(make_metrics(), "obs_m2", -1.0).encode(), ("episode_metrics.obs_m2",)),
+    # Finite but implausible: its merge overflowed the normaliser to inf before (issue 36).
+    "implausible_mean": (
+        lambda: poisoned(make_metrics(), "obs_mean", 1e300).encode(),
+        ("episode_metrics.obs_mean",),
+    ),
     "oversized": (lambda: make_metrics(obs_dim=15_000).encode(), ("payload",)),
     "unknown_kind": (lambda: with_kind(make_metrics().encode(), "bogus"), ("envelope.k",)),
 }

@@ -130,6 +130,9 @@ def _bad_variants() -> list[tuple[str, bytes]]:
         ("done of 2", with_value(2, WIDTH - 2, 2.0)),
         ("discount of 1.2", with_value(4, WIDTH - 1, 1.2)),
         ("discount of -0.1", with_value(1, WIDTH - 1, -0.1)),
+        ("an obs of 2e6", with_value(2, 4, 2e6)),  # finite, not plausible (issue 36)
+        ("a reward of -3e38", with_value(1, 13 + 6, -3e38)),
+        ("a next_obs of 1.5e6", with_value(5, 13 + 6 + 1 + 12, 1.5e6)),
         ("a NaN", _raw({**body, "columns": {**cols, "data": nan.tobytes()}})),
         ("an inf", _raw({**body, "columns": {**cols, "data": inf.tobytes()}})),
         ("newline in sender", _raw({**body, "sender": "a.w0\n"})),

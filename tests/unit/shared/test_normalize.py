@@ -100,3 +100,33 @@ def test_bad_input_names_the_field() -> None:
     with pytest.raises(ValueError, match="obs: expected shape"):
         ObsStatsAccumulator(3).add(np.zeros(2))
     assert rms.count == 0  # nothing above changed the statistics
+
+
+def test_an_implausible_summary_is_refused_naming_the_field_and_the_limit_and_changes_nothing() -> None:
+    from shared.normalize import OBS_MAX_ABS
+
+    rms = RunningMeanStd(3)
+    rms.update(np.array([[1.0, 2.0, 3.0], [3.0, 2.0, 1.0]]))
+    before = (rms.count, rms.mean.copy(), rms.m2.copy())
+    with pytest.raises(ValueError, match=r"mean\[1\]: 1e\+300 is beyond the plausible \+-1e\+06"):
+        rms.merge(10, [0.0, 1e300, 0.0], [1.0, 1.0, 1.0])  # finite, and it overflowed m2 to inf before
+    with pytest.raises(ValueError, match=r"m2\[2\]: a variance of .* is beyond the plausible 1e\+12"):
+        rms.merge(2, [0.0, 0.0, 0.0], [0.0, 0.0, 4.0 * OBS_MAX_ABS**2])
+    with pytest.raises(ValueError, match="a summary of 0 observations"):
+        rms.merge(0, [1.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+    assert (
+        rms.count == before[0] and np.array_equal(rms.mean, before[1]) and np.array_equal(rms.m2, before[2])
+    )
+    rms.merge(2, [OBS_MAX_ABS, 0.0, 0.0], [0.0, 0.0, 0.0])  # at the limit: plausible, folded in
+    assert rms.count == 4 and np.all(np.isfinite(rms.std))
+
+
+def test_a_merge_that_would_overflow_is_refused_and_the_statistics_stay_finite() -> None:
+    # Plausible summaries cannot overflow now; the guard is for a state from before the bounds.
+    rms = RunningMeanStd(1)
+    rms.count, rms.mean, rms.m2 = 10, np.array([1e200]), np.array([1.0])
+    with pytest.raises(ValueError, match="non-finite; refused"):
+        rms.merge(10, [0.0], [1.0])  # delta^2 = 1e400: inf
+    assert rms.m2[0] == 1.0 and rms.count == 10
+    with pytest.raises(ValueError, match="count: 1e\\+16 is beyond"):
+        rms.merge(10**16, [0.0], [0.0])

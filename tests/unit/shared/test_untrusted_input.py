@@ -167,6 +167,10 @@ BAD_VALUES = [
     ({("done", 3): -1.0}, "done"),
     ({("discount", 1): 1.01}, "discount"),
     ({("discount", 6): -0.5}, "discount"),
+    # Finite, not plausible (issue 36): such a reward took the top priority in a shard.
+    ({("obs", 2): 2e6}, "obs"),
+    ({("reward", 4): -3e38}, "reward"),
+    ({("next_obs", 0): 1.5e6}, "next_obs"),
 ]
 
 
@@ -207,6 +211,17 @@ def test_a_sample_batch_with_a_value_out_of_range_is_refused(change: dict, colum
         decode_sample_reply(batch, SPEC)
 
 
+def test_an_episode_with_implausible_observations_or_rewards_is_refused() -> None:
+    obs = np.zeros((6, 13), np.float32)
+    obs[3, 1] = 5e6
+    with pytest.raises(WireError, match=r"episode.obs: values beyond the plausible \+-1e\+06"):
+        decode_message(episode_record(steps=5, obs=obs), (EpisodeRecord,), SPEC)
+    reward = np.full(5, -1.0, np.float32)
+    reward[0] = 3e38
+    with pytest.raises(WireError, match="episode.reward"):
+        decode_message(episode_record(steps=5, reward=reward), (EpisodeRecord,), SPEC)
+
+
 def test_an_episode_with_an_action_out_of_range_is_refused() -> None:
     decode_message(episode_record(steps=5), (EpisodeRecord,), SPEC)
     action = np.zeros((5, 6), np.float32)
@@ -228,7 +243,9 @@ def _metrics(**over) -> bytes:
     ("over", "field"),
     [({"length": 501}, "episode_metrics.length"), ({"obs_count": 52}, "episode_metrics.obs_count"),
      ({"obs_m2": -np.ones(13)}, "episode_metrics.obs_m2"), ({"worker": -1}, "episode_metrics.worker"),
-     ({"policy_version": -2}, "episode_metrics.policy_version")],
+     ({"policy_version": -2}, "episode_metrics.policy_version"),
+     ({"obs_mean": np.full(13, 1e300)}, "episode_metrics.obs_mean"),
+     ({"episode_return": 1e300}, "episode_metrics.episode_return")],
 )  # fmt: skip
 def test_episode_metrics_out_of_range_are_refused(over: dict, field: str) -> None:
     decode_message(_metrics(), (EpisodeMetrics,), SPEC)
