@@ -125,9 +125,11 @@ def service_main(parser: argparse.ArgumentParser, argv: list[str] | None, role: 
     build and serve.
 
     `overrides` turns role-specific flags into config overrides (applied after --set). Exit codes: 0
-    stopped cleanly, 2 a bad command line, config or check (nothing started), 1 the service failed
+    stopped cleanly, 2 a bad command line, config or check, or a state directory another process holds
+    (nothing started), 1 the service failed
     while starting or serving. Either way the last stderr line is `error: PROG: why`.
     """
+    from shared.service.persist import StateLocked
     from shared.service.preflight import PreflightError
 
     args = parser.parse_args(argv)
@@ -148,6 +150,9 @@ def service_main(parser: argparse.ArgumentParser, argv: list[str] | None, role: 
         return 0
     try:
         service = build(cfg, args)
+    except StateLocked as e:  # another process serves this state: nothing started, as a bad config
+        fail(prog, str(e))
+        return 2
     except Exception as e:  # anything that stops it from starting: say why, in one line
         logging.getLogger(f"der.{role}").exception("failed to start")
         fail(prog, f"failed to start: {type(e).__name__}: {e}")

@@ -330,6 +330,31 @@ class Restored:
         }
 
 
+class StateLocked(RuntimeError):
+    """Another live process holds this state directory's lock (its pid in the message)."""
+
+
+def lock_state(directory: Path, stem: str) -> int:
+    """An exclusive lock on `directory/<stem>.lock` (flock, released when the process ends however it
+    ends), with this process's pid written in it; StateLocked naming the holder's pid when another
+    process holds it. Two shards started on one state appended to one log segment and pruned each
+    other's files (issue 36)."""
+    import fcntl
+
+    path = directory / f"{stem}.lock"
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip() or "unknown"
+        os.close(fd)
+        why = f"{directory}: the state of {stem} is held by pid {holder} ({path}); one process a state "
+        raise StateLocked(why + "directory: stop that one first, or use another run_id / out_dir") from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    return fd
+
+
 class StateDir:
     """Checkpoints `<stem>-<gen>.ckpt` and WAL segments `<stem>-<gen>.wal` of one service instance.
 
@@ -346,6 +371,13 @@ class StateDir:
         self.keep = keep
         self.fsync_s = fsync_s
         self.dir.mkdir(parents=True, exist_ok=True)
+        self._lock_fd: int | None = lock_state(self.dir, stem)
+        # Held by us alone now: a checkpoint's temporary file is what a write that failed or was
+        # killed left (write_checkpoint renames it into place only when whole).
+        for tmp in self.dir.glob(f"{stem}-*.ckpt.tmp"):
+            if tmp.is_file():
+                log.warning("removing %s, left by a checkpoint that never finished", tmp)
+                tmp.unlink(missing_ok=True)
         self.generation = -1  # of the WAL segment being written
         self._wal: WalWriter | None = None
         self._writer: threading.Thread | None = None
@@ -492,6 +524,9 @@ class StateDir:
         if self._wal is not None:
             self._wal.close()
             self._wal = None
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)  # the flock goes with its last descriptor
+            self._lock_fd = None
 
 
 def iter_records(records: list[bytes]) -> Iterator[tuple[bytes, bytes]]:

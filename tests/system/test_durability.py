@@ -234,3 +234,21 @@ def test_a_killed_shard_restores_all_it_acknowledged_while_training_goes_on(tmp_
         assert counts["duplicate_stores"] == 0 and counts["dropped"] == 0, counts
     # (Whether any resend had to move depends on a fragment being in flight at the kill; stored-twice
     # would show above either way.)
+
+
+def test_a_second_shard_on_the_same_state_exits_2_naming_the_first_and_the_first_serves_on(
+    tmp_path: Path,
+) -> None:
+    sets = [f"bus.hub=tcp/127.0.0.1:{free_port()}", f"out_dir={tmp_path}"]
+    common = [CONFIG, "--run-id", "twice", *[x for s in sets for x in ("--set", s)], "--shard-id", "0"]
+    first = start([script("der-replay"), *common], tmp_path / "first.log")
+    try:
+        wait_for(lambda: "started (run twice)" in (tmp_path / "first.log").read_text(), 90, "the first shard")
+        second = start([script("der-replay"), *common, "--restore"], tmp_path / "second.log")
+        assert second.wait(timeout=90) == 2
+        text = (tmp_path / "second.log").read_text()
+        assert f"held by pid {first.pid}" in text, text[-2000:]
+        assert first.poll() is None  # the first never noticed
+    finally:
+        code, _ = terminate(first, within_s=30)
+    assert code == 0

@@ -229,3 +229,40 @@ def test_a_failed_background_fsync_is_raised_by_the_next_sync(tmp_path: Path, mo
     assert w._dirty  # what the failed fsync held is still to be synced
     monkeypatch.undo()
     w.close()
+
+
+def test_a_second_process_on_the_same_state_is_refused_naming_the_holder(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    from shared.service.persist import StateLocked
+
+    s = StateDir(tmp_path, "replay-0")
+    s.start_fresh()
+    code = (
+        "import sys; from pathlib import Path; from shared.service.persist import StateDir, StateLocked\n"
+        "try:\n    StateDir(Path(sys.argv[1]), 'replay-0')\n"
+        "except StateLocked as e:\n    print(e); sys.exit(3)\n"
+    )
+    other = subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, timeout=60
+    )
+    assert other.returncode == 3, other.stderr
+    assert f"held by pid {__import__('os').getpid()}" in other.stdout
+    with pytest.raises(StateLocked):  # a second handle in this process is refused as well
+        StateDir(tmp_path, "replay-0")
+    StateDir(tmp_path, "pool-0").close()  # another stem in the same directory has its own lock
+    s.close()
+    StateDir(tmp_path, "replay-0").close()  # released by close
+
+
+def test_a_checkpoints_leftover_temporary_file_is_removed_at_start(tmp_path: Path) -> None:
+    s = StateDir(tmp_path, "replay-0")
+    s.start_fresh()
+    s.close()
+    left = tmp_path / "replay-0-000003.ckpt.tmp"
+    left.write_bytes(b"half a checkpoint")
+    other = tmp_path / "pool-0-000001.ckpt.tmp"  # another service's: not ours to remove
+    other.write_bytes(b"x")
+    StateDir(tmp_path, "replay-0").close()
+    assert not left.exists() and other.exists()
