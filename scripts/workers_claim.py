@@ -98,6 +98,7 @@ def claim(few: list[Run], many: list[Run], factor: float = FACTOR, seed: int = 0
         "seeds": {"few": len(few), "many": len(many)},
         "reached": {"few": sum(r.reached for r in few), "many": sum(r.reached for r in many)},
         "median_steps": {"few": float(np.median(rb)), "many": float(np.median(ra))},
+        "max_steps": {"few": float(np.max(rb)), "many": float(np.max(ra))},  # inf: a run censored
         "median_ratio": float(ratio(ra, rb)),
         "median_ratio_ci95": [float(boot.confidence_interval.low), float(boot.confidence_interval.high)],
         "mann_whitney_u": float(u.statistic),
