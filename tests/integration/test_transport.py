@@ -658,7 +658,7 @@ def test_a_worker_process_stops_on_sigterm_while_it_waits_on_its_stop_event(
     ctx = mp.get_context("spawn")
     stop = StopFlag(ctx)
     proc = ctx.Process(
-        target=worker_process_main, args=(cfg.model_dump_json(), "0", 0, stop, "WARNING", os.getpid())
+        target=worker_process_main, args=(cfg.model_dump_json(), "0", [0], stop, "WARNING", os.getpid())
     )
     proc.start()
     try:
