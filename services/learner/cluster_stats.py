@@ -97,8 +97,11 @@ class ClusterStats:
     def poll(self, session: zenoh.Session, inbox: Any, live_shards: list[str]) -> None:
         """Ask every live shard and the pool; the replies come to the inbox as `stats_reply` items."""
         req = StatsRequest().encode()
+        # Every reply, not one per key: a peer answering on a shard's key must not hide the shard's own.
+        every_reply = zenoh.QueryConsolidation(zenoh.ConsolidationMode.NONE)
         for key in [self.keys.stats("replay", s) for s in live_shards] + [self.keys.stats("pool", "0")]:
-            session.get(key, handler=reply_handler(inbox, "stats_reply"), payload=req, timeout=2.0)
+            session.get(key, handler=reply_handler(inbox, "stats_reply"), payload=req, timeout=2.0,
+                        target=zenoh.QueryTarget.ALL, consolidation=every_reply)  # fmt: skip
 
     def take(self, reply: Any) -> bool:
         """Keep what a query reply says; False for a failed query. Raises WireError for a reply refused."""

@@ -101,9 +101,10 @@ def _shard_stats(size: int) -> dict:
 def test_bad_stats_replies_are_refused_and_the_learner_trains_on(make_cfg: Callable[..., RunConfig]) -> None:
     """A peer answering the learner's stats queries on a shard's and the pool's keys with garbage, another
     kind, bad fields, an instance that is no shard, a shard's stats on another's key and a huge count: each
-    reply that reaches the learner is refused (`rejected.stats_reply`; which of a query's replies on one
-    key reach it is up to Zenoh's consolidation, and tests/unit/shared/test_untrusted_input.py has each form),
-    and the learner's view of replay sizes stays what the real shards said, so it trains on."""
+    reply is refused (`rejected.stats_reply`; tests/unit/shared/test_untrusted_input.py has each form) and
+    every one reaches the learner, beside the real shard's (it asks for every reply: Zenoh's default
+    consolidation keeps one reply per key, so a rogue's could hide the shard's), and the learner's view of
+    replay sizes stays what the real shards said, so it trains on."""
     cfg = make_cfg("learner.learning_starts=200", "learner.train_batch_size=32")
     spec, keys = run_spec(cfg), Keys(cfg.run_id)
     bad = [
@@ -127,7 +128,7 @@ def test_bad_stats_replies_are_refused_and_the_learner_trains_on(make_cfg: Calla
     shards = [ReplayService(cfg, spec, 0), ReplayService(cfg, spec, 1)]
     with client_session(cfg) as session, running(session, cfg, shards) as cluster:
         liar, served = _rogue_queryable(session, keys.stats("replay", "1"), bad)
-        pool_liar, _ = _rogue_queryable(session, keys.stats("pool", "0"), pool_bad)
+        pool_liar, pool_served = _rogue_queryable(session, keys.stats("pool", "0"), pool_bad)
         sender = AckedSender(session, "filler", keys, timeout_s=2.0, max_unacked=64, max_attempts=10)
         try:
             for seq in range(1, 11):  # 10 x 40 rows into shard 0
@@ -149,6 +150,10 @@ def test_bad_stats_replies_are_refused_and_the_learner_trains_on(make_cfg: Calla
             assert sorted(learner.cluster.shards) == [0, 1] and learner.cluster.pool == {}
             assert [learner.cluster.shards[k]["shard"]["size"] for k in (0, 1)] == real_sizes
             cluster.stop(learner)
+            # Every rogue reply was refused by the learner, none consolidated away (at most the two of its
+            # last poll may have been in flight as it stopped).
+            answered, refused = len(served) + len(pool_served), learner.counters["rejected.stats_reply"]
+            assert answered - 2 <= refused <= answered, (answered, refused)
         finally:
             sender.close()
             liar.undeclare()
