@@ -33,7 +33,13 @@ def _start_actor(tmp_path, *sets: str):
 
 def _both_workers(actor: subprocess.Popen, log: Path) -> list[int]:
     """The actor's two worker pids, once both have started."""
-    started = lambda: len(worker_pids(actor.pid)) == 2 and "worker 1 started" in log.read_text()  # noqa: E731
+
+    # Both must have logged: a worker still importing has not yet set its SIGTERM handler (one signalled
+    # then dies of the signal, exit -15, and the actor restarts it all the same).
+    def started() -> bool:
+        text = log.read_text()
+        return len(worker_pids(actor.pid)) == 2 and all(f"worker {i} started" in text for i in (0, 1))
+
     wait_for(started, 60, "both workers to start")
     return worker_pids(actor.pid)
 
