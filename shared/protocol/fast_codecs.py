@@ -35,6 +35,7 @@ from shared.protocol.messages import (
     ExperienceFragment,
     Message,
     SampleBatch,
+    decode_limits,
     decode_message,
 )
 from shared.protocol.transitions import PackedColumns, pack_columns, row_width
@@ -131,7 +132,7 @@ def decode_fragment(
     run's row layout, finite and in range (out_of_range). Anything not plainly well-formed goes through
     decode_message, which raises the WireError naming the field (tests/unit/shared/test_wire.py checks that
     both agree)."""
-    kind, body = decode_envelope(payload, max_bytes)
+    kind, body = decode_envelope(payload, *decode_limits((ExperienceFragment,), max_bytes))
     if kind == "experience" and ExperienceFragment.plain_header(body):
         block = _plain_rows(body["columns"], spec, spec.max_fragment_rows)
         if block is not None and _rows_ok(block, spec):
@@ -179,7 +180,7 @@ def decode_sample_reply(payload: bytes, spec: RunSpec, max_bytes: int = DEFAULT_
     feeder copies them into its slots), not copies. Anything not plainly well-formed goes through
     decode_message, which raises the WireError naming the field (tests/unit/shared/test_wire.py checks
     both)."""
-    kind, body = decode_envelope(payload, max_bytes)
+    kind, body = decode_envelope(payload, *decode_limits((SampleBatch, Empty, ErrorReply), max_bytes))
     plain = body.keys() == SampleBatch._KEYS and plain_int(body.get("shard_id"), -(2**63), 2**63)
     if kind == "sample_batch" and plain:
         block = _plain_rows(body["columns"], spec, spec.max_sample_batch)

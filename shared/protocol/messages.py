@@ -36,6 +36,7 @@ from shared.protocol.fields import (
     valid_ids,
 )
 from shared.protocol.wire import (
+    DEFAULT_MAX_ITEMS,
     DEFAULT_MAX_PAYLOAD_BYTES,
     WireError,
     decode_envelope,
@@ -44,6 +45,11 @@ from shared.protocol.wire import (
     encode_array,
     plain_array,
 )
+
+# Requests, receipts and control messages: a few fields each, so a few KiB would do; a payload of
+# another kind sent to their receivers is refused at this size before it is unpacked.
+SMALL_MESSAGE_BYTES = 64 * 1024
+SMALL_MESSAGE_ITEMS = 1024
 
 
 class Message(BaseModel):
@@ -56,6 +62,10 @@ class Message(BaseModel):
     # Optional fields left out of the encoding while None: a message without them has the bytes it had
     # before they existed (the hot paths' hand-written encoders and compiled parsers rely on it).
     _OMIT_IF_NONE: ClassVar[frozenset[str]] = frozenset()
+    # What decoding one payload of this kind may cost, checked before anything is unpacked: its bytes
+    # (None: the bus's max_payload_bytes) and its msgpack items (shared/protocol/msgpack_bounds.py).
+    MAX_BYTES: ClassVar[int | None] = None
+    MAX_ITEMS: ClassVar[int] = DEFAULT_MAX_ITEMS
 
     def __init_subclass__(cls, **kw: Any) -> None:
         super().__init_subclass__(**kw)
@@ -96,7 +106,7 @@ def decode_message(
     max_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES,
 ) -> Message:
     """Decode and validate one message of one of the expected types; raises WireError."""
-    kind, body = decode_envelope(payload, max_bytes)
+    kind, body = decode_envelope(payload, *decode_limits(expect, max_bytes))
     cls = Message.registry.get(kind)
     if cls is None:
         raise WireError("envelope.k", f"unknown kind {kind!r}")
@@ -120,6 +130,14 @@ def decode_message(
     if spec is not None:
         msg.check(spec)
     return msg
+
+
+@functools.lru_cache(maxsize=256)
+def decode_limits(expect: tuple[type[Message], ...], max_bytes: int) -> tuple[int, int, str]:
+    """(bytes, items, kinds) a payload expected to be one of `expect` may have: the largest of their
+    limits, and never more bytes than the bus's `max_bytes`."""
+    limit = max(max_bytes if c.MAX_BYTES is None else c.MAX_BYTES for c in expect)
+    return min(limit, max_bytes), max(c.MAX_ITEMS for c in expect), "/".join(c.KIND for c in expect)
 
 
 def peek_sender(payload: bytes) -> tuple[str | None, str | None, int]:
@@ -146,6 +164,7 @@ class ExperienceFragment(Message):
     """A fragment of n-step transitions from one actor worker (raw, unnormalised observations)."""
 
     KIND: ClassVar[str] = layout.KIND
+    MAX_ITEMS: ClassVar[int] = 4096
     sender: str = Field(pattern=SENDER_PATTERN)
     incarnation: str = Field(pattern=INCARNATION_PATTERN)
     seq: StrictInt = Field(ge=0, lt=2**63)
@@ -189,6 +208,7 @@ class Ack(Message):
     rejected ones with a reason. `receiver` names the service that stored them ("replay/1")."""
 
     KIND: ClassVar[str] = "ack"
+    MAX_BYTES: ClassVar[int | None] = 4 * 1024 * 1024
     receiver: str
     incarnation: str = Field(pattern=INCARNATION_PATTERN)
     accepted: list[int]
@@ -225,6 +245,7 @@ class EpisodeRecord(Message):
     """One whole episode with provenance; raw observations, actions in the policy's units [-1, 1]."""
 
     KIND: ClassVar[str] = "episode"
+    MAX_ITEMS: ClassVar[int] = 4096
     sender: str = Field(pattern=SENDER_PATTERN)
     incarnation: str = Field(pattern=INCARNATION_PATTERN)
     seq: StrictInt = Field(ge=0, lt=2**63)
@@ -264,12 +285,16 @@ class EpisodeRequest(Message):
     """Query to the pool: one episode chosen uniformly at random."""
 
     KIND: ClassVar[str] = "episode_request"
+    MAX_BYTES: ClassVar[int | None] = SMALL_MESSAGE_BYTES
+    MAX_ITEMS: ClassVar[int] = SMALL_MESSAGE_ITEMS
 
 
 class Empty(Message):
     """Reply meaning: nothing to give yet (empty pool, weights not published)."""
 
     KIND: ClassVar[str] = "empty"
+    MAX_BYTES: ClassVar[int | None] = SMALL_MESSAGE_BYTES
+    MAX_ITEMS: ClassVar[int] = SMALL_MESSAGE_ITEMS
     reason: str = ""
     retry_after_ms: int = Field(0, ge=0, le=60_000)  # > 0: ask again after this long (rate-limited)
 
@@ -279,6 +304,8 @@ class EpisodeMetrics(Message):
     """Per-episode metrics plus the worker's observation-statistics delta (for the normaliser)."""
 
     KIND: ClassVar[str] = "episode_metrics"
+    MAX_BYTES: ClassVar[int | None] = 1024 * 1024
+    MAX_ITEMS: ClassVar[int] = SMALL_MESSAGE_ITEMS
     actor_id: str
     worker: int
     episode_id: int
@@ -322,6 +349,8 @@ class SampleRequest(Message):
     """Query to a shard: a prioritized batch of `batch_size` transitions."""
 
     KIND: ClassVar[str] = "sample_request"
+    MAX_BYTES: ClassVar[int | None] = SMALL_MESSAGE_BYTES
+    MAX_ITEMS: ClassVar[int] = SMALL_MESSAGE_ITEMS
     batch_size: StrictInt
 
     @classmethod
@@ -347,6 +376,7 @@ class SampleBatch(Message):
     """A shard's reply: transitions with their slots, uids, IS weights and sources."""
 
     KIND: ClassVar[str] = "sample_batch"
+    MAX_ITEMS: ClassVar[int] = 4096
     shard_id: int
     indices: Array
     uids: Array
@@ -398,6 +428,7 @@ class PriorityUpdate(Message):
     """New priorities (|TD error|) for sampled slots; ignored for slots rewritten since (uid mismatch)."""
 
     KIND: ClassVar[str] = "priority_update"
+    MAX_ITEMS: ClassVar[int] = 4096
     shard_id: int
     indices: Array
     uids: Array
@@ -440,6 +471,8 @@ class SlotsRequest(Message):
     workers. The same actor id gets the same block again (a restarted actor keeps its indices)."""
 
     KIND: ClassVar[str] = "slots_request"
+    MAX_BYTES: ClassVar[int | None] = SMALL_MESSAGE_BYTES
+    MAX_ITEMS: ClassVar[int] = SMALL_MESSAGE_ITEMS
     actor_id: str = Field(pattern=ACTOR_ID_PATTERN)
     workers: StrictInt = Field(ge=1, le=MAX_ACTOR_WORKERS)
 
@@ -448,6 +481,8 @@ class Slots(Message):
     """The learner's answer: that actor's workers are the run's workers first .. first + count - 1."""
 
     KIND: ClassVar[str] = "slots"
+    MAX_BYTES: ClassVar[int | None] = SMALL_MESSAGE_BYTES
+    MAX_ITEMS: ClassVar[int] = SMALL_MESSAGE_ITEMS
     first: StrictInt = Field(ge=0, lt=MAX_WORKER_SLOTS)
     count: StrictInt = Field(ge=1, le=MAX_ACTOR_WORKERS)
 
@@ -462,6 +497,8 @@ class WeightsRequest(Message):
     `have_incarnation` ("" and -1: none yet). The learner answers NotModified only when both are its own."""
 
     KIND: ClassVar[str] = "weights_request"
+    MAX_BYTES: ClassVar[int | None] = SMALL_MESSAGE_BYTES
+    MAX_ITEMS: ClassVar[int] = SMALL_MESSAGE_ITEMS
     have_version: StrictInt = -1
     have_incarnation: str = Field("", pattern=r"^([0-9a-f]{16})?$")
 
@@ -501,6 +538,8 @@ class NotModified(Message):
     """Reply to a WeightsRequest when the caller already has the latest version of this incarnation."""
 
     KIND: ClassVar[str] = "not_modified"
+    MAX_BYTES: ClassVar[int | None] = SMALL_MESSAGE_BYTES
+    MAX_ITEMS: ClassVar[int] = SMALL_MESSAGE_ITEMS
     incarnation: str = Field(pattern=INCARNATION_PATTERN)
     version: int
 
@@ -510,12 +549,16 @@ class StatsRequest(Message):
     """Query to any service: its counters and state summary."""
 
     KIND: ClassVar[str] = "stats_request"
+    MAX_BYTES: ClassVar[int | None] = SMALL_MESSAGE_BYTES
+    MAX_ITEMS: ClassVar[int] = SMALL_MESSAGE_ITEMS
 
 
 class Stats(Message):
     """A service's counters and state summary."""
 
     KIND: ClassVar[str] = "stats"
+    MAX_BYTES: ClassVar[int | None] = 16 * 1024 * 1024
+    MAX_ITEMS: ClassVar[int] = 1 << 18
     role: str
     instance: str
     data: dict[str, Any]
@@ -525,12 +568,16 @@ class CheckpointRequest(Message):
     """Query to a shard or the pool: write a checkpoint now and answer when it is on disk."""
 
     KIND: ClassVar[str] = "checkpoint_request"
+    MAX_BYTES: ClassVar[int | None] = SMALL_MESSAGE_BYTES
+    MAX_ITEMS: ClassVar[int] = SMALL_MESSAGE_ITEMS
 
 
 class CheckpointInfo(Message):
     """Reply to a CheckpointRequest: the file written, its generation, size and write time."""
 
     KIND: ClassVar[str] = "checkpoint_info"
+    MAX_BYTES: ClassVar[int | None] = SMALL_MESSAGE_BYTES
+    MAX_ITEMS: ClassVar[int] = SMALL_MESSAGE_ITEMS
     path: str
     generation: int
     bytes: int
@@ -541,6 +588,8 @@ class Progress(Message):
     """One closed learner iteration (the same fields as a progress.csv row)."""
 
     KIND: ClassVar[str] = "progress"
+    MAX_BYTES: ClassVar[int | None] = 1024 * 1024
+    MAX_ITEMS: ClassVar[int] = 1 << 14
     row: dict[str, Any]
 
 
@@ -548,6 +597,8 @@ class Done(Message):
     """The learner finished the run (stop rule met); services may stop."""
 
     KIND: ClassVar[str] = "done"
+    MAX_BYTES: ClassVar[int | None] = SMALL_MESSAGE_BYTES
+    MAX_ITEMS: ClassVar[int] = SMALL_MESSAGE_ITEMS
     reason: str
     run_dir: str
 
@@ -556,5 +607,7 @@ class ErrorReply(Message):
     """Reply to a query that was rejected: which field and why."""
 
     KIND: ClassVar[str] = "error"
+    MAX_BYTES: ClassVar[int | None] = SMALL_MESSAGE_BYTES
+    MAX_ITEMS: ClassVar[int] = SMALL_MESSAGE_ITEMS
     field: str
     reason: str

@@ -13,11 +13,17 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from shared.protocol.msgpack_bounds import BoundsError, NotMsgpack, count_items
+
 # 2: acknowledged messages and acks carry the sender's incarnation (issue 7).
 # 3: transition columns travel as packed rows, one float32 block (shared.protocol.transitions.PackedColumns).
 # 4: weights and not_modified carry the learner's incarnation, weights_request the one held (issue 8).
 WIRE_VERSION = 4
 DEFAULT_MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
+# msgpack items (every value, map keys included) one payload may unpack to, unless its kind says
+# otherwise (Message.MAX_ITEMS): 65,536 items are at most a few MiB of Python objects.
+DEFAULT_MAX_ITEMS = 65_536
+MAX_DEPTH = 32  # nesting of a walked payload; der's deepest message (a service's stats) has about 6 levels
 ALLOWED_DTYPES = ("float32", "float64", "int64", "int32", "uint8", "bool")
 # Native dtype objects by name and back: `np.dtype(name)` and `dtype.name` are Python-level in numpy and
 # cost more than the rest of a small array's codec (decoding a 50-row fragment took 3x as long with them).
@@ -153,12 +159,35 @@ def encode(kind: str, body: dict[str, Any]) -> bytes:
     return msgpack.packb({"v": WIRE_VERSION, "k": kind, "b": body}, use_bin_type=True)
 
 
-def decode_envelope(payload: bytes, max_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES) -> tuple[str, dict]:
-    """Size, msgpack, version and envelope checks; returns (kind, body)."""
+def decode_envelope(
+    payload: bytes,
+    max_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES,
+    max_items: int = DEFAULT_MAX_ITEMS,
+    what: str = "",
+) -> tuple[str, dict]:
+    """Size, structure, msgpack, version and envelope checks; returns (kind, body).
+
+    The payload is refused before anything is unpacked when it has more than `max_bytes` bytes or
+    more than `max_items` msgpack items (shared/protocol/msgpack_bounds.py): the memory its decoding
+    can take is bounded by the limits of the kinds the receiver expects (`what` names them). A payload
+    of no more bytes than `max_items` is not walked (it cannot hold more items); its nesting is bounded
+    by msgpack's own stack (1,024 levels) instead of MAX_DEPTH."""
+    of = f" for {what}" if what else ""
     if len(payload) > max_bytes:
-        raise WireError("payload", f"{len(payload)} bytes exceeds the limit of {max_bytes} bytes")
+        raise WireError("payload", f"{len(payload)} bytes exceeds the limit of {max_bytes} bytes{of}")
     try:
-        env = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+        if len(payload) > max_items:  # fewer bytes cannot hold more items (each takes one at least)
+            count_items(payload, max_items, MAX_DEPTH)
+    except BoundsError as e:
+        raise WireError("payload", f"{e} (the limit{of} is {max_items} items, {MAX_DEPTH} levels)") from None
+    except NotMsgpack as e:
+        raise WireError("payload", f"not valid msgpack ({e})") from None
+    try:
+        n = len(payload)
+        env = msgpack.unpackb(
+            payload, raw=False, strict_map_key=True, max_str_len=n, max_bin_len=n,
+            max_array_len=max_items, max_map_len=max_items, max_ext_len=0,
+        )  # fmt: skip
     except Exception as e:  # msgpack raises several unrelated types for bad input
         raise WireError("payload", f"not valid msgpack ({type(e).__name__}: {e})") from None
     if type(env) is not dict or not env.keys() >= _ENVELOPE_KEYS:
