@@ -29,6 +29,7 @@ MEMBER_MARGIN_MS = 100
 
 class PoolService(DurableService):
     role = "pool"
+    DISK_RETRY_MS = 1000  # an episode the WAL could not take (a full disk) is resent after this long
 
     def __init__(self, cfg: Any, spec: Any, instance: str = "0", restore: bool = False):
         super().__init__(cfg, instance, spec)
@@ -117,12 +118,19 @@ class PoolService(DurableService):
                 err = WireError(field, f"{size} {what} ({limit})")
                 self.ack(ep.sender, ep.incarnation, [], [(ep.seq, str(err))])
                 raise err
-        if not self.dedup.seen(ep.sender, ep.incarnation, ep.seq):
+        if not self.dedup.contains(ep.sender, ep.incarnation, ep.seq):
             if ep.provenance != self.provenance:  # the pool's word, never the sender's
                 payload = ep.model_copy(update={"provenance": self.provenance}).encode()
+            # Logged first, then stored and marked seen, then acked: an episode the WAL could not take
+            # (a full disk) is neither stored nor marked, and its sender resends it after DISK_RETRY_MS.
+            if self.durable is not None and not self.durable.log_record(WAL_EPISODE, payload):
+                self.counters["inserts_deferred_disk"] += 1
+                self.ack(
+                    ep.sender, ep.incarnation, [], [], deferred=[ep.seq], retry_after_ms=self.DISK_RETRY_MS
+                )
+                return
             self.store.add(payload, steps)
-            if self.durable is not None:
-                self.durable.log_record(WAL_EPISODE, payload)  # before the ack below
+            self.dedup.seen(ep.sender, ep.incarnation, ep.seq)
             self.counters["episodes_received"] += 1
         else:
             self.counters["duplicates"] += 1

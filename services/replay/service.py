@@ -157,6 +157,7 @@ class ReplayService(DurableService):
 
     # ---- inserts (acknowledged) --------------------------------------------------------------------
     RATE_RETRY_MS = 50  # a deferred insert is resent after this long
+    DISK_RETRY_MS = 1000  # ... and one the WAL could not take (a full disk) after this long
 
     def on_insert(self, payload: bytes) -> None:
         self.on_insert_batch([payload])
@@ -211,8 +212,23 @@ class ReplayService(DurableService):
     def _store_burst(self, buf: np.ndarray, new: list[tuple[tuple[str, str], int, int, int, bytes]],
                      slow: dict[int, tuple[np.ndarray, np.ndarray | None]],
                      acks: dict[tuple[str, str], tuple[list[int], list[int]]]) -> None:  # fmt: skip
-        """Store, record and log a burst's new fragments, then ack every sender of the burst (nothing is
-        acked when storing fails: the senders resend)."""
+        """Log a burst's new fragments, then store them and record them as seen, then ack every sender of
+        the burst (nothing is acked when storing fails: the senders resend). When the log write fails (a
+        full disk), none of them is stored or marked: they are deferred, and resent after DISK_RETRY_MS."""
+        retry_ms = self.RATE_RETRY_MS
+        if (
+            new
+            and self.durable is not None
+            and not self.durable.log_records(WAL_FRAGMENT, [f[4] for f in new])
+        ):
+            self.counters["inserts_deferred_disk"] += len(new)
+            if self.rate is not None:  # try_insert counted them: they were not inserted after all
+                self.rate.inserted -= sum(f[3] for f in new)
+            retry_ms, unlogged = self.DISK_RETRY_MS, {(key, seq) for key, seq, *_ in new}
+            for key, (accepted, deferred) in acks.items():
+                deferred += [q for q in accepted if (key, q) in unlogged]
+                accepted[:] = [q for q in accepted if (key, q) not in unlogged]
+            new = []
         if new:
             if not slow:  # every one read by the compiled pass: its rows go from the buffer to the ring
                 self.shard.add_from_buffer(buf, [f[2] for f in new], [f[3] for f in new])
@@ -225,13 +241,8 @@ class ReplayService(DurableService):
             for (sender, inc), seq, *_ in new:  # stored: a resend is a duplicate from now on
                 self.dedup.seen(sender, inc, seq)
             self.counters["fragments_inserted"] += len(new)
-            if self.durable is not None:
-                self.durable.log_records(WAL_FRAGMENT, [f[4] for f in new])
         for (sender, inc), (accepted, deferred) in acks.items():
-            self.ack(
-                sender, inc, accepted, [], deferred=deferred,
-                retry_after_ms=self.RATE_RETRY_MS if deferred else 0,
-            )  # fmt: skip
+            self.ack(sender, inc, accepted, [], deferred=deferred, retry_after_ms=retry_ms if deferred else 0)
 
     def _store_fragment(self, frag: ExperienceFragment) -> bool:
         """Store a fragment unless it is a duplicate (the caller logs what it stored before acking)."""
@@ -351,8 +362,10 @@ class ReplayService(DurableService):
         except WireError as e:
             self.reject("pool_provenance", e)
             return
-        if self.durable is not None:  # after: an episode the zone refused is never logged
-            self.durable.log_record(WAL_EPISODE, payload_bytes(reply.ok))
+        # After: an episode the zone refused is never logged. One the WAL could not take stays in the zone
+        # (no one was promised it; a restore gets the zone's next refresh instead) and is counted.
+        if self.durable is not None and not self.durable.log_record(WAL_EPISODE, payload_bytes(reply.ok)):
+            self.counters["refreshes_unlogged"] += 1
         self.counters["refreshes"] += 1
 
     def _store_episode(self, msg: EpisodeRecord) -> None:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -17,7 +18,7 @@ from shared.config import RunConfig
 from shared.protocol.messages import CheckpointInfo, CheckpointRequest, Message
 from shared.protocol.wire import WireError
 from shared.service.base import Service
-from shared.service.persist import Restored, StateDir, tagged
+from shared.service.persist import Restored, StateDir
 
 Snapshot = Callable[[], tuple[dict[str, Any], dict[str, np.ndarray]]]
 
@@ -39,6 +40,10 @@ class Durability:
         self.dir = StateDir(state_dir(cfg, name), name, keep=p.keep, fsync_s=p.wal_fsync_s)
         self._last_checkpoint = time.monotonic()
         self.restored: dict[str, Any] | None = None
+        # While the WAL cannot be written or synced: why, since when (wall clock) and which; else None.
+        self.failing: dict[str, Any] | None = None
+        self._failing_since = 0.0
+        self.errors: Counter[str] = Counter()  # failed WAL writes and fsyncs
 
     def start(self, restore: bool) -> Restored | None:
         """Restore (when asked and there is state) or begin a fresh, empty state directory.
@@ -54,17 +59,50 @@ class Durability:
         self.dir.start_fresh()
         return None
 
-    def log_record(self, tag: bytes, payload: bytes) -> None:
-        self.dir.log(tagged(tag, payload))
+    def log_record(self, tag: bytes, payload: bytes) -> bool:
+        """Log one accepted message before acking it; False when the write failed (see log_records)."""
+        return self.log_records(tag, [payload])
 
-    def log_records(self, tag: bytes, payloads: list[bytes]) -> None:
-        """Log a burst of accepted messages in one write (before acking any of them)."""
-        if payloads:
+    def log_records(self, tag: bytes, payloads: list[bytes]) -> bool:
+        """Log a burst of accepted messages in one write, before the caller stores, marks or acks any of
+        them. False when the write failed (a full disk, EIO): nothing of the burst is in the log (the
+        writer cut it back), the caller must neither store nor ack it (its senders resend it later), and
+        the failure is counted, said once and kept in `failing` until a write succeeds again."""
+        if not payloads:
+            return True
+        try:
             self.dir.log_tagged([(tag, p) for p in payloads])
+        except OSError as e:
+            self._failed("write", e)
+            return False
+        self._recovered("write")
+        return True
+
+    def _failed(self, what: str, e: OSError) -> None:
+        self.errors[what] += 1
+        reason = f"WAL {what} failed: {e.strerror or e}"
+        if self.failing is None:
+            self.log.error("%s in %s: not acknowledging new data until it succeeds again (reads go on)",
+                           reason, self.dir.dir)  # fmt: skip
+            self.failing = {"reason": reason, "since": time.time(), "what": what}
+            self._failing_since = time.monotonic()
+
+    def _recovered(self, what: str) -> None:
+        if self.failing is not None and self.failing["what"] == what:
+            self.log.warning("WAL %s works again after %.1f s (%s)", what,
+                             time.monotonic() - self._failing_since, self.failing["reason"])  # fmt: skip
+            self.failing = None
 
     def tick(self, now: float) -> bool:
-        """fsync the WAL when due; start a periodic (or WAL-size) checkpoint when due. True if it did."""
-        self.dir.maybe_sync(now)
+        """fsync the WAL when due; start a periodic (or WAL-size) checkpoint when due. True if it did.
+        A failed fsync is counted and said (the records stay due for the next one), never raised."""
+        try:
+            synced = self.dir.maybe_sync(now)
+        except OSError as e:
+            self._failed("fsync", e)
+        else:
+            if synced:
+                self._recovered("fsync")
         if self.dir.busy:
             return False
         every = self.cfg.checkpoint_every_s
@@ -92,6 +130,9 @@ class Durability:
             "wal_bytes": d.wal_bytes,
             "checkpoints_written": d.checkpoints_written,
             "checkpoint_errors": d.checkpoint_errors,
+            "wal_write_errors": self.errors["write"],
+            "wal_fsync_errors": self.errors["fsync"],
+            "failing": self.failing,
             "last_checkpoint": d.last_checkpoint,
             "restored": self.restored,
         }

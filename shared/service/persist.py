@@ -11,7 +11,11 @@ What "nothing acknowledged is lost" means here (docs/architecture.md, "Durabilit
 - Restoring loads the newest checkpoint that verifies and replays every WAL segment from its
   generation on, in order. A corrupt or truncated checkpoint is refused with its reason and the
   previous good one is used (its WAL segments are still kept). A torn last WAL record (the process
-  died mid-append, before the ack) is cut off and counted.
+  died mid-append, before the ack) is cut off and counted; a bad frame in mid-segment is skipped to the
+  next whole one, so the records after it are kept.
+- A failed write (a full disk, EIO) is cut back to the last whole frame before the error is raised, and
+  the caller acknowledges nothing of it (shared/service/durable.py); a failed checkpoint removes its
+  temporary file.
 
 Pure file I/O on numpy arrays and msgpack metadata; no Zenoh.
 """
@@ -21,6 +25,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import logging
+import mmap
 import os
 import re
 import struct
@@ -99,18 +104,22 @@ def write_checkpoint(path: Path, meta: dict[str, Any], arrays: dict[str, np.ndar
     header = msgpack.packb({**header_wo_total, "total": total}, use_bin_type=True)
     tmp = path.with_name(path.name + ".tmp")
     h = hashlib.blake2b(digest_size=_DIGEST)
-    with open(tmp, "wb") as f:
-        for chunk in (_HEAD.pack(MAGIC, len(header)), header):
-            f.write(chunk)
-            h.update(chunk)
-        for a in arrays.values():
-            mv = memoryview(a).cast("B") if a.nbytes else b""
-            f.write(mv)
-            h.update(mv)
-        f.write(h.digest())
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            for chunk in (_HEAD.pack(MAGIC, len(header)), header):
+                f.write(chunk)
+                h.update(chunk)
+            for a in arrays.values():
+                mv = memoryview(a).cast("B") if a.nbytes else b""
+                f.write(mv)
+                h.update(mv)
+            f.write(h.digest())
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # a full disk gets its space back (and a restart has nothing to clean)
+        raise
     fsync_dir(path.parent)
     return total
 
@@ -174,18 +183,33 @@ class WalWriter:
         self._sync_lock = threading.Lock()  # held by an fsync: close() never closes the fd under one
         self._syncer: threading.Thread | None = None
         self._sync_error: OSError | None = None
+        self._torn = False  # a failed write left bytes past self.bytes that are not yet cut
         fsync_dir(self.path.parent)  # the segment's name survives a crash
 
     def append(self, record: bytes) -> None:
         if len(record) > MAX_WAL_RECORD:
             raise ValueError(f"WAL record of {len(record)} bytes exceeds {MAX_WAL_RECORD}")
         frame = _WAL_FRAME.pack(len(record), crc32(record)) + record
-        written = os.write(self._fd, frame)
-        while written < len(frame):  # os.write may write less (signals, full pipes); finish the frame
-            written += os.write(self._fd, frame[written:])
+        self._cut_torn()
+        try:
+            written = os.write(self._fd, frame)
+            while written < len(frame):  # os.write may write less (signals, a full disk); finish the frame
+                written += os.write(self._fd, frame[written:])
+        except OSError:
+            self._cut_torn(failed=True)
+            raise
         self.bytes += len(frame)
         self.records += 1
         self._dirty = True
+
+    def _cut_torn(self, failed: bool = False) -> None:
+        """After a failed write (a full disk, EIO), cut what it left past the last whole frame, so the
+        next record never follows a torn one; while that cut cannot be made, every append raises."""
+        if not (failed or self._torn):
+            return
+        self._torn = True
+        os.ftruncate(self._fd, self.bytes)  # raises while it cannot (the append that called it fails)
+        self._torn = False
 
     def append_tagged(self, records: list[tuple[bytes, bytes]]) -> None:
         """Append (tag, payload) records as `tag + payload` frames in one writev: no copy of a payload
@@ -198,14 +222,19 @@ class WalWriter:
                 raise ValueError(f"WAL record of {n} bytes exceeds {MAX_WAL_RECORD}")
             parts += (_WAL_FRAME.pack(n, crc32(payload, _tag_crc(tag))), tag, payload)
             total += _WAL_FRAME.size + n
-        for i in range(0, len(parts), _IOV_MAX):
-            chunk = parts[i : i + _IOV_MAX]
-            size = sum(len(p) for p in chunk)
-            written = os.writev(self._fd, chunk)
-            if written < size:  # a short write (signal, full disk on retry): finish this chunk plainly
-                rest = b"".join(chunk)[written:]
-                while rest:
-                    rest = rest[os.write(self._fd, rest) :]
+        self._cut_torn()
+        try:
+            for i in range(0, len(parts), _IOV_MAX):
+                chunk = parts[i : i + _IOV_MAX]
+                size = sum(len(p) for p in chunk)
+                written = os.writev(self._fd, chunk)
+                if written < size:  # a short write (a signal, a nearly full disk): finish this chunk plainly
+                    rest = b"".join(chunk)[written:]
+                    while rest:
+                        rest = rest[os.write(self._fd, rest) :]
+        except OSError:  # none of the burst counts as logged: cut what was written of it
+            self._cut_torn(failed=True)
+            raise
         self.bytes += total
         self.records += len(records)
         self._dirty = True
@@ -247,7 +276,10 @@ class WalWriter:
         if self._fd >= 0:
             if self._syncer is not None:
                 self._syncer.join()
-            self.sync()
+            try:
+                self.sync()
+            except OSError as e:  # closing anyway: what was written is in the file (the OS has it)
+                log.error("%s: the last fsync failed (%s)", self.path, e.strerror or e)
             with self._sync_lock:
                 os.close(self._fd)
                 self._fd = -1
@@ -255,36 +287,69 @@ class WalWriter:
 
 @dataclass
 class WalScan:
-    """What reading one segment found: its records, and the bytes of a torn or corrupt tail."""
+    """What reading one segment found: its records, and the bytes of torn or corrupt frames skipped."""
 
     records: list[bytes] = field(default_factory=list)
     torn_bytes: int = 0
     reason: str = ""
+    resynced: int = 0  # records found again after a bad stretch (the rest of the segment was kept)
+
+
+RESYNC_CRC_BUDGET = 16  # CRC work of a resync, in multiples of the bytes left: bounded, never quadratic
+
+
+def _next_frame(data: Any, start: int) -> int:
+    """The offset of the next whole, CRC-checked frame after `start`, or len(data) when there is none (or
+    the search spent its budget). A bad stretch in mid-segment (a torn write followed by whole ones, a
+    damaged sector) so costs only itself: the records after it are kept."""
+    size = len(data)
+    budget = RESYNC_CRC_BUDGET * (size - start)
+    for q in range(start + 1, size - _WAL_FRAME.size + 1):
+        n, crc = _WAL_FRAME.unpack_from(data, q)
+        end = q + _WAL_FRAME.size + n
+        if n == 0 or end > size:
+            continue
+        budget -= n
+        if budget < 0:
+            break
+        if crc32(data[q + _WAL_FRAME.size : end]) == crc:
+            return q
+    return size
 
 
 def iter_wal(path: Path, scan: WalScan | None = None) -> Iterator[bytes]:
-    """Every whole, CRC-checked record of a segment, in order, read as a stream (a restore never holds a
-    whole segment in memory); stops at the first torn or bad record and notes it in `scan`."""
+    """Every whole, CRC-checked record of a segment, in order, read through a memory map (a restore never
+    holds a whole segment in its own memory). A torn or bad frame is skipped to the next whole one (the
+    frames after it are kept) and noted in `scan`: its bytes in torn_bytes, the first reason in reason."""
     scan = scan if scan is not None else WalScan()
-    size = Path(path).stat().st_size
-    pos = 0
     with open(path, "rb") as f:
-        while pos < size:
-            head = f.read(_WAL_FRAME.size)
-            if len(head) < _WAL_FRAME.size:
-                scan.reason = "torn frame header"
-                break
-            n, crc = _WAL_FRAME.unpack(head)
-            if n > MAX_WAL_RECORD or pos + _WAL_FRAME.size + n > size:
-                scan.reason = f"torn record ({n} bytes announced)"
-                break
-            rec = f.read(n)
-            if len(rec) < n or crc32(rec) != crc:
-                scan.reason = "CRC mismatch"
-                break
-            pos += _WAL_FRAME.size + n
-            yield rec
-    scan.torn_bytes = size - pos
+        size = os.fstat(f.fileno()).st_size
+        if size == 0:
+            return
+        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
+            pos = 0
+            while pos < size:
+                why = ""
+                if pos + _WAL_FRAME.size > size:
+                    why = "torn frame header"
+                else:
+                    n, crc = _WAL_FRAME.unpack_from(data, pos)
+                    end = pos + _WAL_FRAME.size + n
+                    if n > MAX_WAL_RECORD or end > size:
+                        why = f"torn record ({n} bytes announced)"
+                    else:
+                        rec = data[pos + _WAL_FRAME.size : end]
+                        if crc32(rec) != crc:
+                            why = "CRC mismatch"
+                if why:
+                    scan.reason = scan.reason or f"{why} at byte {pos}"
+                    nxt = _next_frame(data, pos)
+                    scan.torn_bytes += nxt - pos
+                    scan.resynced += nxt < size
+                    pos = nxt
+                    continue
+                pos = end
+                yield rec
 
 
 def read_wal(path: Path) -> WalScan:
@@ -317,7 +382,8 @@ class Restored:
                 yield rec
             if scan.torn_bytes:
                 self.wal_torn_bytes += scan.torn_bytes
-                log.warning("%s: cut %d bytes at the end (%s)", p.name, scan.torn_bytes, scan.reason)
+                kept = f", records after it kept ({scan.resynced} stretch(es))" if scan.resynced else ""
+                log.warning("%s: skipped %d bytes (%s)%s", p.name, scan.torn_bytes, scan.reason, kept)
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -460,11 +526,14 @@ class StateDir:
     def wal_bytes(self) -> int:
         return self._wal.bytes if self._wal is not None else 0
 
-    def maybe_sync(self, now: float) -> None:
-        """fsync the WAL (in the background) when fsync_s has passed since the last one."""
+    def maybe_sync(self, now: float) -> bool:
+        """fsync the WAL (in the background) when fsync_s has passed since the last one; True when it
+        did. Raises the OSError of a background fsync that failed since (its records stay due)."""
         if self._wal is not None and now - self._last_sync >= self.fsync_s:
-            self._wal.sync_in_background()
             self._last_sync = now
+            self._wal.sync_in_background()
+            return True
+        return False
 
     @property
     def busy(self) -> bool:

@@ -2,16 +2,26 @@
 
 from __future__ import annotations
 
+import contextlib
+import logging
+import os
+import resource
+import signal
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from shared.config import load_config
+from shared.service.durable import Durability
 from shared.service.persist import (
     CheckpointError,
     StateDir,
+    WalScan,
     WalWriter,
     iter_records,
+    iter_wal,
     read_checkpoint,
     read_wal,
     tagged,
@@ -80,7 +90,7 @@ def test_wal_reads_every_whole_record_and_cuts_a_torn_tail(tmp_path: Path) -> No
     bad[-3] ^= 0x01  # a flipped bit in the last record
     path.write_bytes(bytes(bad))
     scan = read_wal(path)
-    assert scan.records == records[:-1] and scan.reason == "CRC mismatch"
+    assert scan.records == records[:-1] and scan.reason.startswith("CRC mismatch")
 
 
 def test_a_burst_written_with_writev_is_the_same_bytes_as_one_append_each(tmp_path: Path) -> None:
@@ -266,3 +276,120 @@ def test_a_checkpoints_leftover_temporary_file_is_removed_at_start(tmp_path: Pat
     other.write_bytes(b"x")
     StateDir(tmp_path, "replay-0").close()
     assert not left.exists() and other.exists()
+
+
+# ---- failed writes (issue 36, class 3) -------------------------------------------------------------------
+@contextlib.contextmanager
+def file_size_limit(nbytes: int) -> Iterator[None]:
+    """Files of this process cannot grow past `nbytes` meanwhile (RLIMIT_FSIZE, SIGXFSZ ignored): a write
+    that crosses the limit is cut short and the next fails with EFBIG, as writes do on a full disk."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    handler = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (nbytes, hard))
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+        signal.signal(signal.SIGXFSZ, handler)
+
+
+def test_a_write_that_fails_part_way_leaves_no_torn_frame_and_later_records_are_read(tmp_path: Path) -> None:
+    """A burst cut short by a full disk is cut back to the last whole frame before the error is raised;
+    on main its torn bytes stayed, and the reader dropped every record written after them."""
+    path = tmp_path / "x.wal"
+    w = WalWriter(path)
+    first = [b"F" + bytes([i]) * 50 for i in range(5)]
+    w.append_tagged([(r[:1], r[1:]) for r in first])
+    good = path.stat().st_size
+    with file_size_limit(good + 20), pytest.raises(OSError):
+        w.append_tagged([(b"F", bytes([9]) * 100)] * 3)  # 20 bytes go out, then EFBIG
+    assert path.stat().st_size == good and w.bytes == good
+    with file_size_limit(good + 20), pytest.raises(OSError):
+        w.append(b"F" + bytes(200))
+    assert path.stat().st_size == good
+    later = [b"F" + bytes([i]) * 30 for i in range(10, 13)]
+    for r in later:
+        w.append(r)
+    w.close()
+    scan = read_wal(path)
+    assert scan.records == first + later and scan.torn_bytes == 0
+
+
+def test_a_bad_frame_in_mid_segment_is_skipped_and_the_records_after_it_kept(tmp_path: Path) -> None:
+    path = tmp_path / "x.wal"
+    w = WalWriter(path)
+    records = [b"F" + bytes([i]) * (10 + i) for i in range(20)]
+    offsets = []
+    for r in records:
+        offsets.append(w.bytes)
+        w.append(r)
+    w.close()
+    bad = bytearray(path.read_bytes())
+    bad[offsets[5] + 8 + 3] ^= 0xFF  # a damaged byte inside record 5
+    bad[offsets[12] + 1] ^= 0x40  # and a length field of record 12 that runs past the end
+    path.write_bytes(bytes(bad))
+    scan = read_wal(path)
+    assert scan.records == records[:5] + records[6:12] + records[13:]
+    assert scan.torn_bytes == (8 + len(records[5])) + (8 + len(records[12])) and scan.resynced == 2
+    assert scan.reason == f"CRC mismatch at byte {offsets[5]}"
+    # what a restore logs and counts
+    d = StateDir(tmp_path / "state", "replay-0")
+    d.start_fresh()
+    d.close()
+    path.replace(d.path(0, "wal"))
+    r = StateDir(tmp_path / "state", "replay-0").restore()
+    assert list(r.records()) == scan.records and r.summary()["wal_torn_bytes"] == scan.torn_bytes
+
+
+def test_a_resync_search_is_bounded_and_a_garbage_tail_is_cut(tmp_path: Path) -> None:
+    path = tmp_path / "x.wal"
+    w = WalWriter(path)
+    w.append(b"Fkept")
+    w.close()
+    with open(path, "ab") as f:
+        f.write(np.random.default_rng(0).integers(0, 256, 200_000, dtype=np.uint8).tobytes())
+    scan = WalScan()
+    assert list(iter_wal(path, scan)) == [b"Fkept"]
+    assert scan.torn_bytes == 200_000 and scan.resynced == 0
+
+
+def test_a_checkpoint_that_fails_on_a_full_disk_removes_its_temporary_file(tmp_path: Path) -> None:
+    s = StateDir(tmp_path, "replay-0")
+    s.start_fresh()
+    with file_size_limit(4096):
+        s.checkpoint({"x": 1}, {"big": np.zeros(100_000, np.float32)}, wait=True)
+    assert s.checkpoint_errors == 1 and not list(tmp_path.glob("*.tmp"))
+    s.close()
+
+
+def test_durability_says_a_failed_write_and_fsync_and_recovers(tmp_path: Path, monkeypatch) -> None:
+    """log_records answers False (nothing logged, the caller acks nothing) while the WAL cannot be
+    written, the failure is in the stats until a write succeeds again, and a failed fsync is counted,
+    never raised (it crashed the service on main)."""
+    cfg = load_config(None, [f"out_dir={tmp_path}", "run_id=disk", "persist.wal_fsync_s=0.5"])
+    d = Durability(cfg, "replay-0", lambda: ({}, {}), logging.getLogger("test"))
+    d.start(restore=False)
+    assert d.log_records(b"F", [b"one"]) is True
+    size = d.dir.wal_bytes
+    with file_size_limit(size + 4):
+        assert d.log_records(b"F", [b"two" * 10, b"three"]) is False
+    st = d.stats()
+    assert st["wal_write_errors"] == 1 and "too large" in st["failing"]["reason"].lower(), st
+    assert d.log_records(b"F", [b"four"]) is True and d.stats()["failing"] is None
+    real = os.fsync
+
+    def failing(fd: int) -> None:
+        raise OSError(5, "Input/output error")
+
+    monkeypatch.setattr("shared.service.persist.os.fsync", failing)
+    d.tick(1.0)  # starts a background fsync, which fails
+    d.dir._wal._syncer.join(5)
+    d.tick(2.0)  # its error comes out here: counted, not raised
+    assert d.stats()["wal_fsync_errors"] == 1 and d.stats()["failing"]["what"] == "fsync"
+    monkeypatch.setattr("shared.service.persist.os.fsync", real)
+    d.tick(3.0)
+    d.dir._wal._syncer.join(5)
+    d.tick(4.0)
+    assert d.stats()["failing"] is None
+    d.close()
+    assert read_wal(d.dir.path(0, "wal")).records == [b"Fone", b"Ffour"]
