@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from services.learner.feed.feeder import MAX_HOLD_S
 from services.learner.service import LearnerService
 from services.pool.service import PoolService
 from services.replay.service import ReplayService
@@ -25,7 +26,15 @@ from shared.bus.liveness import LiveSet
 from shared.bus.session import blocking_publisher, payload_bytes
 from shared.config import RunConfig
 from shared.protocol.keys import Keys
-from shared.protocol.messages import Ack, PriorityUpdate, RunSpec, SampleBatch, SampleRequest, decode_message
+from shared.protocol.messages import (
+    Ack,
+    Empty,
+    PriorityUpdate,
+    RunSpec,
+    SampleBatch,
+    SampleRequest,
+    decode_message,
+)
 from shared.protocol.transitions import PackedColumns
 from shared.spec import run_spec
 from tests.support.cluster import (
@@ -510,6 +519,50 @@ def test_bad_sample_replies_are_counted_and_the_learner_trains_on(make_cfg: Call
             )
             assert s["rejected"] == s["rejected.batch"] and s.get("errors.feed", 0) == 0, s
             assert s["rejected.batch"] <= len(served)
+        finally:
+            token.undeclare()
+            cluster.stop(learner)
+            liar.undeclare()
+
+
+def test_one_shard_asking_to_wait_a_minute_holds_only_itself_and_not_for_long(
+    make_cfg: Callable[..., RunConfig],
+) -> None:
+    """A peer answering on shard 1's sample key with Empty(retry_after_ms=60000) (the most the schema
+    allows) holds sampling from shard 1 alone, for at most MAX_HOLD_S: the learner trains on shard 0
+    throughout and asks shard 1 again within seconds. (On main one such reply held every shard for 60 s.)"""
+    cfg = make_cfg("learner.learning_starts=200", "learner.train_batch_size=32")
+    spec, keys = run_spec(cfg), Keys(cfg.run_id)
+    served: list[float] = []
+    wait_a_minute = Empty(reason="rate limited", retry_after_ms=60_000).encode()
+
+    def answer(q: zenoh.Query) -> None:
+        q.reply(q.key_expr, wait_a_minute)
+        served.append(time.monotonic())
+        q.drop()
+
+    with client_session(cfg) as session, running(session, cfg, [ReplayService(cfg, spec, 0)]) as cluster:
+        _fill_shard0(session, keys)
+        liar = session.declare_queryable(keys.shard_sample(1), answer)
+        token = session.liveliness().declare_token(keys.alive("replay", "1"))
+        learner = cluster.start(LearnerService(cfg, spec))
+        try:
+            wait_for(lambda: len(served) >= 1, 30.0, what="the first query to shard 1")
+            at_first = stats(session, keys, "learner", "0")["updates"]
+            wait_stat(session, keys, "learner", "0", lambda d: d["updates"] >= at_first + 100, 15.0,
+                      what="training on shard 0 while shard 1 asks to wait 60 s")  # fmt: skip
+
+            # The queries in flight when the first Empty came out come in one burst; the next bursts
+            # follow each hold's end (held, not spun on; nor held a minute).
+            def bursts() -> list[float]:
+                t = list(served)
+                return [x for i, x in enumerate(t) if i == 0 or x - t[i - 1] > 0.2]
+
+            wait_for(lambda: len(bursts()) >= 3, 15.0, what="shard 1 asked again after each capped hold")
+            gaps = np.diff(bursts()[:3])
+            assert (gaps >= MAX_HOLD_S * 0.9).all(), gaps
+            s = wait_stat(session, keys, "learner", "0", lambda d: d.get("sample_hold_capped", 0) >= 2, 5.0)
+            assert s["sample_rate_limited"] >= 2, s
         finally:
             token.undeclare()
             cluster.stop(learner)

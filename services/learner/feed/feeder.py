@@ -68,6 +68,9 @@ IDLE_WAIT_S = 0.005
 # While the trainer holds batches, the loop looks at the returned records at least this often (the
 # trainer never wakes it: a returned slot waits this long at most before its priorities go out).
 RETURN_POLL_S = 0.001
+# A shard's Empty(retry_after_ms) holds sampling from that shard alone, and never longer than this: the
+# shards ask for 50 ms; a longer ask is a peer's, and one shard must not stall the learner on the others.
+MAX_HOLD_S = 1.0
 
 
 class FeedSlots:
@@ -128,7 +131,7 @@ class Feeder:
         self.reserved: dict[int, tuple[str, int]] = {}  # every unfinished query, abandoned ones too
         self.filled: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}  # slot -> (shard, indices, uids)
         self.want = False
-        self.hold_until = 0.0
+        self.held: dict[str, float] = {}  # shard -> monotonic time until which it is not sampled
         self.stats_norm: tuple[np.ndarray, np.ndarray, float] | None = None
         self.counters: collections.Counter[str] = collections.Counter()
         self._next_query = 0
@@ -197,8 +200,9 @@ class Feeder:
         live = self.shards.members()
         if self.pending:
             self._abandon_lost(live)
-        now = time.monotonic()
-        while len(self.pending) < rif and self.free and live and now >= self.hold_until:
+        if self.held:
+            live = self._not_held(live)
+        while len(self.pending) < rif and self.free and live:
             shard = self.rng.choice(live)
             slot = self.free.popleft()
             qid = self._next_query = self._next_query + 1
@@ -210,6 +214,20 @@ class Feeder:
                 timeout=self.cfg.learner.sample_timeout_s,
             )
             self.counters["sample_requests"] += 1
+
+    def _not_held(self, live: list[str]) -> list[str]:
+        """The live shards not held now; holds that ran out are dropped."""
+        now = time.monotonic()
+        for shard in [s for s, until in self.held.items() if until <= now]:
+            del self.held[shard]
+        return [s for s in live if s not in self.held] if self.held else live
+
+    def hold(self, shard: str, retry_after_ms: int) -> None:
+        """Sample `shard` again only after `retry_after_ms` (capped at MAX_HOLD_S); the others go on."""
+        until = time.monotonic() + min(retry_after_ms / 1000.0, MAX_HOLD_S)
+        self.held[shard] = max(self.held.get(shard, 0.0), until)
+        if retry_after_ms / 1000.0 > MAX_HOLD_S:
+            self.counters["sample_hold_capped"] += 1
 
     def _handler(self, qid: int) -> zenoh.handlers.Callback:
         """Query `qid`'s replies and its end into the inbox (on Zenoh's thread: it only enqueues; direct, as
@@ -262,9 +280,9 @@ class Feeder:
             self.out.send(("refused", msg.field, msg.reason))
         elif isinstance(msg, Empty):
             self.counters["sample_empty"] += 1
-            if msg.retry_after_ms:  # a rate-limited shard: ask again a little later, never spin
+            if msg.retry_after_ms:  # a rate-limited shard: ask it again a little later, never spin
                 self.counters["sample_rate_limited"] += 1
-                self.hold_until = max(self.hold_until, time.monotonic() + msg.retry_after_ms / 1000.0)
+                self.hold(shard, msg.retry_after_ms)
 
     def _fill(self, shard: str, slot: int, msg: SampleBatch) -> None:
         if slot in self.filled:
