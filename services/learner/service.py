@@ -30,6 +30,7 @@ from services.learner.obs_stats import ObsStats
 from services.learner.progress import EpisodeLog, IterationLog
 from services.learner.q_range import QRangeWatch, q_bound
 from services.learner.tensorboard_log import ScalarLog
+from services.learner.weights_server import WeightsServer
 from services.learner.worker_slots import FILE_NAME as SLOTS_FILE
 from services.learner.worker_slots import SlotsError, WorkerSlots
 from shared.bus.liveness import LiveSet
@@ -40,13 +41,11 @@ from shared.protocol.messages import (
     Done,
     EpisodeMetrics,
     Message,
-    NotModified,
     Progress,
     RunSpec,
     Slots,
     SlotsRequest,
     Weights,
-    WeightsRequest,
 )
 from shared.protocol.transitions import PackedColumns
 from shared.protocol.wire import WireError
@@ -79,9 +78,9 @@ class LearnerService(Service):
         self.obs = ObsStats(spec.obs_dim, lc.obs_clip, lc.obs_norm, lc.obs_norm_freeze_steps)
         self.rng = random.Random(cfg.seed + 99)
         self.version = 0
+        self.weights_server: WeightsServer | None = None  # setup() declares it
         # This process life's: weights versions only grow within it (a resumed learner is a new one).
         self.incarnation = new_incarnation()
-        self.weights_bytes = b""
         self.training = False
         self.env_steps = 0
         self.episodes = 0
@@ -137,7 +136,10 @@ class LearnerService(Service):
         self.declare(self.shards)
         self.declare(watch_members(self.session, self.keys, self.workers))  # before the metrics arrive
         self.subscribe(self.keys.episode_metrics, "metrics", self.on_metrics)
-        self.queryable(self.keys.weights, "weights", self.on_weights)
+        limit = self.cfg.bus.max_payload_bytes
+        self.weights_server = self.declare(
+            WeightsServer(self.session, self.keys.weights, self.spec, limit, self.log)
+        )
         self.queryable(self.keys.worker_slots, "slots", self.on_slots)
         self.handles("stats_reply", self.on_stats_reply)  # ClusterStats.poll's queries (reply_handler)
         self.handles("feed", self.on_feed)  # what the feeder process sends (next_item)
@@ -270,7 +272,7 @@ class LearnerService(Service):
         self.version += 1
         self.versions.reserve(self.version)
         norm = self.obs.norm
-        self.weights_bytes = Weights(
+        weights = Weights(
             incarnation=self.incarnation,
             version=self.version,
             arrays=self.algo.actor_weights(),
@@ -279,13 +281,8 @@ class LearnerService(Service):
             obs_m2=norm.m2.astype(np.float64),
             obs_clip=norm.clip,
         ).encode()
-
-    def on_weights(self, payload: bytes, query: zenoh.Query) -> Message | bytes:
-        req = self.decode(payload, WeightsRequest)
-        self.counters["weights_requests"] += 1
-        if req.have_incarnation == self.incarnation and req.have_version >= self.version:
-            return NotModified(incarnation=self.incarnation, version=self.version)
-        return self.weights_bytes
+        assert self.weights_server is not None  # noqa: S101 (declared in setup, before the first)
+        self.weights_server.publish(self.incarnation, self.version, weights)
 
     def on_slots(self, payload: bytes, query: zenoh.Query) -> Message:
         """A worker asks for its actor's block of global worker indices (services/learner/worker_slots.py)."""
@@ -493,7 +490,7 @@ class LearnerService(Service):
         write_summary(self.run_dir, summary)
 
     def stats(self) -> dict[str, Any]:
-        return {
+        data = {
             **self.feed_counts,
             **super().stats(),
             "iteration": self.iteration,
@@ -511,3 +508,7 @@ class LearnerService(Service):
             "metrics_held_now": len(self.metrics_gate),
             **self.obs.stats(),
         }
+        counts = self.weights_server.counts() if self.weights_server is not None else {}
+        for name, n in counts.items():  # its own thread's
+            data[name] = data.get(name, 0) + n
+        return data

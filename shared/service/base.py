@@ -44,6 +44,14 @@ SUPERVISOR_ENV = "DER_SUPERVISOR_PID"
 SUPERVISOR_CHECK_S = 1.0
 
 
+class Deferred:
+    """What a query handler returns when it answers later: dispatch neither replies nor drops the query;
+    the handler keeps it and must reply and drop it itself (shared/service/durable.py's checkpoints)."""
+
+
+DEFERRED = Deferred()
+
+
 class Service:
     """Base of the four services; subclasses set `role`, implement `setup`, handlers and `tick`."""
 
@@ -205,7 +213,7 @@ class Service:
         self._declared.append(self.session.declare_subscriber(key, enqueue))
 
     def queryable(
-        self, key: str, tag: str, handler: Callable[[bytes, zenoh.Query], Message | bytes | None]
+        self, key: str, tag: str, handler: Callable[[bytes, zenoh.Query], Message | bytes | Deferred | None]
     ) -> None:
         self.handles(tag, handler)
         inbox = self.inbox
@@ -223,7 +231,9 @@ class Service:
             handler = self._handlers[tag]
             if is_query:
                 reply = handler(payload_bytes(item), item)
-                if reply is not None:
+                if reply is DEFERRED:
+                    is_query = False  # the handler answers it later, and drops it then
+                elif reply is not None:
                     self.reply(item, reply)
             else:
                 handler(item)

@@ -15,9 +15,9 @@ from typing import Any
 import numpy as np
 
 from shared.config import RunConfig
-from shared.protocol.messages import CheckpointInfo, CheckpointRequest, Message
+from shared.protocol.messages import CheckpointInfo, CheckpointRequest, ErrorReply, Message, RunSpec
 from shared.protocol.wire import WireError
-from shared.service.base import Service
+from shared.service.base import DEFERRED, Deferred, Service
 from shared.service.persist import Restored, StateDir
 
 Snapshot = Callable[[], tuple[dict[str, Any], dict[str, np.ndarray]]]
@@ -28,6 +28,16 @@ def state_dir(cfg: RunConfig, name: str) -> Path:
     return cfg.run_dir / "state" / name
 
 
+def run_relative(run_dir: Path, path: str | Path) -> str:
+    """`path` relative to the run's directory (its name alone if outside it): what replies and stats
+    say, never the host's own paths."""
+    p = Path(path)
+    try:
+        return str(p.relative_to(run_dir))
+    except ValueError:
+        return p.name
+
+
 class Durability:
     """One service's persistence: `start(restore)`, `log` before acking, `tick` for fsync and checkpoints."""
 
@@ -35,6 +45,7 @@ class Durability:
         p = cfg.persist
         self.cfg = p
         self.name = name
+        self.run_dir = cfg.run_dir
         self.snapshot = snapshot
         self.log = log
         self.dir = StateDir(state_dir(cfg, name), name, keep=p.keep, fsync_s=p.wal_fsync_s)
@@ -124,8 +135,9 @@ class Durability:
 
     def stats(self) -> dict[str, Any]:
         d = self.dir
+        last = d.last_checkpoint
         return {
-            "dir": str(d.dir),
+            "dir": run_relative(self.run_dir, d.dir),
             "wal_generation": d.generation,
             "wal_bytes": d.wal_bytes,
             "checkpoints_written": d.checkpoints_written,
@@ -133,7 +145,7 @@ class Durability:
             "wal_write_errors": self.errors["write"],
             "wal_fsync_errors": self.errors["fsync"],
             "failing": self.failing,
-            "last_checkpoint": d.last_checkpoint,
+            "last_checkpoint": last and {**last, "path": run_relative(self.run_dir, last["path"])},
             "restored": self.restored,
         }
 
@@ -143,25 +155,101 @@ class Durability:
 
 class DurableService(Service):
     """A service with a Durability (`self.durable`, None when persist.enabled is false): answers the
-    checkpoint query, checkpoints at stop, closes its state directory."""
+    checkpoint query, checkpoints at stop, closes its state directory.
+
+    A checkpoint query costs the service's thread only the snapshot: the file is written in the
+    background and the query answered from `durable_tick` once it is on disk. Queries start one
+    checkpoint per CHECKPOINT_QUERY_EVERY_S at most (one that comes sooner waits for the next, and all
+    that wait share it), at most CHECKPOINT_QUERIES_WAITING wait (more are refused), and the reply names
+    the file relative to the run's directory, never by the host's paths.
+    """
 
     durable: Durability | None = None
+    CHECKPOINT_QUERY_EVERY_S = 5.0
+    CHECKPOINT_QUERIES_WAITING = 16
 
-    def on_checkpoint(self, payload: bytes, query: Any) -> Message:
+    def __init__(self, cfg: RunConfig, instance: str, spec: RunSpec):
+        super().__init__(cfg, instance, spec)
+        self._ckpt_waiting: list[Any] = []  # queries for the next checkpoint
+        self._ckpt_writing: tuple[int, list[Any]] | None = None  # (generation, queries) being written
+        self._ckpt_next_at = 0.0  # monotonic: when the next checkpoint for queries may start
+
+    def on_checkpoint(self, payload: bytes, query: Any) -> Message | Deferred:
         self.decode(payload, CheckpointRequest)
         if self.durable is None:
             raise WireError("persist.enabled", "persistence is off in this run")
-        self.durable.checkpoint(wait=True)
-        return CheckpointInfo(**self.durable.dir.last_checkpoint)
+        if len(self._ckpt_waiting) >= self.CHECKPOINT_QUERIES_WAITING:
+            raise WireError("checkpoint_request", f"busy: {len(self._ckpt_waiting)} checkpoint queries "
+                            f"wait already (at most {self.CHECKPOINT_QUERIES_WAITING})")  # fmt: skip
+        self._ckpt_waiting.append(query)
+        self.counters["checkpoint_queries"] += 1
+        return DEFERRED
+
+    def _serve_checkpoint_queries(self, now: float) -> bool:
+        """Answer the queries whose checkpoint is on disk; start the next for those waiting when due."""
+        d = self.durable
+        if d is None or d.dir.busy:
+            return False
+        worked = self._answer_written()
+        if self._ckpt_waiting and now >= self._ckpt_next_at:
+            queries, self._ckpt_waiting = self._ckpt_waiting, []
+            d.checkpoint(wait=False)
+            self._ckpt_writing = (d.dir.generation, queries)
+            self._ckpt_next_at = now + self.CHECKPOINT_QUERY_EVERY_S
+            self.counters["checkpoints_for_queries"] += 1
+            worked = True
+        return worked
+
+    def _answer_written(self) -> bool:
+        """Answer the queries of the checkpoint just written (the writer must be done)."""
+        if self._ckpt_writing is None:
+            return False
+        gen, queries = self._ckpt_writing
+        self._ckpt_writing = None
+        self._answer(queries, self._checkpoint_info(gen))
+        return True
+
+    def _checkpoint_info(self, generation: int) -> Message:
+        assert self.durable is not None  # noqa: S101
+        last = self.durable.dir.last_checkpoint or {}
+        if last.get("generation") != generation:
+            why = f"checkpoint {generation} failed (its log says why); the WAL still holds all acked"
+            return ErrorReply(field="checkpoint", reason=why)
+        return CheckpointInfo(**{**last, "path": run_relative(self.cfg.run_dir, last["path"])})
+
+    def _answer(self, queries: list[Any], reply: Message) -> None:
+        body = reply.encode()
+        for q in queries:
+            try:
+                self.reply(q, body)
+            except Exception as e:  # the asker gave up (its query timed out): nothing to answer
+                self.log.debug("checkpoint query not answered: %s", e)
+            finally:
+                q.drop()
 
     def durable_tick(self) -> bool:
-        return self.durable.tick(time.monotonic()) if self.durable is not None else False
+        if self.durable is None:
+            return False
+        now = time.monotonic()
+        return self._serve_checkpoint_queries(now) | self.durable.tick(now)
 
     def finish(self) -> None:
+        """The last checkpoint; the queries still waiting get it (it holds all they asked for)."""
         if self.durable is not None:
+            self.durable.dir.wait()
+            self._answer_written()
             self.durable.checkpoint(wait=True)
+            queries, self._ckpt_waiting = self._ckpt_waiting, []
+            if queries:
+                self._answer(queries, self._checkpoint_info(self.durable.dir.generation))
 
     def close(self) -> None:
+        queries, self._ckpt_waiting = self._ckpt_waiting, []
+        if self._ckpt_writing is not None:
+            queries = [*self._ckpt_writing[1], *queries]
+            self._ckpt_writing = None
+        if queries:
+            self._answer(queries, ErrorReply(field="checkpoint", reason="the service is stopping"))
         try:
             super().close()
         finally:

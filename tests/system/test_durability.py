@@ -172,7 +172,7 @@ def test_a_killed_shard_restores_all_it_acknowledged_while_training_goes_on(tmp_
         wait_for(lambda: (client.stats("learner", "0") or {}).get("updates", 0) > 50, 120, "training")
         wait_for(lambda: len(client.acked_by("replay/1")) >= 20, 60, "20 fragments stored by shard 1")
         info = client.query(client.keys.checkpoint("replay", "1"), CheckpointRequest(), CheckpointInfo)
-        assert info is not None and Path(info.path).is_file()
+        assert info is not None and not Path(info.path).is_absolute() and (run_dir / info.path).is_file()
         time.sleep(3)  # acknowledged inserts after the checkpoint: only the write-ahead log holds them
         os.kill(procs["replay-1"].pid, signal.SIGKILL)
         procs["replay-1"].wait()
@@ -196,7 +196,7 @@ def test_a_killed_shard_restores_all_it_acknowledged_while_training_goes_on(tmp_
         assert restored["wal_fragments"] > 0, restored  # the 3 s after the checkpoint came back too
 
         # Exactly what the checkpoint holds plus the WAL after it: counts, priority sum, zone, uids.
-        ckpt, arrays = read_checkpoint(Path(info.path))
+        ckpt, arrays = read_checkpoint(run_dir / info.path)
         c = ckpt["shard"]
         rows = restored["wal_fragment_rows"]
         assert restored["inserted_agent"] == c["inserted"]["agent"] + rows, (c, restored)
@@ -209,7 +209,7 @@ def test_a_killed_shard_restores_all_it_acknowledged_while_training_goes_on(tmp_
         assert restored["priority_sum"] == pytest.approx(float(arrays["shard.priority"].sum()) + rows * leaf)
         # Nothing it acknowledged is lost, counted exactly: every acked (incarnation, seq) is stored again.
         after = client.query(client.keys.checkpoint("replay", "1"), CheckpointRequest(), CheckpointInfo)
-        again, again_arrays = read_checkpoint(Path(after.path))
+        again, again_arrays = read_checkpoint(run_dir / after.path)
         lost = acked_before - {(i, q) for _, i, q in seqs(again)}
         assert lost == set(), f"{len(lost)} of {len(acked_before)} acknowledged fragments lost"
         # uids continue: every checkpointed row is still there under its uid, new rows got new ones.
