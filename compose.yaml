@@ -25,7 +25,8 @@
 # runs with --until-done and exits 0 when it hears that, the certs step when the learner's summary is
 # written, so `docker compose up` returns. A container that
 # fails is restarted (restart: on-failure) and picks up its state from the `runs` volume: shards and pool
-# with --restore, the learner with --resume; a restarted actor keeps its hostname, so its id and seeds.
+# with --restore, the learner with --resume --fresh (from its newest checkpoint; afresh on its first
+# start or when none loads, which its log says); a restarted actor keeps its hostname, so its id and seeds.
 # Results: `docker compose cp learner:/app/runs/${DER_RUN_ID} ./runs` (progress.csv, summary.json, the
 # checkpoints). Healthchecks (`docker compose ps`) ask the bus whether the service's liveliness token is
 # live, with the service's own certificate.
@@ -115,7 +116,7 @@ services:
     <<: *service
     command: >-
       der-learner ${DER_CONFIG:-configs/point-insertion.yaml} --run-id ${DER_RUN_ID:-compose} --set bus.hub=null
-      --resume --certs certs --listen tls/0.0.0.0:0 --connect tls/pool:7447 ${DER_ARGS:-}
+      --resume --fresh --certs certs --listen tls/0.0.0.0:0 --connect tls/pool:7447 ${DER_ARGS:-}
     volumes: [runs:/app/runs, learner-cert:/app/certs:ro, ./configs:/app/configs:ro]
     depends_on: [pool]
     healthcheck:

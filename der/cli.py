@@ -38,7 +38,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--resume", metavar="RUN_DIR",
         help="continue a run from its directory (e.g. runs/20261213-101500-ab12): its config.yaml, the "
         "shards' and pool's checkpoints and logs, the learner's newest checkpoint; --set may change "
-        "the stop rules (e.g. --set stop.time_s=1200)",
+        "the stop rules (e.g. --set stop.time_s=1200). A run with no learner checkpoint to resume from is "
+        "refused (exit 2) unless --fresh is given",
+    )  # fmt: skip
+    run.add_argument(
+        "--fresh", action="store_true",
+        help="with --resume: when no learner checkpoint loads, start the learner afresh (new nets; its "
+        "progress.csv and episodes.csv are rewritten) on the shards' and pool's restored data",
     )  # fmt: skip
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
     run.add_argument("--out", help="parent folder of the run directory (default: runs/)")

@@ -99,8 +99,9 @@ class Launcher:
     def log_path(self, name: str) -> Path:
         return self.run_dir / "logs" / f"{name}.log"
 
-    def start(self, resume: bool = False) -> None:
-        """Start every service; with `resume`, shards and the pool restore, the learner resumes."""
+    def start(self, resume: bool = False, fresh: bool = False) -> None:
+        """Start every service; with `resume`, shards and the pool restore, the learner resumes (and with
+        `fresh` starts afresh when it has no checkpoint that loads)."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
         (self.run_dir / "logs").mkdir(exist_ok=True)
         config_path = self.run_dir / "config.yaml"
@@ -108,20 +109,22 @@ class Launcher:
         record_code(self.run_dir, resumed=resume)
         self.commands = self.service_commands(config_path)
         for name in self.commands:
-            self._spawn(name, restore=resume and (name == "learner" or name in self.restorable))
+            self._spawn(name, restore=resume and (name == "learner" or name in self.restorable), fresh=fresh)
 
     @property
     def restorable(self) -> list[str]:
         """Services that keep durable state (restarted with --restore)."""
         return [n for n in self.commands if n == "pool" or n.startswith("replay-")]
 
-    def _spawn(self, name: str, restore: bool = False) -> None:
+    def _spawn(self, name: str, restore: bool = False, fresh: bool = False) -> None:
         log = open(self.log_path(name), "ab")  # noqa: SIM115 - owned by the child
         self.log_offset[name] = log.tell()
         # The service stops by itself if this process dies (SIGKILL): shared/service/base.py, SUPERVISOR_ENV.
         env = {**os.environ, "PYTHONUNBUFFERED": "1", SUPERVISOR_ENV: str(os.getpid())}
         flag = "--resume" if name == "learner" else "--restore"
         cmd = [*self.commands[name], *([flag] if restore else [])]
+        if restore and name == "learner" and fresh:
+            cmd.append("--fresh")
         # A session of its own: Ctrl-C in a terminal signals the foreground process group, which then holds
         # `der run` alone, and it stops the services in their order (stop()) instead of all at once.
         self.procs[name] = subprocess.Popen(
@@ -176,7 +179,9 @@ class Launcher:
                 f"{name} crashed (exit code {code}: {why}); restarting ({n + 1}/{self.MAX_RESTARTS})"
                 + (" from its checkpoint" if restore else "")
             )
-            self._spawn(name, restore=restore)
+            # A learner that crashed before its first checkpoint starts afresh; one whose checkpoints all
+            # fail to load refuses to start (exit 2), which ends the run with its reason.
+            self._spawn(name, restore=restore, fresh=not any((self.run_dir / "checkpoints").glob("*.pt")))
         return events
 
     def stop(self) -> None:

@@ -50,6 +50,10 @@ def _resume_config(args: argparse.Namespace) -> RunConfig:
         print(f"error: --resume: {run_dir} has no config.yaml, so it is not a der run directory",
               file=sys.stderr)  # fmt: skip
         raise SystemExit(2)
+    if not args.fresh and not any((run_dir / "checkpoints").glob("*.pt")):
+        print(f"error: --resume: {run_dir} has no learner checkpoint (checkpoints/*.pt) to resume from; "
+              "pass --fresh to start its learner afresh", file=sys.stderr)  # fmt: skip
+        raise SystemExit(2)
     overrides = [*args.set, f"out_dir={run_dir.resolve().parent}", f"run_id={run_dir.name}"]
     try:
         return load_config(str(run_dir / "config.yaml"), overrides)
@@ -59,6 +63,10 @@ def _resume_config(args: argparse.Namespace) -> RunConfig:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    if args.fresh and not args.resume:
+        print("error: --fresh goes with --resume RUN_DIR (a run without --resume starts afresh anyway)",
+              file=sys.stderr)  # fmt: skip
+        return 2
     if args.resume:
         cfg = _resume_config(args)
     elif not args.config:
@@ -169,7 +177,7 @@ def _train(cfg: RunConfig, args: argparse.Namespace, findings: list[str]) -> int
     t0 = time.monotonic()
     hard_limit = (cfg.stop.time_s or float("inf")) + 120.0
     try:
-        launcher.start(resume=bool(args.resume))
+        launcher.start(resume=bool(args.resume), fresh=bool(args.fresh))
         if args.resume:
             print(f"resuming run {cfg.run_id}: shards and pool restore, the learner resumes", flush=True)
         print(f"starting {len(launcher.procs)} services (logs in {cfg.run_dir / 'logs'})", flush=True)

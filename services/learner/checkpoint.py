@@ -18,6 +18,7 @@ import torch
 from services.learner.algorithms.base import OffPolicyLearner
 from shared.config import RunConfig
 from shared.normalize import RunningMeanStd
+from shared.service.persist import fsync_dir
 
 log = logging.getLogger("der.learner.checkpoint")
 
@@ -63,8 +64,15 @@ def _progress(state: dict[str, Any]) -> tuple[int, int, float]:
     )
 
 
-def load_resume_state(run_dir: Path) -> tuple[Path, dict[str, Any], list[str]] | None:
-    """(path, state, refused) of the checkpoint to resume from, or None when the run has none.
+def _why(e: Exception) -> str:
+    """An exception in one short line (torch's load errors run to several long sentences)."""
+    text = (str(e).strip().splitlines() or [""])[0]
+    return f"{type(e).__name__}: {text[:200]}{'...' if len(text) > 200 else ''}"
+
+
+def load_resume_state(run_dir: Path) -> tuple[Path | None, dict[str, Any] | None, list[str]]:
+    """(path, state, refused) of the checkpoint to resume from; (None, None, refused) when the run has
+    none that loads.
 
     `refused` names each file that could not be loaded and why; the next candidate is used then.
     """
@@ -77,20 +85,35 @@ def load_resume_state(run_dir: Path) -> tuple[Path, dict[str, Any], list[str]] |
             try:
                 loaded.append((path, torch.load(path, map_location="cpu", weights_only=True)))
             except Exception as e:  # truncated or corrupt: torch raises several types
-                refused.append(f"{path.name}: {type(e).__name__}: {e}")
+                refused.append(f"{path.name}: {_why(e)}")
     if not loaded:
         for path in sorted(ckpt_dir.glob("iter_*.pt"), reverse=True):
             try:
                 loaded.append((path, torch.load(path, map_location="cpu", weights_only=True)))
                 break
             except Exception as e:
-                refused.append(f"{path.name}: {type(e).__name__}: {e}")
+                refused.append(f"{path.name}: {_why(e)}")
     for r in refused:
         log.warning("refused learner checkpoint %s", r)
     if not loaded:
-        return None
+        return None, None, refused
     path, state = max(loaded, key=lambda x: _progress(x[1]))
     return path, state, refused
+
+
+def nothing_to_resume(run_dir: Path, refused: list[str]) -> str:
+    """What --resume found when no learner checkpoint of `run_dir` loads, in one line."""
+    ckpt_dir = run_dir / "checkpoints"
+    if refused:
+        found = "; ".join(refused)
+    elif not ckpt_dir.is_dir():
+        found = f"{ckpt_dir} does not exist"
+    else:
+        names = sorted(p.name for p in ckpt_dir.iterdir())
+        found = f"no latest.pt, final.pt or iter_*.pt in {ckpt_dir}" + (
+            f" (only {', '.join(names)})" if names else ""
+        )
+    return f"--resume: no learner checkpoint to resume from: {found}"
 
 
 class VersionLease:
@@ -125,8 +148,12 @@ class VersionLease:
         self.ceiling = version + self.block
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_suffix(".tmp")
-        tmp.write_text(f"{self.ceiling}\n")
+        with open(tmp, "w") as f:  # on disk before any version under the new ceiling goes out
+            f.write(f"{self.ceiling}\n")
+            f.flush()
+            os.fsync(f.fileno())
         tmp.replace(self.path)
+        fsync_dir(self.path.parent)
 
 
 def write_summary(run_dir: Path, summary: dict[str, Any]) -> Path:

@@ -20,6 +20,7 @@ from services.learner.checkpoint import (
     VersionLease,
     learner_state,
     load_resume_state,
+    nothing_to_resume,
     save_checkpoint,
     write_summary,
 )
@@ -49,7 +50,7 @@ from shared.protocol.messages import (
 )
 from shared.protocol.transitions import PackedColumns
 from shared.protocol.wire import WireError
-from shared.service.base import Service
+from shared.service.base import Service, StartRefused
 
 STATS_POLL_S = 2.0
 FEED_WAIT_S = 0.001  # while training, the loop waits on the feeder's pipe this long at most (queries wait)
@@ -62,9 +63,19 @@ class LearnerService(Service):
     TICK_EVERY_S = 0.0  # its tick keeps the sample requests in flight: every pass
     role = "learner"
 
-    def __init__(self, cfg: RunConfig, spec: RunSpec, instance: str = "0", resume: bool = False):
+    def __init__(self, cfg: RunConfig, spec: RunSpec, instance: str = "0", resume: bool = False,
+                 fresh: bool = False):  # fmt: skip
         super().__init__(cfg, instance, spec)
         self.resume = resume
+        # --resume finds what to resume now, before anything starts: with nothing loadable it refuses to
+        # start (exit 2) rather than start afresh over the run's files, unless `fresh` allows that.
+        self._found = load_resume_state(cfg.run_dir) if resume else (None, None, [])
+        if resume and self._found[0] is None:
+            why = nothing_to_resume(cfg.run_dir, self._found[2])
+            if not fresh:
+                raise StartRefused(f"{why}; pass --fresh to start this run afresh (its config.yaml, "
+                                   "progress.csv and episodes.csv are rewritten)")  # fmt: skip
+            self.log.warning("%s; starting afresh (--fresh)", why)
         lc = cfg.learner
         torch.set_num_threads(lc.torch_threads)
         # The feeder process starts first: its imports and session overlap with building the nets (the
@@ -120,8 +131,8 @@ class LearnerService(Service):
             self.iterations.open(resume_at=self.iteration)
             self.episode_log.open(resume_env_steps=self.env_steps)
         else:
-            if self.resume:
-                self.log.info("nothing to resume in %s; starting fresh", self.run_dir / "checkpoints")
+            # Above every version an earlier learner of this run directory handed out (its lease).
+            self.version = self.versions.start_after(0)
             (self.run_dir / "config.yaml").write_text(config_to_yaml(self.cfg))
             self.iterations.open()
             self.episode_log.open()
@@ -154,10 +165,9 @@ class LearnerService(Service):
 
     def _resume(self) -> bool:
         """Load the newest learner checkpoint of the run; False when there is none."""
-        found = load_resume_state(self.run_dir)
-        if found is None:
+        path, state, refused = self._found
+        if path is None or state is None:
             return False
-        path, state, refused = found
         try:
             self.algo.load_state_dict(learner_state(state))
         except (KeyError, ValueError) as e:  # e.g. a checkpoint of another algorithm or net size
@@ -198,6 +208,8 @@ class LearnerService(Service):
         """Wait for the feeder process started in __init__, then give it the normaliser."""
         assert self.feeder is not None  # noqa: S101 (set in __init__, cleared only by close)
         self.feeder.wait_ready()
+        # Its choice of shards, seeded from the learner's RNG (a resumed one's goes on from its checkpoint).
+        self._tell_feeder("seed", self.rng.getrandbits(62))
         self._send_norm()
 
     def _tell_feeder(self, *msg: Any) -> None:

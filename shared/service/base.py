@@ -44,6 +44,11 @@ SUPERVISOR_ENV = "DER_SUPERVISOR_PID"
 SUPERVISOR_CHECK_S = 1.0
 
 
+class StartRefused(RuntimeError):
+    """A service refuses to start with what it was given (e.g. --resume with nothing to resume): its CLI
+    exits 2 with the message, nothing started, as for a bad config."""
+
+
 class Deferred:
     """What a query handler returns when it answers later: dispatch neither replies nor drops the query;
     the handler keeps it and must reply and drop it itself (shared/service/durable.py's checkpoints)."""

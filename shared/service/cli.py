@@ -129,6 +129,7 @@ def service_main(parser: argparse.ArgumentParser, argv: list[str] | None, role: 
     (nothing started), 1 the service failed
     while starting or serving. Either way the last stderr line is `error: PROG: why`.
     """
+    from shared.service.base import StartRefused
     from shared.service.persist import StateLocked
     from shared.service.preflight import PreflightError
 
@@ -150,7 +151,7 @@ def service_main(parser: argparse.ArgumentParser, argv: list[str] | None, role: 
         return 0
     try:
         service = build(cfg, args)
-    except StateLocked as e:  # another process serves this state: nothing started, as a bad config
+    except (StateLocked, StartRefused) as e:  # nothing started, as for a bad config
         fail(prog, str(e))
         return 2
     except Exception as e:  # anything that stops it from starting: say why, in one line

@@ -44,7 +44,7 @@ def test_actors_get_disjoint_blocks_keep_them_on_restart_and_a_new_actor_gets_ne
     cfg = make_cfg("actor.workers=2", "actor.noise_scale=0.1")
     spec = run_spec(cfg)
     keys = Keys(cfg.run_id)
-    learner = LearnerService(cfg, spec, resume=True)
+    learner = LearnerService(cfg, spec, resume=True, fresh=True)  # nothing to resume yet: it starts afresh
     a, b = ActorService(cfg, spec, "a", use_threads=True), ActorService(cfg, spec, "b", use_threads=True)
     with client(cfg) as session, running(session, cfg, [learner, a, b]) as cluster:
         ia, ib = _indices(session, keys, "a", 2), _indices(session, keys, "b", 2)

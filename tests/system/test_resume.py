@@ -137,6 +137,16 @@ def test_resume_refuses_what_is_not_a_run_directory(tmp_path: Path) -> None:
     out = subprocess.run([script("der"), "run", "--resume", str(tmp_path)], cwd=REPO, capture_output=True,
                          text=True, timeout=60, stdin=subprocess.DEVNULL)  # fmt: skip
     assert out.returncode == 2 and "has no config.yaml" in out.stderr
+    # A run directory whose learner never wrote a checkpoint is refused too, unless --fresh (issue 36,
+    # class 7: on main it started its learner afresh over the run's progress.csv and episodes.csv).
+    (tmp_path / "config.yaml").write_text("seed: 1\n")
+    out = subprocess.run([script("der"), "run", "--resume", str(tmp_path)], cwd=REPO, capture_output=True,
+                         text=True, timeout=60, stdin=subprocess.DEVNULL)  # fmt: skip
+    assert out.returncode == 2 and "no learner checkpoint" in out.stderr, out.stderr
+    assert "--fresh" in out.stderr
+    out = subprocess.run([script("der"), "run", "configs/point-insertion.yaml", "--fresh"], cwd=REPO,
+                         capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)  # fmt: skip
+    assert out.returncode == 2 and "--fresh goes with --resume" in out.stderr, out.stderr
     out = subprocess.run([script("der"), "run"], cwd=REPO, capture_output=True, text=True, timeout=60,
                          stdin=subprocess.DEVNULL)  # fmt: skip
     assert out.returncode == 2 and "needs a CONFIG" in out.stderr

@@ -14,7 +14,8 @@ done): done, the |TD| is written, send it as priorities; not done, free the slot
 The per-batch records go over two record pipes (records.py: 8 bytes, one syscall, no wake-up); the
 rest over two Connections (pickled tuples, never from the network):
 - trainer -> feeder: ("want", bool) sample or not; ("norm", mean, std, clip) normaliser statistics
-  for the batches decoded from now on; ("stop",).
+  for the batches decoded from now on; ("seed", int) the seed of its choice of shards (from the
+  learner's RNG, which a resumed learner restores: the choices go on, not over); ("stop",).
 - feeder -> trainer: ("ready",) once its session is open; ("rejected", field, reason) a reply that
   failed validation; ("refused", field, reason) a shard's ErrorReply; ("counts", {...}) its counters,
   at most every COUNTS_EVERY_S; ("fatal", text) before it exits on an error; ("integrity", text) a
@@ -372,6 +373,9 @@ class Feeder:
             self.want = bool(msg[1])
         elif kind == "norm":
             self.stats_norm = (np.asarray(msg[1], np.float64), np.asarray(msg[2], np.float64), float(msg[3]))
+        elif kind == "seed":
+            self.rng.seed(int(msg[1]))
+            self.counters["feeder_seed"] = int(msg[1])
         elif kind == "stop":
             self.stopping = True
 

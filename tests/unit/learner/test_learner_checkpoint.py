@@ -25,7 +25,7 @@ def _save(run_dir, name: str, iteration: int, elapsed: float = 1.0):
 
 
 def test_the_furthest_checkpoint_is_resumed_and_a_damaged_one_refused(tmp_path) -> None:
-    assert load_resume_state(tmp_path) is None
+    assert load_resume_state(tmp_path) == (None, None, [])
     _save(tmp_path, "iter_00010", 10)
     latest = _save(tmp_path, "latest", 12)
     _save(tmp_path, "final", 12, elapsed=2.0)
@@ -38,6 +38,10 @@ def test_the_furthest_checkpoint_is_resumed_and_a_damaged_one_refused(tmp_path) 
     latest.write_bytes(latest.read_bytes()[:100])  # truncated
     path, state, refused = load_resume_state(tmp_path)
     assert path.name == "iter_00010.pt" and len(refused) == 2
+    (tmp_path / "checkpoints" / "iter_00010.pt").write_bytes(b"")
+    path, state, refused = load_resume_state(tmp_path)  # nothing loads: each file and why
+    assert path is None and state is None and [r.split(":")[0] for r in refused] == [
+        "latest.pt", "final.pt", "iter_00010.pt"]  # fmt: skip
 
 
 def test_version_lease_keeps_versions_above_every_earlier_life(tmp_path) -> None:
