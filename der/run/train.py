@@ -263,6 +263,16 @@ def genuine_done(cfg: RunConfig, msg: Any, started_wall: float) -> bool:
     return isinstance(summary, dict) and summary.get("reason") == msg.reason
 
 
+def success_line(s: dict[str, Any]) -> str:
+    """The summary's success rates, over the iterations that count (stop.min_episodes episodes or more;
+    a summary of an older run has no count, and its rates are shown as they are)."""
+    counted, least = s.get("success_iterations"), s.get("min_episodes")
+    if counted == 0:
+        return f"  success rate: not measured (no iteration had stop.min_episodes={least} episodes)"
+    over = f" (the {counted} iterations of {least}+ episodes)" if counted is not None else ""
+    return f"  success rate{over}: final {s['final_success_rate']:.3f}, best {s['best_success_rate']:.3f}"
+
+
 def _print_summary(cfg: RunConfig, interrupted: bool) -> int:
     path = cfg.run_dir / "summary.json"
     if not path.is_file():
@@ -273,7 +283,7 @@ def _print_summary(cfg: RunConfig, interrupted: bool) -> int:
     algorithm = s.get("algorithm", "ddpg")
     print(f"  iterations {s['iterations']}, env steps {s['env_steps']}, episodes {s['episodes']}, "
           f"learner updates {s['learner_updates']} ({algorithm}), {s['time_s']} s")  # fmt: skip
-    print(f"  success rate: final {s['final_success_rate']:.3f}, best {s['best_success_rate']:.3f}")
+    print(success_line(s))
     print(f"  run directory: {cfg.run_dir} (progress.csv, summary.json, checkpoints/, logs/)")
     if str(s["reason"]).startswith((INTEGRITY_STOP, NO_SHARD_STOP)):  # the run could not go on
         return 1

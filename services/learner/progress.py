@@ -48,8 +48,11 @@ class IterationLog:
         self.columns = progress_columns(cfg.replay.num_shards)
         self.iteration = 0
         self.window: list[tuple[float, int, bool]] = []
+        # The success rate of the last and of the best iteration that counts (stop.min_episodes episodes
+        # or more, as for the stop rule), and how many counted: an iteration of fewer episodes says little.
         self.best_success = 0.0
         self.last_success = 0.0
+        self.counted = 0
         # (successes, episodes) of the last stop.success_window closed iterations, for the stop rule.
         self.recent: list[tuple[int, int]] = []
         # The shards' sampled transitions by source at the last close (summed), for each iteration's shares.
@@ -98,6 +101,7 @@ class IterationLog:
             "iteration": self.iteration,
             "best_success": self.best_success,
             "last_success": self.last_success,
+            "counted": self.counted,
             "recent": [list(r) for r in self.recent],
             "sampled": dict(self.sampled),
         }
@@ -106,6 +110,7 @@ class IterationLog:
         self.iteration = int(state["iteration"])
         self.best_success = float(state["best_success"])
         self.last_success = float(state["last_success"])
+        self.counted = int(state.get("counted", 0))  # absent in checkpoints of older runs
         recent = state.get("recent", [])  # absent in checkpoints of older runs: the window starts empty
         self.recent = [(int(wins), int(n)) for wins, n in recent][-self.cfg.stop.success_window :]
         self.sampled = {str(k): int(v) for k, v in state.get("sampled", {}).items()}
@@ -182,9 +187,10 @@ class IterationLog:
         if self._csv is not None:
             self._csv.writerow(row)
             self._file.flush()
-        self.last_success = success_rate
         if len(self.window) >= self.cfg.stop.min_episodes:
+            self.last_success = success_rate
             self.best_success = max(self.best_success, success_rate)
+            self.counted += 1
         wins = sum(1 for w in self.window if w[2])
         self.recent = [*self.recent, (wins, len(self.window))][-self.cfg.stop.success_window :]
         self.window = []

@@ -483,6 +483,8 @@ class LearnerService(Service):
             "samples_trained": self.algo.samples_trained,
             "final_success_rate": self.iterations.last_success,
             "best_success_rate": self.iterations.best_success,
+            "success_iterations": self.iterations.counted,  # those of stop.min_episodes episodes or more
+            "min_episodes": self.cfg.stop.min_episodes,
             "time_s": round(time.monotonic() - self.t0, 2),
             "algorithm": self.algo.algorithm,
             "replay_ratio": round(self.algo.samples_trained / self.env_steps, 4) if self.env_steps else None,

@@ -6,6 +6,7 @@ import csv
 
 import pytest
 
+from der.run.train import success_line
 from services.learner.progress import EPISODE_COLUMNS, EpisodeLog, IterationLog, progress_columns
 from shared.config import ConfigError, load_config
 
@@ -30,12 +31,46 @@ def test_rows_follow_the_columns_and_the_window(tmp_path) -> None:
     assert row["updates_per_s"] == 50.0 and row["samples_per_s"] == 12800.0
     assert row["shard0_size"] == 7 and row["shard1_size"] == 0 and row["zone_human_total"] == 2
     assert log.best_success == 0.75 and log.window == []
-    log.close(_state(time_s=20.0), shards, {})  # an empty iteration: success 0, best kept
+    log.close(_state(time_s=20.0), shards, {})  # an empty iteration does not count: final and best kept
     log.close_file()
     rows = list(csv.DictReader((tmp_path / "progress.csv").open()))
     assert [r["iteration"] for r in rows] == ["1", "2"]
     assert list(rows[0]) == progress_columns(2)
-    assert log.best_success == 0.75 and log.last_success == 0.0
+    assert log.best_success == 0.75 and log.last_success == 0.75 and log.counted == 1
+
+
+def test_final_and_best_success_count_only_iterations_of_min_episodes(tmp_path) -> None:
+    """Long episodes (Pendulum: 200 steps) leave most iterations short of stop.min_episodes. The final
+    and the best success rate both come from the iterations that count, so final never beats best and
+    a run whose iterations never counted says so (issue 36, class 11: main printed 'final 0.742, best
+    0.000' for such a run)."""
+    cfg = load_config(None, ["stop.min_episodes=10"])
+    log = IterationLog(cfg, tmp_path / "progress.csv")
+    log.open()
+
+    def iteration(wins: int, n: int) -> None:
+        for i in range(n):
+            log.add_episode(0.0, 200, i < wins)
+        log.close(_state(), {}, {})
+
+    iteration(3, 4)
+    assert (log.last_success, log.best_success, log.counted) == (0.0, 0.0, 0)
+    iteration(6, 10)
+    iteration(2, 2)  # 1.0 over 2 episodes: does not count
+    iteration(3, 10)
+    assert (log.last_success, log.best_success, log.counted) == (0.3, 0.6, 2)
+    log.close_file()
+    summary = {
+        "final_success_rate": 0.3,
+        "best_success_rate": 0.6,
+        "success_iterations": 2,
+        "min_episodes": 10,
+    }
+    assert (
+        success_line(summary) == "  success rate (the 2 iterations of 10+ episodes): final 0.300, best 0.600"
+    )
+    none = {**summary, "success_iterations": 0, "final_success_rate": 0.0, "best_success_rate": 0.0}
+    assert "not measured (no iteration had stop.min_episodes=10 episodes)" in success_line(none)
 
 
 @pytest.mark.parametrize(
