@@ -104,7 +104,17 @@ def _expected_live(expect: list[tuple[str, ...]], members: list[tuple[str, str, 
 
 
 def _stats_brief(role: str, d: dict[str, Any]) -> str:
-    """One line of a service's stats (values are shown as they came: this only reads, never computes)."""
+    """One line of a service's stats (values are shown as they came: this only reads, never computes),
+    then what it refused, by kind, when it refused anything (its log says why)."""
+    line = _role_brief(role, d)
+    counts = [(k, v) for k, v in d.items() if k.startswith("rejected.") and isinstance(v, int) and v > 0]
+    kinds = sorted(counts, key=lambda kv: -kv[1])
+    if kinds:
+        line += "  refused: " + ", ".join(f"{k.removeprefix('rejected.')} {v:,}" for k, v in kinds[:4])
+    return line
+
+
+def _role_brief(role: str, d: dict[str, Any]) -> str:
 
     def get(*path: str) -> Any:
         v: Any = d

@@ -329,6 +329,20 @@ class StopConfig(Section):
         "this many seconds, from the learner's start or the last shard it saw: it has nothing to train on "
         "(null: wait for shards for ever)",
     )
+    weights_refused_s: float | None = Field(
+        180.0,
+        gt=0.0,
+        description="`der run` stops (exit 1, with the reason) once every worker has gone this many seconds "
+        "without taking the learner's newer weights while refusing its replies (rejected.weights): the "
+        "run can no longer learn. Longer than actor.weight_sync_s. A single such worker is a warning "
+        "(null: warnings only)",
+    )
+    warn_rejected: int = Field(
+        100,
+        ge=1,
+        description="`der run` names a service in its output each time this many more of the messages it "
+        "received were refused (rejected, by kind), not only in the service's log",
+    )
 
 
 class SecurityConfig(Section):

@@ -93,6 +93,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def _train(cfg: RunConfig, args: argparse.Namespace, findings: list[str]) -> int:
+    from der.run.health import HEALTH_POLL_S, HealthWatch, StatsPoller
     from der.run.stall import StallWatch
     from services.learner.q_range import QRangeWatch
     from shared.bus.liveness import LiveSet
@@ -174,6 +175,9 @@ def _train(cfg: RunConfig, args: argparse.Namespace, findings: list[str]) -> int
     shown = bad_shown = 0
     stall = StallWatch()
     q_watch = QRangeWatch()
+    health = HealthWatch(cfg.stop.weights_refused_s, cfg.stop.warn_rejected)
+    poller = StatsPoller(session, cfg.run_id, cfg.bus.max_payload_bytes)
+    next_poll = time.monotonic() + HEALTH_POLL_S
     t0 = time.monotonic()
     hard_limit = (cfg.stop.time_s or float("inf")) + 120.0
     try:
@@ -204,6 +208,20 @@ def _train(cfg: RunConfig, args: argparse.Namespace, findings: list[str]) -> int
                 up = True
                 print(f"all services up after {time.monotonic() - t0:.1f} s; training starts after "
                       f"{cfg.learner.learning_starts} agent env steps", flush=True)  # fmt: skip
+            now = time.monotonic()
+            if now >= next_poll and up:
+                next_poll = now + HEALTH_POLL_S
+                poller.ask()
+            if (polled := poller.take()) is not None:
+                fatal = None
+                for finding in health.observe(*polled):
+                    print(f"{'error' if finding.fatal else 'warning'}: {finding.text}", file=sys.stderr,
+                          flush=True)  # fmt: skip
+                    fatal = fatal or (finding.text if finding.fatal else None)
+                if fatal is not None:
+                    print("error: stopping the run: it can no longer learn", file=sys.stderr, flush=True)
+                    failed = True
+                    break
             learner = launcher.procs["learner"]
             if learner.poll() is not None and not done:
                 why = launcher.exit_reason("learner")

@@ -178,8 +178,9 @@ class ActorWorker:
     def _on_stats(self, query: Any) -> None:
         """A stats query, answered on Zenoh's thread: it only copies a few counters (never blocks)."""
         try:
-            query.reply(
-                query.key_expr, Stats(role="worker", instance=self.sender_id, data=self.stats()).encode()
+            query.reply(  # on its own key: a poll of every service at once tells its replies apart by it
+                self.keys.stats("worker", self.sender_id),
+                Stats(role="worker", instance=self.sender_id, data=self.stats()).encode(),
             )
         except Exception as e:  # a failed reply must not take Zenoh's thread down
             self.log.debug("stats reply failed: %s", e)

@@ -50,8 +50,9 @@ class StartRefused(RuntimeError):
 
 
 class Deferred:
-    """What a query handler returns when it answers later: dispatch neither replies nor drops the query;
-    the handler keeps it and must reply and drop it itself (shared/service/durable.py's checkpoints)."""
+    """What a query handler returns when it answers the query itself, now or later: dispatch neither
+    replies nor drops it; the handler must reply and drop it (on_stats, shared/service/durable.py's
+    checkpoints)."""
 
 
 DEFERRED = Deferred()
@@ -324,9 +325,14 @@ class Service:
             self.ack(sender, incarnation, [], [(seq, str(err))])
 
     # ---- stats -------------------------------------------------------------------------------------
-    def on_stats(self, payload: bytes, query: zenoh.Query) -> Message:
+    def on_stats(self, payload: bytes, query: zenoh.Query) -> Deferred:
+        """Answered on the service's own stats key, whatever the query's: a poll of every service at once
+        (`der run`'s, der/<run>/*/*/stats) tells each reply's sender by its key."""
         self.decode(payload, StatsRequest)
-        return Stats(role=self.role, instance=self.instance, data=self.stats())
+        stats = Stats(role=self.role, instance=self.instance, data=self.stats())
+        query.reply(self.keys.stats(self.role, self.instance), stats.encode())
+        query.drop()
+        return DEFERRED
 
     def stats(self) -> dict[str, Any]:
         data: dict[str, Any] = dict(self.counters)

@@ -102,3 +102,6 @@ def test_der_run_reaches_its_target_while_a_rogue_peer_attacks(tmp_path) -> None
     assert "Traceback" not in log, log[-4000:]
     assert served["done"] >= 3 and "the learner did not send" in log, log[-4000:]
     assert "progress message(s) refused" in log and "iter    1 " in log, log[-4000:]
+    # der run says in its own output which service refuses (its health poll, issue 36, class 11), and
+    # the rogue's stats in shard 0's name never make it stop the run.
+    assert "has refused" in log and "can no longer learn" not in log, log[-4000:]
