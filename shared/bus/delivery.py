@@ -43,6 +43,7 @@ class AckedSender:
 
     MOVED_MEMORY = 10_000  # acked messages that were moved, remembered to spot a second receiver's ack
     MAX_QUEUED_ACKS = 100_000  # acks received and not yet applied; beyond, they are dropped as bad
+    MAX_QUEUED_ACK_BYTES = 64 * 1024 * 1024  # ... and their bytes (an ack over Ack.MAX_BYTES never queues)
 
     def __init__(
         self,
@@ -76,17 +77,24 @@ class AckedSender:
         }  # fmt: skip
         self.ack_key = keys.ack(sender_id, self.incarnation)
         acks = self._acks
+        # The bytes queued are in - out, each side written by one thread only (the callback, poll).
+        self._ack_bytes_in = self._ack_bytes_out = 0
+        ack_limit = Ack.MAX_BYTES or self.MAX_QUEUED_ACK_BYTES
         # Rung by each ack that arrives (a raw lock held while there is no news, as Inbox's): a sender
         # waiting for room wakes when the acks come, not at the next tick of a sleep.
         self._bell = bell = threading.Lock()
         bell.acquire()
 
         def on_ack(sample: Any) -> None:
-            if acks.qsize() < self.MAX_QUEUED_ACKS:
+            size = len(sample.payload)
+            queued = self._ack_bytes_in - self._ack_bytes_out
+            if (size <= ack_limit and acks.qsize() < self.MAX_QUEUED_ACKS
+                    and queued + size <= self.MAX_QUEUED_ACK_BYTES):  # fmt: skip
+                self._ack_bytes_in += size
                 acks.put(payload_bytes(sample))
                 with contextlib.suppress(RuntimeError):  # rung already
                     bell.release()
-            else:  # a flood on this incarnation's ack key: never let it grow memory
+            else:  # too big for an ack, or a flood on this incarnation's ack key: never let it grow memory
                 self.counts["bad_acks"] += 1
 
         self._sub = session.declare_subscriber(self.ack_key, on_ack)
@@ -183,7 +191,9 @@ class AckedSender:
         """Apply received acks; resend or drop what timed out."""
         acks = self._acks
         while not acks.empty():  # this is its only reader: not empty means get_nowait has an item
-            self._apply(acks.get_nowait())
+            body = acks.get_nowait()
+            self._ack_bytes_out += len(body)
+            self._apply(body)
         pending = self._pending
         if not pending:
             return

@@ -108,6 +108,37 @@ def test_acked_sender_delivers_every_fragment(bus: Bus) -> None:
         assert data["fragments_inserted"] + data.get("duplicates", 0) == n + c["resent"]
 
 
+def test_acks_too_big_or_too_many_bytes_never_queue_and_the_real_ones_still_count(bus: Bus) -> None:
+    """A peer floods a sender's ack key with 5 MiB payloads (over Ack.MAX_BYTES) and then 3 MiB ones: none
+    of the first queues, the second are queued up to MAX_QUEUED_ACK_BYTES only, each refusal counted in
+    bad_acks, and the shard's real acks still end the sender's resends (issue 36, class 9: on main the
+    queue was bounded by count alone, 100,000 payloads of up to 128 MiB)."""
+    limit, big = AckedSender.MAX_QUEUED_ACK_BYTES, 3 * 1024 * 1024
+    with running(bus.session, bus.cfg, [ReplayService(bus.cfg, bus.spec, 0)]):
+        sender = _sender(bus, "actor-flooded")
+        pub = blocking_publisher(bus.session, sender.ack_key)
+        try:
+            for _ in range(4):
+                pub.put(b"\x00" * (5 * 1024 * 1024))
+            n_big = limit // big + 4
+            for _ in range(n_big):
+                pub.put(b"\x00" * big)
+            wait_for(lambda: sender.counts["bad_acks"] >= 4 + 4, 10.0, what="the flood refused")
+            assert sender._ack_bytes_in <= limit, sender._ack_bytes_in  # never more queued than the limit
+            sender.poll()  # applies (refuses: not msgpack) what was queued, freeing its room
+            refused = sender.counts["bad_acks"]
+            assert refused == 4 + n_big, (refused, n_big)  # 4 too big, 4 with no room, the rest undecodable
+            for _ in range(5):
+                seq = sender.next_seq()
+                frag = make_fragment(sender.sender_id, seq, rows=5, incarnation=sender.incarnation)
+                sender.send(seq, frag.encode(), bus.keys.shard_insert(0))
+            assert sender.flush(10.0), sender.counts
+            assert sender.counts["acked"] == 5 and sender.counts["resent"] == 0, sender.counts
+        finally:
+            pub.undeclare()
+            sender.close()
+
+
 def test_duplicate_is_stored_once_and_acked(bus: Bus) -> None:
     acks: list[Ack] = []
     lock = threading.Lock()
@@ -449,9 +480,13 @@ def test_the_learner_gives_up_queries_to_a_shard_that_left_and_trains_on(
         try:
             # Queries to the silent shard never end, so once two are held both slots are: training stalls.
             wait_for(lambda: len(held) >= 2, 30.0, what="two queries pending at the silent shard")
-            stalled = stats(session, keys, "learner", "0")["updates"]
-            time.sleep(0.5)
-            assert stats(session, keys, "learner", "0")["updates"] == stalled
+
+            def stalled_at() -> tuple[int] | None:  # a batch the trainer held already may still be trained
+                before = stats(session, keys, "learner", "0")["updates"]
+                time.sleep(0.5)
+                return (before,) if stats(session, keys, "learner", "0")["updates"] == before else None
+
+            (stalled,) = wait_for(stalled_at, 10.0, what="training to stall")
             token.undeclare()
             t0 = time.monotonic()
             wait_stat(session, keys, "learner", "0", lambda d: d["updates"] >= stalled + 20, 10.0,
