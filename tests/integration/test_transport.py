@@ -3,6 +3,7 @@ stale priority updates and prompt shutdown."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import threading
@@ -463,6 +464,26 @@ def _fill_shard0(session: zenoh.Session, keys: Keys, fragments: int = 10) -> Non
         sender.close()
 
 
+@contextlib.contextmanager
+def _learner_beside_a_rogue_shard1(
+    cfg: RunConfig, answer: Callable[[zenoh.Query], None]
+) -> Iterator[zenoh.Session]:
+    """Shard 0 filled and a learner training on it, while `answer` serves shard 1's sample key (a peer
+    that declares shard 1's token); yields the test's session."""
+    spec, keys = run_spec(cfg), Keys(cfg.run_id)
+    with client_session(cfg) as session, running(session, cfg, [ReplayService(cfg, spec, 0)]) as cluster:
+        _fill_shard0(session, keys)
+        liar = session.declare_queryable(keys.shard_sample(1), answer)
+        token = session.liveliness().declare_token(keys.alive("replay", "1"))
+        learner = cluster.start(LearnerService(cfg, spec))
+        try:
+            yield session
+        finally:
+            token.undeclare()
+            cluster.stop(learner)
+            liar.undeclare()
+
+
 def test_the_learner_gives_up_queries_to_a_shard_that_left_and_trains_on(
     make_cfg: Callable[..., RunConfig],
 ) -> None:
@@ -537,27 +558,18 @@ def test_bad_sample_replies_are_counted_and_the_learner_trains_on(make_cfg: Call
         served.append(1)
         q.drop()
 
-    with client_session(cfg) as session, running(session, cfg, [ReplayService(cfg, spec, 0)]) as cluster:
-        _fill_shard0(session, keys)
-        liar = session.declare_queryable(keys.shard_sample(1), answer)
-        token = session.liveliness().declare_token(keys.alive("replay", "1"))
-        learner = cluster.start(LearnerService(cfg, spec))
-        try:
-            n_bad = len(bad)
-            s = wait_stat(
-                session,
-                keys,
-                "learner",
-                "0",
-                lambda d: d.get("rejected.batch", 0) >= n_bad and d["updates"] >= 50,
-                30.0,
-            )
-            assert s["rejected"] == s["rejected.batch"] and s.get("errors.feed", 0) == 0, s
-            assert s["rejected.batch"] <= len(served)
-        finally:
-            token.undeclare()
-            cluster.stop(learner)
-            liar.undeclare()
+    with _learner_beside_a_rogue_shard1(cfg, answer) as session:
+        n_bad = len(bad)
+        s = wait_stat(
+            session,
+            keys,
+            "learner",
+            "0",
+            lambda d: d.get("rejected.batch", 0) >= n_bad and d["updates"] >= 50,
+            30.0,
+        )
+        assert s["rejected"] == s["rejected.batch"] and s.get("errors.feed", 0) == 0, s
+        assert s["rejected.batch"] <= len(served)
 
 
 def test_one_shard_asking_to_wait_a_minute_holds_only_itself_and_not_for_long(
@@ -567,7 +579,7 @@ def test_one_shard_asking_to_wait_a_minute_holds_only_itself_and_not_for_long(
     allows) holds sampling from shard 1 alone, for at most MAX_HOLD_S: the learner trains on shard 0
     throughout and asks shard 1 again within seconds. (On main one such reply held every shard for 60 s.)"""
     cfg = make_cfg("learner.learning_starts=200", "learner.train_batch_size=32")
-    spec, keys = run_spec(cfg), Keys(cfg.run_id)
+    keys = Keys(cfg.run_id)
     served: list[float] = []
     wait_a_minute = Empty(reason="rate limited", retry_after_ms=60_000).encode()
 
@@ -576,32 +588,23 @@ def test_one_shard_asking_to_wait_a_minute_holds_only_itself_and_not_for_long(
         served.append(time.monotonic())
         q.drop()
 
-    with client_session(cfg) as session, running(session, cfg, [ReplayService(cfg, spec, 0)]) as cluster:
-        _fill_shard0(session, keys)
-        liar = session.declare_queryable(keys.shard_sample(1), answer)
-        token = session.liveliness().declare_token(keys.alive("replay", "1"))
-        learner = cluster.start(LearnerService(cfg, spec))
-        try:
-            wait_for(lambda: len(served) >= 1, 30.0, what="the first query to shard 1")
-            at_first = stats(session, keys, "learner", "0")["updates"]
-            wait_stat(session, keys, "learner", "0", lambda d: d["updates"] >= at_first + 100, 15.0,
-                      what="training on shard 0 while shard 1 asks to wait 60 s")  # fmt: skip
+    with _learner_beside_a_rogue_shard1(cfg, answer) as session:
+        wait_for(lambda: len(served) >= 1, 30.0, what="the first query to shard 1")
+        at_first = stats(session, keys, "learner", "0")["updates"]
+        wait_stat(session, keys, "learner", "0", lambda d: d["updates"] >= at_first + 100, 15.0,
+                  what="training on shard 0 while shard 1 asks to wait 60 s")  # fmt: skip
 
-            # The queries in flight when the first Empty came out come in one burst; the next bursts
-            # follow each hold's end (held, not spun on; nor held a minute).
-            def bursts() -> list[float]:
-                t = list(served)
-                return [x for i, x in enumerate(t) if i == 0 or x - t[i - 1] > 0.2]
+        # The queries in flight when the first Empty came out come in one burst; the next bursts
+        # follow each hold's end (held, not spun on; nor held a minute).
+        def bursts() -> list[float]:
+            t = list(served)
+            return [x for i, x in enumerate(t) if i == 0 or x - t[i - 1] > 0.2]
 
-            wait_for(lambda: len(bursts()) >= 3, 15.0, what="shard 1 asked again after each capped hold")
-            gaps = np.diff(bursts()[:3])
-            assert (gaps >= MAX_HOLD_S * 0.9).all(), gaps
-            s = wait_stat(session, keys, "learner", "0", lambda d: d.get("sample_hold_capped", 0) >= 2, 5.0)
-            assert s["sample_rate_limited"] >= 2, s
-        finally:
-            token.undeclare()
-            cluster.stop(learner)
-            liar.undeclare()
+        wait_for(lambda: len(bursts()) >= 3, 15.0, what="shard 1 asked again after each capped hold")
+        gaps = np.diff(bursts()[:3])
+        assert (gaps >= MAX_HOLD_S * 0.9).all(), gaps
+        s = wait_stat(session, keys, "learner", "0", lambda d: d.get("sample_hold_capped", 0) >= 2, 5.0)
+        assert s["sample_rate_limited"] >= 2, s
 
 
 def test_a_learner_whose_feeder_dies_stops_with_an_error(make_cfg: Callable[..., RunConfig]) -> None:
