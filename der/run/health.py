@@ -122,6 +122,7 @@ class StatsPoller:
     def ask(self) -> None:
         import zenoh
 
+        from shared.bus.session import payload_bytes
         from shared.protocol.messages import StatsRequest
 
         if self._asked:
@@ -132,7 +133,7 @@ class StatsPoller:
 
         def on_reply(r: Any) -> None:
             if r.ok is not None:
-                replies.append((str(r.ok.key_expr), r.ok.payload.to_bytes()))
+                replies.append((str(r.ok.key_expr), payload_bytes(r.ok)))
 
         every = zenoh.QueryConsolidation(zenoh.ConsolidationMode.NONE)  # every reply, none merged by key
         self.session.get(

@@ -166,6 +166,7 @@ class LearnerService(Service):
     def _resume(self) -> bool:
         """Load the newest learner checkpoint of the run; False when there is none."""
         path, state, refused = self._found
+        self._found = (path, None, refused)  # the loaded state is not needed past this
         if path is None or state is None:
             return False
         try:
